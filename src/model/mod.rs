@@ -1,1 +1,436 @@
-//! The DePT3R network (VGGT + motion head, query and intrinsic embeddings) in candle.
+//! The DePT3R network in candle: VGGT (DINOv2 patch embed, alternating-attention aggregator,
+//! camera head, DPT depth and point heads) plus DePT3R's motion head, query embedding and
+//! intrinsic embedding.
+//!
+//! ```no_run
+//! use dept3r::model::{Dept3r, LoadOptions};
+//! let model = Dept3r::load("model.safetensors".as_ref(), None, &LoadOptions::default(),
+//!                          &candle_core::Device::Cpu)?;
+//! let images = candle_core::Tensor::zeros((1, 2, 3, 294, 518), candle_core::DType::F32,
+//!                                         &candle_core::Device::Cpu)?;
+//! let out = model.forward(&images, None, 1)?;
+//! println!("{:?}", out.world_points.dims());
+//! # anyhow::Ok(())
+//! ```
+
+pub mod aggregator;
+pub mod camera_head;
+pub mod config;
+pub mod dino;
+pub mod dpt;
+pub mod embeddings;
+pub mod layers;
+pub mod loading;
+pub mod resize;
+pub mod rope;
+
+use std::path::Path;
+use std::sync::Arc;
+
+use anyhow::{bail, Context};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+
+pub use config::ModelConfig;
+pub use loading::{save_checkpoint, Checkpoint};
+
+use aggregator::Aggregator;
+use camera_head::CameraHead;
+use dpt::{Activation, DptHead};
+use loading::Substitute;
+
+/// How a checkpoint is turned into a model.
+#[derive(Clone, Debug, Default)]
+pub struct LoadOptions {
+    /// For a plain VGGT checkpoint and a config with the DePT3R additions: build them with the
+    /// paper's training initialisation (motion head copied from the point head, query and
+    /// intrinsic embeddings zero) instead of falling back to reconstruction-only mode.
+    pub dept3r_init_from_vggt: bool,
+    /// Model dtype (f32 unless a GPU build asks for less).
+    pub dtype: Option<DType>,
+}
+
+/// Per-call settings of [`Dept3r::forward_with`].
+#[derive(Clone, Debug, Default)]
+pub struct ForwardOptions {
+    /// Index of the query frame q (motion maps are M_{t->q}); 0 when absent.
+    pub query: usize,
+    /// Keep every aggregator level in the output (parity tests); by default only the levels
+    /// the heads read are kept.
+    pub keep_all_levels: bool,
+    /// Keep the ViT's normalised patch tokens in the output.
+    pub keep_vit_tokens: bool,
+    /// Frames per DPT-head chunk (memory bound); derived from the image size when `None`.
+    pub dpt_frames_chunk: Option<usize>,
+}
+
+/// Everything one forward pass predicts. B = batch, S = frames.
+pub struct Predictions {
+    /// [B, S, 9] pose encoding of the last camera-head iteration.
+    pub pose_enc: Tensor,
+    /// One [B, S, 9] per camera-head iteration.
+    pub pose_enc_list: Vec<Tensor>,
+    /// [B, S, 3, 4] camera-from-world, OpenCV axes, world = frame 0's camera.
+    pub extrinsics: Tensor,
+    /// [B, S, 3, 3] for the model-input image size.
+    pub intrinsics: Tensor,
+    /// [B, S, H, W, 1]
+    pub depth: Tensor,
+    /// [B, S, H, W]
+    pub depth_conf: Tensor,
+    /// [B, S, H, W, 3] in frame 0's camera coordinates.
+    pub world_points: Tensor,
+    /// [B, S, H, W]
+    pub world_points_conf: Tensor,
+    /// [B, S, H, W, 3]: M_{t->q}, when the model has a motion head.
+    pub motion: Option<Tensor>,
+    /// [B, S, H, W]
+    pub motion_conf: Option<Tensor>,
+    /// Aggregator levels [B, S, P, 2E] (only the kept ones are `Some`).
+    pub aggregated_tokens: Vec<Option<Tensor>>,
+    /// ViT patch tokens [B*S, Np, E] when asked for.
+    pub vit_tokens: Option<Tensor>,
+}
+
+pub struct Dept3r {
+    config: ModelConfig,
+    aggregator: Aggregator,
+    camera_head: CameraHead,
+    point_head: DptHead,
+    depth_head: DptHead,
+    motion_head: Option<DptHead>,
+    device: Device,
+}
+
+/// Whether a checkpoint tensor belongs to one of the DePT3R additions.
+fn is_addition(name: &str) -> bool {
+    name.starts_with("motion_head.")
+        || name == "aggregator.query_embed"
+        || name.starts_with("aggregator.intrinsic_embed.")
+}
+
+impl Dept3r {
+    /// Builds the network from any var builder (a checkpoint, a `VarMap` for training, ...).
+    pub fn new(vb: VarBuilder, config: &ModelConfig) -> anyhow::Result<Self> {
+        config.validate()?;
+        let device = vb.device().clone();
+        let aggregator = Aggregator::new(vb.pp("aggregator"), config)?;
+        let camera_head = CameraHead::new(vb.pp("camera_head"), config)?;
+        let point_head = DptHead::new(vb.pp("point_head"), config, 4, Activation::InvLog)?;
+        let depth_head = DptHead::new(vb.pp("depth_head"), config, 2, Activation::Exp)?;
+        let motion_head = if config.motion_head {
+            Some(DptHead::new(
+                vb.pp("motion_head"),
+                config,
+                4,
+                Activation::InvLog,
+            )?)
+        } else {
+            None
+        };
+        Ok(Self {
+            config: config.clone(),
+            aggregator,
+            camera_head,
+            point_head,
+            depth_head,
+            motion_head,
+            device,
+        })
+    }
+
+    /// Loads a checkpoint by its upstream tensor names (`.safetensors`, `.pt`, `.pth`).
+    ///
+    /// The config comes from `config`, else from the checkpoint's metadata, else (for a file
+    /// whose shapes are VGGT-1B's) the `vggt-1b` preset. A plain VGGT checkpoint with a DePT3R
+    /// config runs in reconstruction-only mode unless `opts.dept3r_init_from_vggt` is set.
+    pub fn load(
+        path: &Path,
+        config: Option<ModelConfig>,
+        opts: &LoadOptions,
+        device: &Device,
+    ) -> anyhow::Result<Self> {
+        let ckpt = Arc::new(Checkpoint::open(path)?);
+        let mut config = match config {
+            Some(c) => c,
+            None => match ckpt.stored_config()? {
+                Some(c) => c,
+                None => guess_config(&ckpt).with_context(|| {
+                    format!(
+                        "{} carries no model config; pass one with --config (a preset: {} or a JSON file)",
+                        path.display(),
+                        config::PRESETS.join(", ")
+                    )
+                })?,
+            },
+        };
+        let wants_additions = config.motion_head || config.query_embed || config.intrinsic_embed;
+        let has_additions = ckpt.shapes().keys().any(|n| is_addition(n));
+        let mut init = false;
+        if wants_additions && !has_additions {
+            if opts.dept3r_init_from_vggt {
+                tracing::info!(
+                    "{}: VGGT checkpoint; initialising the DePT3R additions (motion head from the point head, embeddings zero)",
+                    path.display()
+                );
+                init = true;
+            } else {
+                tracing::info!(
+                    "{}: plain VGGT checkpoint (no motion head, query or intrinsic embedding): reconstruction-only mode",
+                    path.display()
+                );
+                config.motion_head = false;
+                config.query_embed = false;
+                config.intrinsic_embed = false;
+            }
+        }
+        let substitute: Arc<dyn Fn(&str) -> Option<Substitute> + Send + Sync> = if init {
+            Arc::new(|name: &str| {
+                if let Some(rest) = name.strip_prefix("motion_head.") {
+                    Some(Substitute::Rename(format!("point_head.{rest}")))
+                } else if is_addition(name) {
+                    Some(Substitute::Zeros)
+                } else {
+                    None
+                }
+            })
+        } else {
+            Arc::new(|_: &str| None)
+        };
+        let dtype = opts.dtype.unwrap_or(DType::F32);
+        let (vb, requested) = loading::strict_var_builder(ckpt.clone(), substitute, dtype, device);
+        let model =
+            Self::new(vb, &config).with_context(|| format!("loading {}", path.display()))?;
+        loading::check_unexpected(&ckpt, &requested)?;
+        Ok(model)
+    }
+
+    /// Random weights for a config (benchmarks, smoke tests).
+    pub fn random(config: &ModelConfig, device: &Device) -> anyhow::Result<Self> {
+        let vb = VarBuilder::from_backend(
+            Box::new(loading::RandomBackend { seed: 0 }),
+            DType::F32,
+            device.clone(),
+        );
+        Self::new(vb, config)
+    }
+
+    pub fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    pub fn has_motion(&self) -> bool {
+        self.motion_head.is_some()
+    }
+
+    /// `images` [B, S, 3, H, W] or [S, 3, H, W] in [0, 1]; `intrinsics` [B, S, 3, 3] (or
+    /// [S, 3, 3]) of the model-input images, used by the intrinsic embedding; `query` the query
+    /// frame index.
+    pub fn forward(
+        &self,
+        images: &Tensor,
+        intrinsics: Option<&Tensor>,
+        query: usize,
+    ) -> anyhow::Result<Predictions> {
+        self.forward_with(
+            images,
+            intrinsics,
+            &ForwardOptions {
+                query,
+                ..Default::default()
+            },
+        )
+    }
+
+    pub fn forward_with(
+        &self,
+        images: &Tensor,
+        intrinsics: Option<&Tensor>,
+        opts: &ForwardOptions,
+    ) -> anyhow::Result<Predictions> {
+        let images = self.check_images(images)?;
+        let (b, s, _c, h, w) = images.dims5()?;
+        if opts.query >= s {
+            bail!(
+                "query frame {} is out of range for {s} frame(s)",
+                opts.query
+            );
+        }
+        let intrinsics = match intrinsics {
+            Some(k) => Some(self.check_intrinsics(k, b, s)?),
+            None => None,
+        };
+        if intrinsics.is_some() && !self.config.intrinsic_embed {
+            tracing::debug!("intrinsics given but the model has no intrinsic embedding: ignored");
+        }
+        let depth = self.config.aggregator.depth;
+        let needed = self.config.needed_layers();
+        let keep: Vec<bool> = (0..depth)
+            .map(|i| opts.keep_all_levels || needed.contains(&i))
+            .collect();
+        let agg = self.aggregator.forward(
+            &images,
+            intrinsics.as_ref(),
+            Some(opts.query),
+            &keep,
+            opts.keep_vit_tokens,
+        )?;
+        let last = agg.levels[depth - 1]
+            .as_ref()
+            .context("last aggregator level missing")?;
+        let pose_enc_list = self.camera_head.forward(last)?;
+        let pose_enc = pose_enc_list
+            .last()
+            .context("camera head ran no iteration")?
+            .clone();
+        let (extrinsics, intrinsics_pred) = pose_tensors(&pose_enc, h, w)?;
+        let chunk = opts
+            .dpt_frames_chunk
+            .unwrap_or_else(|| ((2 * 518 * 518) / (h * w)).clamp(1, 8));
+        let ps = agg.patch_start_idx;
+        let depth_out = self.depth_head.forward(&agg.levels, ps, (h, w), s, chunk)?;
+        let point_out = self.point_head.forward(&agg.levels, ps, (h, w), s, chunk)?;
+        let (motion, motion_conf) = match &self.motion_head {
+            Some(head) => {
+                let m = head.forward(&agg.levels, ps, (h, w), s, chunk)?;
+                (Some(m.values), Some(m.conf))
+            }
+            None => (None, None),
+        };
+        Ok(Predictions {
+            pose_enc,
+            pose_enc_list,
+            extrinsics,
+            intrinsics: intrinsics_pred,
+            depth: depth_out.values,
+            depth_conf: depth_out.conf,
+            world_points: point_out.values,
+            world_points_conf: point_out.conf,
+            motion,
+            motion_conf,
+            aggregated_tokens: agg.levels,
+            vit_tokens: agg.vit_tokens,
+        })
+    }
+
+    /// Validates the image tensor and brings it to [B, S, 3, H, W] f32 on the model device.
+    fn check_images(&self, images: &Tensor) -> anyhow::Result<Tensor> {
+        let images = match images.rank() {
+            4 => images.unsqueeze(0)?,
+            5 => images.clone(),
+            r => bail!(
+                "images must be [S, 3, H, W] or [B, S, 3, H, W], got rank {r} {:?}",
+                images.dims()
+            ),
+        };
+        let (b, s, c, h, w) = images.dims5()?;
+        if b == 0 || s == 0 {
+            bail!("images hold no frames (shape {:?})", images.dims());
+        }
+        if c != 3 {
+            bail!(
+                "images must have 3 (RGB) channels, got {c} (shape {:?})",
+                images.dims()
+            );
+        }
+        let p = self.config.patch_size;
+        if h == 0 || w == 0 || h % p != 0 || w % p != 0 {
+            bail!("image size {w}x{h} (WxH) must be a positive multiple of the patch size {p} on both sides");
+        }
+        let images = images.to_dtype(DType::F32)?.to_device(&self.device)?;
+        let total = images.sum_all()?.to_scalar::<f32>()?;
+        if !total.is_finite() {
+            bail!("images contain NaN or infinite values");
+        }
+        Ok(images)
+    }
+
+    fn check_intrinsics(&self, k: &Tensor, b: usize, s: usize) -> anyhow::Result<Tensor> {
+        let k = match k.rank() {
+            3 => k.unsqueeze(0)?,
+            4 => k.clone(),
+            r => bail!("intrinsics must be [S, 3, 3] or [B, S, 3, 3], got rank {r}"),
+        };
+        if k.dims() != [b, s, 3, 3] {
+            bail!(
+                "intrinsics shape {:?} does not match the images: expected [{b}, {s}, 3, 3]",
+                k.dims()
+            );
+        }
+        let k = k.to_dtype(DType::F32)?.to_device(&self.device)?;
+        let values = k.flatten_all()?.to_vec1::<f32>()?;
+        for (i, m) in values.chunks(9).enumerate() {
+            if m.iter().any(|v| !v.is_finite()) {
+                bail!("intrinsics of frame {i} contain NaN or infinite values: {m:?}");
+            }
+            if m[0] <= 0.0 || m[4] <= 0.0 {
+                bail!(
+                    "intrinsics of frame {i} have non-positive focal lengths fx={} fy={}",
+                    m[0],
+                    m[4]
+                );
+            }
+        }
+        Ok(k)
+    }
+}
+
+/// Extrinsics [B, S, 3, 4] and intrinsics [B, S, 3, 3] of a pose encoding [B, S, 9], through
+/// the one implementation in `geometry::pose_encoding`.
+pub fn pose_tensors(pose_enc: &Tensor, h: usize, w: usize) -> anyhow::Result<(Tensor, Tensor)> {
+    let (b, s, _) = pose_enc.dims3()?;
+    let flat = pose_enc
+        .to_dtype(DType::F32)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    let mut ext = Vec::with_capacity(b * s * 12);
+    let mut intr = Vec::with_capacity(b * s * 9);
+    for e in flat.chunks(9) {
+        let enc: [f64; 9] = std::array::from_fn(|i| e[i] as f64);
+        let (x, k) = crate::geometry::pose_encoding_to_extri_intri(&enc, h, w);
+        for r in 0..3 {
+            for c in 0..4 {
+                ext.push(x[(r, c)] as f32);
+            }
+            for c in 0..3 {
+                intr.push(k[(r, c)] as f32);
+            }
+        }
+    }
+    let dev = pose_enc.device();
+    Ok((
+        Tensor::from_vec(ext, (b, s, 3, 4), dev)?,
+        Tensor::from_vec(intr, (b, s, 3, 3), dev)?,
+    ))
+}
+
+/// Recognises VGGT-1B by its shapes when a checkpoint carries no config.
+fn guess_config(ckpt: &Checkpoint) -> anyhow::Result<ModelConfig> {
+    let pos = ckpt.shapes().get("aggregator.patch_embed.pos_embed");
+    let has_24 = ckpt
+        .shapes()
+        .contains_key("aggregator.frame_blocks.23.attn.qkv.weight")
+        && !ckpt
+            .shapes()
+            .contains_key("aggregator.frame_blocks.24.attn.qkv.weight");
+    if pos.map(|p| p.as_slice()) == Some(&[1, 1370, 1024]) && has_24 {
+        tracing::info!(
+            "{}: shapes match VGGT-1B; using the vggt-1b config",
+            ckpt.path().display()
+        );
+        return Ok(ModelConfig::vggt_1b());
+    }
+    bail!("its shapes match no preset")
+}
+
+impl Dept3r {
+    /// The ViT position embedding for an `hp` x `wp` patch grid, [1, 1 + hp*wp, E] (exposed for
+    /// parity tests of the bicubic resize).
+    pub fn vit_pos_embed(&self, hp: usize, wp: usize) -> anyhow::Result<Tensor> {
+        Ok(self.aggregator.patch_embed.interpolated_pos_embed(hp, wp)?)
+    }
+}

@@ -1,0 +1,314 @@
+//! `ModelConfig`: the JSON description of a network (VGGT sizes plus the DePT3R additions).
+//!
+//! ```json
+//! {"img_size": 518, "patch_size": 14, "embed_dim": 1024, "num_register_tokens": 4,
+//!  "patch_embed": {"depth": 24, "num_heads": 16, "mlp_ratio": 4.0},
+//!  "aggregator": {"depth": 24, "num_heads": 16, "mlp_ratio": 4.0, "rope_freq": 100.0},
+//!  "camera_head": {"trunk_depth": 4, "num_heads": 16, "mlp_ratio": 4.0, "iterations": 4},
+//!  "dpt": {"features": 256, "out_channels": [256, 512, 1024, 1024],
+//!          "intermediate_layer_idx": [4, 11, 17, 23]},
+//!  "motion_head": true, "intrinsic_embed": true, "query_embed": true}
+//! ```
+//! `img_size` is the size the ViT position embedding was trained at (its grid is
+//! `img_size / patch_size` square); inputs of any size that is a multiple of `patch_size` work.
+//! The camera head and DPT heads read `2 * embed_dim` wide tokens (frame and global concat).
+
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct VitConfig {
+    pub depth: usize,
+    pub num_heads: usize,
+    pub mlp_ratio: f64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AggregatorConfig {
+    pub depth: usize,
+    pub num_heads: usize,
+    pub mlp_ratio: f64,
+    #[serde(default = "default_rope_freq")]
+    pub rope_freq: f64,
+}
+
+fn default_rope_freq() -> f64 {
+    100.0
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CameraHeadConfig {
+    pub trunk_depth: usize,
+    pub num_heads: usize,
+    pub mlp_ratio: f64,
+    #[serde(default = "default_iterations")]
+    pub iterations: usize,
+}
+
+fn default_iterations() -> usize {
+    4
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DptConfig {
+    pub features: usize,
+    pub out_channels: [usize; 4],
+    pub intermediate_layer_idx: [usize; 4],
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ModelConfig {
+    pub img_size: usize,
+    pub patch_size: usize,
+    pub embed_dim: usize,
+    pub num_register_tokens: usize,
+    pub patch_embed: VitConfig,
+    pub aggregator: AggregatorConfig,
+    pub camera_head: CameraHeadConfig,
+    pub dpt: DptConfig,
+    /// DePT3R's motion head (a DPT head like the point head, predicting M_{t->q}).
+    #[serde(default)]
+    pub motion_head: bool,
+    /// DePT3R's intrinsic embedding (Linear 3 -> E on (fx/W, fy/H, cy/H)).
+    #[serde(default)]
+    pub intrinsic_embed: bool,
+    /// DePT3R's query-frame embedding (1, 1, E) added to the query frame's tokens.
+    #[serde(default)]
+    pub query_embed: bool,
+}
+
+/// Names accepted by [`ModelConfig::preset`].
+pub const PRESETS: &[&str] = &["vggt-1b", "dept3r-1b", "tiny"];
+
+impl ModelConfig {
+    /// VGGT-1B as released (`facebook/VGGT-1B`).
+    pub fn vggt_1b() -> Self {
+        Self {
+            img_size: 518,
+            patch_size: 14,
+            embed_dim: 1024,
+            num_register_tokens: 4,
+            patch_embed: VitConfig {
+                depth: 24,
+                num_heads: 16,
+                mlp_ratio: 4.0,
+            },
+            aggregator: AggregatorConfig {
+                depth: 24,
+                num_heads: 16,
+                mlp_ratio: 4.0,
+                rope_freq: 100.0,
+            },
+            camera_head: CameraHeadConfig {
+                trunk_depth: 4,
+                num_heads: 16,
+                mlp_ratio: 4.0,
+                iterations: 4,
+            },
+            dpt: DptConfig {
+                features: 256,
+                out_channels: [256, 512, 1024, 1024],
+                intermediate_layer_idx: [4, 11, 17, 23],
+            },
+            motion_head: false,
+            intrinsic_embed: false,
+            query_embed: false,
+        }
+    }
+
+    /// VGGT-1B plus the three DePT3R additions.
+    pub fn dept3r_1b() -> Self {
+        Self {
+            motion_head: true,
+            intrinsic_embed: true,
+            query_embed: true,
+            ..Self::vggt_1b()
+        }
+    }
+
+    /// The golden fixture's model (`tiny_a`): E = 128, 2 blocks everywhere, DPT features 32.
+    pub fn tiny() -> Self {
+        Self {
+            img_size: 70,
+            patch_size: 14,
+            embed_dim: 128,
+            num_register_tokens: 4,
+            patch_embed: VitConfig {
+                depth: 2,
+                num_heads: 2,
+                mlp_ratio: 4.0,
+            },
+            aggregator: AggregatorConfig {
+                depth: 2,
+                num_heads: 2,
+                mlp_ratio: 4.0,
+                rope_freq: 100.0,
+            },
+            camera_head: CameraHeadConfig {
+                trunk_depth: 2,
+                num_heads: 2,
+                mlp_ratio: 4.0,
+                iterations: 4,
+            },
+            dpt: DptConfig {
+                features: 32,
+                out_channels: [16, 32, 64, 64],
+                intermediate_layer_idx: [0, 0, 1, 1],
+            },
+            motion_head: false,
+            intrinsic_embed: false,
+            query_embed: false,
+        }
+    }
+
+    pub fn preset(name: &str) -> Option<Self> {
+        match name {
+            "vggt-1b" | "vggt_1b" | "VGGT-1B" => Some(Self::vggt_1b()),
+            "dept3r-1b" | "dept3r_1b" => Some(Self::dept3r_1b()),
+            "tiny" | "tiny_a" => Some(Self::tiny()),
+            _ => None,
+        }
+    }
+
+    /// A preset name or the path of a JSON file.
+    pub fn from_name_or_path(spec: &str) -> anyhow::Result<Self> {
+        if let Some(c) = Self::preset(spec) {
+            return Ok(c);
+        }
+        let path = Path::new(spec);
+        if !path.exists() {
+            anyhow::bail!(
+                "model config {spec:?} is neither a preset ({}) nor an existing file",
+                PRESETS.join(", ")
+            );
+        }
+        Self::from_json_file(path)
+    }
+
+    pub fn from_json_file(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| anyhow::anyhow!("cannot read model config {}: {e}", path.display()))?;
+        Self::from_json(&text)
+            .map_err(|e| anyhow::anyhow!("invalid model config {}: {e}", path.display()))
+    }
+
+    pub fn from_json(text: &str) -> anyhow::Result<Self> {
+        let c: Self = serde_json::from_str(text)?;
+        c.validate()?;
+        Ok(c)
+    }
+
+    pub fn to_json(&self) -> String {
+        serde_json::to_string_pretty(self).expect("config serialises")
+    }
+
+    /// Width of the tokens the heads read (frame and global outputs concatenated).
+    pub fn head_dim_in(&self) -> usize {
+        2 * self.embed_dim
+    }
+
+    /// Aggregator levels the heads read: the DPT layers and the last one (camera head).
+    pub fn needed_layers(&self) -> Vec<usize> {
+        let mut v: Vec<usize> = self.dpt.intermediate_layer_idx.to_vec();
+        v.push(self.aggregator.depth - 1);
+        v.sort_unstable();
+        v.dedup();
+        v
+    }
+
+    /// Checks the relations the network relies on, naming the offending value.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        let e = self.embed_dim;
+        let check_heads = |what: &str, dim: usize, heads: usize, div: usize| {
+            if heads == 0 || dim % heads != 0 || (dim / heads) % div != 0 {
+                anyhow::bail!(
+                    "{what}: width {dim} must split into {heads} heads whose size is a multiple of {div}"
+                );
+            }
+            Ok(())
+        };
+        if self.patch_size == 0 || self.img_size % self.patch_size != 0 {
+            anyhow::bail!(
+                "img_size {} must be a positive multiple of patch_size {}",
+                self.img_size,
+                self.patch_size
+            );
+        }
+        check_heads("patch_embed", e, self.patch_embed.num_heads, 1)?;
+        check_heads("aggregator", e, self.aggregator.num_heads, 4)?;
+        check_heads("camera_head", 2 * e, self.camera_head.num_heads, 1)?;
+        if self.aggregator.depth == 0 || self.patch_embed.depth == 0 {
+            anyhow::bail!("aggregator and patch_embed depth must be at least 1");
+        }
+        if self.camera_head.iterations == 0 {
+            anyhow::bail!("camera_head.iterations must be at least 1");
+        }
+        if let Some(&bad) = self
+            .dpt
+            .intermediate_layer_idx
+            .iter()
+            .find(|&&i| i >= self.aggregator.depth)
+        {
+            anyhow::bail!(
+                "dpt.intermediate_layer_idx {bad} is out of range for aggregator depth {}",
+                self.aggregator.depth
+            );
+        }
+        if self.dpt.features % 8 != 0 || self.dpt.features < 8 {
+            anyhow::bail!(
+                "dpt.features {} must be a multiple of 8 (the UV embedding needs features/2 divisible by 4)",
+                self.dpt.features
+            );
+        }
+        if let Some(&bad) = self
+            .dpt
+            .out_channels
+            .iter()
+            .find(|&&c| c % 4 != 0 || c == 0)
+        {
+            anyhow::bail!("dpt.out_channels entry {bad} must be a positive multiple of 4");
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fixture_json_loads_as_is() {
+        let text = r#"{"img_size": 70, "patch_size": 14, "embed_dim": 128, "num_register_tokens": 4,
+ "patch_embed": {"depth": 2, "num_heads": 2, "mlp_ratio": 4.0},
+ "aggregator": {"depth": 2, "num_heads": 2, "mlp_ratio": 4.0, "rope_freq": 100.0},
+ "camera_head": {"trunk_depth": 2, "num_heads": 2, "mlp_ratio": 4.0, "iterations": 4},
+ "dpt": {"features": 32, "out_channels": [16, 32, 64, 64], "intermediate_layer_idx": [0, 0, 1, 1]},
+ "motion_head": false, "intrinsic_embed": false, "query_embed": false}"#;
+        let c = ModelConfig::from_json(text).unwrap();
+        assert_eq!(c, ModelConfig::tiny());
+        let back = ModelConfig::from_json(&c.to_json()).unwrap();
+        assert_eq!(back, c);
+    }
+
+    #[test]
+    fn presets_are_valid_and_distinct() {
+        for p in PRESETS {
+            ModelConfig::preset(p).unwrap().validate().unwrap();
+        }
+        assert!(ModelConfig::dept3r_1b().motion_head);
+        assert!(!ModelConfig::vggt_1b().motion_head);
+        assert_eq!(ModelConfig::vggt_1b().needed_layers(), vec![4, 11, 17, 23]);
+    }
+
+    #[test]
+    fn bad_configs_name_the_value() {
+        let mut c = ModelConfig::tiny();
+        c.dpt.intermediate_layer_idx = [0, 0, 1, 5];
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains('5'), "{e}");
+        let e = ModelConfig::from_name_or_path("no-such-preset")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("no-such-preset"), "{e}");
+    }
+}

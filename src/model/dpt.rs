@@ -1,0 +1,590 @@
+//! VGGT's DPT head (point, depth and DePT3R's motion head share this code).
+//!
+//! Four aggregator levels are normalised (one shared LayerNorm), projected, given the UV
+//! position embedding, brought to 4x / 2x / 1x / 0.5x the patch grid, fused coarse-to-fine by
+//! RefineNet blocks, upsampled to the image size (bilinear, align_corners=True), given the UV
+//! embedding again and mapped to the output channels. Silent traps handled here (spec §10.1,
+//! §10.7): the residual units add `relu(x)`, not `x`; refinenet4 has no first residual unit;
+//! no ReLU after the last conv.
+
+use candle_core::{Module, Result, Tensor, D};
+use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
+
+use super::config::ModelConfig;
+use super::layers::LayerNorm;
+use super::resize::Resize2d;
+
+/// How the raw output channels become predictions.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Activation {
+    /// `exp(y)` (depth)
+    Exp,
+    /// `sign(y) * (exp(|y|) - 1)` (world points, motion)
+    InvLog,
+}
+
+fn conv2d(
+    vb: VarBuilder,
+    cin: usize,
+    cout: usize,
+    k: usize,
+    stride: usize,
+    pad: usize,
+    bias: bool,
+) -> Result<Conv2d> {
+    let w = vb.get((cout, cin, k, k), "weight")?;
+    let b = if bias {
+        Some(vb.get(cout, "bias")?)
+    } else {
+        None
+    };
+    Ok(Conv2d::new(
+        w,
+        b,
+        Conv2dConfig {
+            padding: pad,
+            stride,
+            dilation: 1,
+            groups: 1,
+            cudnn_fwd_algo: None,
+        },
+    ))
+}
+
+/// A 1x1 convolution as a matmul over channels: [N, Cin, H, W] -> [N, Cout, H, W].
+#[derive(Clone, Debug)]
+struct Conv1x1 {
+    weight: Tensor, // [Cout, Cin]
+    bias: Tensor,
+}
+
+impl Conv1x1 {
+    fn new(vb: VarBuilder, cin: usize, cout: usize) -> Result<Self> {
+        Ok(Self {
+            weight: vb.get((cout, cin, 1, 1), "weight")?.reshape((cout, cin))?,
+            bias: vb.get(cout, "bias")?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (n, c, h, w) = x.dims4()?;
+        let cout = self.weight.dim(0)?;
+        let y = self
+            .weight
+            .broadcast_left(n)?
+            .matmul(&x.reshape((n, c, h * w))?)?
+            .broadcast_add(&self.bias.reshape((1, cout, 1))?)?;
+        y.reshape((n, cout, h, w))
+    }
+}
+
+/// ConvTranspose2d whose kernel equals its stride (windows don't overlap), as one matmul and a
+/// pixel shuffle. Weight layout [Cin, Cout, k, k] as in PyTorch.
+#[derive(Clone, Debug)]
+struct PatchTransposeConv {
+    weight: Tensor, // [Cin, Cout * k * k]
+    bias: Tensor,
+    cout: usize,
+    k: usize,
+}
+
+impl PatchTransposeConv {
+    fn new(vb: VarBuilder, c: usize, k: usize) -> Result<Self> {
+        Ok(Self {
+            weight: vb.get((c, c, k, k), "weight")?.reshape((c, c * k * k))?,
+            bias: vb.get(c, "bias")?,
+            cout: c,
+            k,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (n, cin, h, w) = x.dims4()?;
+        let k = self.k;
+        let y = x
+            .permute((0, 2, 3, 1))?
+            .contiguous()?
+            .reshape((n * h * w, cin))?
+            .matmul(&self.weight)?
+            .reshape((n, h, w, self.cout, k, k))?
+            .permute((0, 3, 1, 4, 2, 5))?
+            .contiguous()?
+            .reshape((n, self.cout, h * k, w * k))?;
+        y.broadcast_add(&self.bias.reshape((1, self.cout, 1, 1))?)
+    }
+}
+
+/// Conv2d(k3, s2, p1). candle 0.11's backward of a strided conv mis-sizes the gradient when
+/// the input side is odd, so the differentiable path runs the conv at stride 1 and keeps every
+/// second row and column (the same values; 4x the work, on the training path only).
+#[derive(Clone, Debug)]
+struct DownConv {
+    conv: Conv2d,
+    stride1: Conv2d,
+    differentiable: bool,
+}
+
+impl DownConv {
+    fn new(vb: VarBuilder, c: usize) -> Result<Self> {
+        let conv = conv2d(vb, c, c, 3, 2, 1, true)?;
+        let differentiable = conv.weight().is_variable();
+        let stride1 = Conv2d::new(
+            conv.weight().clone(),
+            conv.bias().cloned(),
+            Conv2dConfig {
+                padding: 1,
+                ..Default::default()
+            },
+        );
+        Ok(Self {
+            conv,
+            stride1,
+            differentiable,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if !self.differentiable {
+            return self.conv.forward(x);
+        }
+        let y = self.stride1.forward(x)?;
+        let (_, _, h, w) = y.dims4()?;
+        let rows: Vec<u32> = (0..h as u32).step_by(2).collect();
+        let cols: Vec<u32> = (0..w as u32).step_by(2).collect();
+        let rows = Tensor::new(rows.as_slice(), x.device())?;
+        let cols = Tensor::new(cols.as_slice(), x.device())?;
+        y.index_select(&rows, 2)?.index_select(&cols, 3)
+    }
+}
+
+#[derive(Clone, Debug)]
+enum ResizeLayer {
+    Up(PatchTransposeConv),
+    Identity,
+    Down(DownConv),
+}
+
+impl ResizeLayer {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Self::Up(c) => c.forward(x),
+            Self::Identity => Ok(x.clone()),
+            Self::Down(c) => c.forward(x),
+        }
+    }
+}
+
+/// `conv2(relu(conv1(relu(x)))) + relu(x)`: upstream's `ReLU(inplace=True)` overwrites x, so
+/// the skip carries relu(x).
+#[derive(Clone, Debug)]
+struct ResidualConvUnit {
+    conv1: Conv2d,
+    conv2: Conv2d,
+}
+
+impl ResidualConvUnit {
+    fn new(vb: VarBuilder, f: usize) -> Result<Self> {
+        Ok(Self {
+            conv1: conv2d(vb.pp("conv1"), f, f, 3, 1, 1, true)?,
+            conv2: conv2d(vb.pp("conv2"), f, f, 3, 1, 1, true)?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let x = x.relu()?;
+        let y = self.conv2.forward(&self.conv1.forward(&x)?.relu()?)?;
+        y + x
+    }
+}
+
+#[derive(Clone, Debug)]
+struct FusionBlock {
+    res1: Option<ResidualConvUnit>,
+    res2: ResidualConvUnit,
+    out_conv: Conv1x1,
+}
+
+impl FusionBlock {
+    fn new(vb: VarBuilder, f: usize, has_residual: bool) -> Result<Self> {
+        Ok(Self {
+            res1: if has_residual {
+                Some(ResidualConvUnit::new(vb.pp("resConfUnit1"), f)?)
+            } else {
+                None
+            },
+            res2: ResidualConvUnit::new(vb.pp("resConfUnit2"), f)?,
+            out_conv: Conv1x1::new(vb.pp("out_conv"), f, f)?,
+        })
+    }
+
+    /// `size` None means twice the input size.
+    fn forward(
+        &self,
+        x0: &Tensor,
+        x1: Option<&Tensor>,
+        size: Option<(usize, usize)>,
+    ) -> Result<Tensor> {
+        let mut out = x0.clone();
+        if let (Some(res1), Some(x1)) = (&self.res1, x1) {
+            out = (out + res1.forward(x1)?)?;
+        }
+        let out = self.res2.forward(&out)?;
+        let (_, _, h, w) = out.dims4()?;
+        let size = size.unwrap_or((2 * h, 2 * w));
+        let out = Resize2d::bilinear((h, w), size, out.device())?.forward(&out)?;
+        self.out_conv.forward(&out)
+    }
+}
+
+/// torch.linspace in float32 (start + step*i on the first half, end - step*(n-1-i) on the rest).
+fn linspace_f32(start: f64, end: f64, steps: usize) -> Vec<f32> {
+    let (s, e) = (start as f32, end as f32);
+    if steps == 1 {
+        return vec![s];
+    }
+    let step = (e - s) / (steps - 1) as f32;
+    let half = steps / 2;
+    (0..steps)
+        .map(|i| {
+            if i < half {
+                s + step * i as f32
+            } else {
+                e - step * (steps - i - 1) as f32
+            }
+        })
+        .collect()
+}
+
+/// The UV position embedding [C, h, w] (already multiplied by 0.1) for a `gh` x `gw` grid of an
+/// image with aspect `W/H`: x in channels [0, C/2), y in [C/2, C), each `[sin, cos]` of
+/// `coord * omega_d`, omega_d = 100^(-d/(C/4)), computed in float64 as upstream.
+pub fn uv_position_embedding(c: usize, gh: usize, gw: usize, aspect: f64) -> Vec<f32> {
+    let diag = (aspect * aspect + 1.0).sqrt();
+    let (span_x, span_y) = (aspect / diag, 1.0 / diag);
+    let xs = linspace_f32(
+        -span_x * (gw as f64 - 1.0) / gw as f64,
+        span_x * (gw as f64 - 1.0) / gw as f64,
+        gw,
+    );
+    let ys = linspace_f32(
+        -span_y * (gh as f64 - 1.0) / gh as f64,
+        span_y * (gh as f64 - 1.0) / gh as f64,
+        gh,
+    );
+    let quarter = c / 4;
+    let omega: Vec<f64> = (0..quarter)
+        .map(|d| 1.0 / 100f64.powf(d as f64 / quarter as f64))
+        .collect();
+    let mut out = vec![0f32; c * gh * gw];
+    for y in 0..gh {
+        for x in 0..gw {
+            let (u, v) = (xs[x] as f64, ys[y] as f64);
+            for (d, om) in omega.iter().enumerate() {
+                let vals = [
+                    (u * om).sin(),
+                    (u * om).cos(),
+                    (v * om).sin(),
+                    (v * om).cos(),
+                ];
+                for (block, val) in vals.iter().enumerate() {
+                    let ch = block * quarter + d;
+                    out[(ch * gh + y) * gw + x] = ((*val as f32) as f64 * 0.1) as f32;
+                }
+            }
+        }
+    }
+    out
+}
+
+fn add_uv_embedding(x: &Tensor, aspect: f64) -> Result<Tensor> {
+    let (_, c, h, w) = x.dims4()?;
+    let pe = Tensor::from_vec(
+        uv_position_embedding(c, h, w, aspect),
+        (1, c, h, w),
+        x.device(),
+    )?;
+    x.broadcast_add(&pe)
+}
+
+#[derive(Clone, Debug)]
+pub struct DptHead {
+    norm: LayerNorm,
+    projects: Vec<(Tensor, Tensor)>, // ([oc, 2E], [oc]) 1x1 convs applied in token space
+    resize_layers: Vec<ResizeLayer>,
+    layer_rn: Vec<Conv2d>,
+    refinenets: Vec<FusionBlock>, // refinenet1..4
+    output_conv1: Conv2d,
+    output_conv2a: Conv2d,
+    output_conv2b: Conv1x1,
+    layer_idx: [usize; 4],
+    patch: usize,
+    activation: Activation,
+}
+
+/// Predictions of one DPT head: values [B, S, H, W, C-1] and confidence [B, S, H, W].
+pub struct DptOutput {
+    pub values: Tensor,
+    pub conf: Tensor,
+}
+
+impl DptHead {
+    pub fn new(
+        vb: VarBuilder,
+        cfg: &ModelConfig,
+        output_dim: usize,
+        activation: Activation,
+    ) -> Result<Self> {
+        let dim_in = cfg.head_dim_in();
+        let oc = cfg.dpt.out_channels;
+        let f = cfg.dpt.features;
+        let projects = (0..4)
+            .map(|i| {
+                let p = vb.pp(format!("projects.{i}"));
+                Ok((
+                    p.get((oc[i], dim_in, 1, 1), "weight")?
+                        .reshape((oc[i], dim_in))?,
+                    p.get(oc[i], "bias")?,
+                ))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let resize_layers = vec![
+            ResizeLayer::Up(PatchTransposeConv::new(vb.pp("resize_layers.0"), oc[0], 4)?),
+            ResizeLayer::Up(PatchTransposeConv::new(vb.pp("resize_layers.1"), oc[1], 2)?),
+            ResizeLayer::Identity,
+            ResizeLayer::Down(DownConv::new(vb.pp("resize_layers.3"), oc[3])?),
+        ];
+        let scratch = vb.pp("scratch");
+        let layer_rn = (0..4)
+            .map(|i| {
+                conv2d(
+                    scratch.pp(format!("layer{}_rn", i + 1)),
+                    oc[i],
+                    f,
+                    3,
+                    1,
+                    1,
+                    false,
+                )
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let refinenets = (1..=4)
+            .map(|i| FusionBlock::new(scratch.pp(format!("refinenet{i}")), f, i != 4))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self {
+            norm: LayerNorm::new(vb.pp("norm"), dim_in, 1e-5)?,
+            projects,
+            resize_layers,
+            layer_rn,
+            refinenets,
+            output_conv1: conv2d(scratch.pp("output_conv1"), f, f / 2, 3, 1, 1, true)?,
+            output_conv2a: conv2d(scratch.pp("output_conv2.0"), f / 2, 32, 3, 1, 1, true)?,
+            output_conv2b: Conv1x1::new(scratch.pp("output_conv2.2"), 32, output_dim)?,
+            layer_idx: cfg.dpt.intermediate_layer_idx,
+            patch: cfg.patch_size,
+            activation,
+        })
+    }
+
+    /// Raw output channels [n, C, H, W] for frames `start..start+len` of every batch item.
+    fn forward_frames(
+        &self,
+        levels: &[Option<Tensor>],
+        patch_start: usize,
+        (h, w): (usize, usize),
+        start: usize,
+        len: usize,
+    ) -> Result<Tensor> {
+        let (hp, wp) = (h / self.patch, w / self.patch);
+        let aspect = w as f64 / h as f64;
+        let mut feats = Vec::with_capacity(4);
+        for k in 0..4 {
+            let level = levels
+                .get(self.layer_idx[k])
+                .and_then(|l| l.as_ref())
+                .ok_or_else(|| {
+                    candle_core::Error::Msg(format!(
+                        "DPT head needs aggregator level {} which was not kept",
+                        self.layer_idx[k]
+                    ))
+                })?;
+            let (b, _s, p, c) = level.dims4()?;
+            let n = b * len;
+            let t = level
+                .narrow(1, start, len)?
+                .narrow(2, patch_start, p - patch_start)?
+                .contiguous()?
+                .reshape((n, hp * wp, c))?;
+            let t = self.norm.forward(&t)?;
+            let (pw, pb) = &self.projects[k];
+            let oc = pw.dim(0)?;
+            let t = t
+                .broadcast_matmul(&pw.t()?)?
+                .broadcast_add(pb)?
+                .transpose(1, 2)?
+                .contiguous()?
+                .reshape((n, oc, hp, wp))?;
+            let t = add_uv_embedding(&t, aspect)?;
+            feats.push(self.resize_layers[k].forward(&t)?);
+        }
+        let rn: Vec<Tensor> = feats
+            .iter()
+            .zip(&self.layer_rn)
+            .map(|(f, conv)| conv.forward(f))
+            .collect::<Result<_>>()?;
+        let hw = |t: &Tensor| -> Result<(usize, usize)> {
+            let (_, _, a, b) = t.dims4()?;
+            Ok((a, b))
+        };
+        let out = self.refinenets[3].forward(&rn[3], None, Some(hw(&rn[2])?))?;
+        let out = self.refinenets[2].forward(&out, Some(&rn[2]), Some(hw(&rn[1])?))?;
+        let out = self.refinenets[1].forward(&out, Some(&rn[1]), Some(hw(&rn[0])?))?;
+        let out = self.refinenets[0].forward(&out, Some(&rn[0]), None)?;
+        let out = self.output_conv1.forward(&out)?;
+        let out = Resize2d::bilinear(hw(&out)?, (hp * self.patch, wp * self.patch), out.device())?
+            .forward(&out)?;
+        let out = add_uv_embedding(&out, aspect)?;
+        let out = self.output_conv2a.forward(&out)?.relu()?;
+        self.output_conv2b.forward(&out)
+    }
+
+    /// Runs the head over all frames, `chunk` frames at a time (exact: frames are independent).
+    pub fn forward(
+        &self,
+        levels: &[Option<Tensor>],
+        patch_start: usize,
+        image_hw: (usize, usize),
+        frames: usize,
+        chunk: usize,
+    ) -> Result<DptOutput> {
+        let chunk = chunk.max(1);
+        let mut raws = Vec::new();
+        let mut start = 0;
+        while start < frames {
+            let len = chunk.min(frames - start);
+            raws.push((
+                start,
+                len,
+                self.forward_frames(levels, patch_start, image_hw, start, len)?,
+            ));
+            start += len;
+        }
+        let b = levels
+            .iter()
+            .flatten()
+            .next()
+            .map(|l| l.dim(0))
+            .transpose()?
+            .unwrap_or(1);
+        // [b*len, C, H, W] -> [b, len, H, W, C], then concatenate along frames.
+        let parts = raws
+            .into_iter()
+            .map(|(_, len, r)| {
+                let (_, c, h, w) = r.dims4()?;
+                r.reshape((b, len, c, h, w))?.permute((0, 1, 3, 4, 2))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let y = Tensor::cat(&parts, 1)?.contiguous()?;
+        let c = y.dim(D::Minus1)?;
+        let raw_values = y.narrow(D::Minus1, 0, c - 1)?;
+        let conf = (y.narrow(D::Minus1, c - 1, 1)?.squeeze(D::Minus1)?.exp()? + 1.0)?;
+        let values = match self.activation {
+            Activation::Exp => raw_values.exp()?,
+            Activation::InvLog => {
+                let sign = raw_values.sign()?;
+                (sign * (raw_values.abs()?.exp()? - 1.0)?)?
+            }
+        };
+        Ok(DptOutput { values, conf })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    /// The residual skip carries relu(x): with zero conv weights the unit returns relu(x), not x.
+    #[test]
+    fn residual_unit_adds_relu_of_input() {
+        let dev = Device::Cpu;
+        let zeros = |shape: &[usize]| Tensor::zeros(shape, candle_core::DType::F32, &dev).unwrap();
+        let conv = || {
+            Conv2d::new(
+                zeros(&[2, 2, 3, 3]),
+                Some(zeros(&[2])),
+                Conv2dConfig {
+                    padding: 1,
+                    ..Default::default()
+                },
+            )
+        };
+        let unit = ResidualConvUnit {
+            conv1: conv(),
+            conv2: conv(),
+        };
+        let x = Tensor::new(&[-1f32, 2.0, -3.0, 4.0, 5.0, -6.0, 7.0, -8.0], &dev)
+            .unwrap()
+            .reshape((1, 2, 2, 2))
+            .unwrap();
+        let y: Vec<f32> = unit
+            .forward(&x)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(y, vec![0.0, 2.0, 0.0, 4.0, 5.0, 0.0, 7.0, 0.0]);
+    }
+
+    #[test]
+    fn patch_transpose_conv_matches_candle_conv_transpose() {
+        let dev = Device::Cpu;
+        let w = Tensor::randn(0f32, 1.0, (3, 3, 2, 2), &dev).unwrap();
+        let b = Tensor::randn(0f32, 1.0, 3, &dev).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (2, 3, 4, 5), &dev).unwrap();
+        let ours = PatchTransposeConv {
+            weight: w.reshape((3, 12)).unwrap(),
+            bias: b.clone(),
+            cout: 3,
+            k: 2,
+        }
+        .forward(&x)
+        .unwrap();
+        let theirs = x
+            .conv_transpose2d(&w, 0, 0, 2, 1)
+            .unwrap()
+            .broadcast_add(&b.reshape((1, 3, 1, 1)).unwrap())
+            .unwrap();
+        let d: f32 = (ours - theirs)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar()
+            .unwrap();
+        assert!(d < 1e-5, "{d}");
+    }
+
+    #[test]
+    fn uv_embedding_by_hand() {
+        // 1x2 grid, aspect 1: diag sqrt2, span 1/sqrt2, x = -/+ span/2, y = 0.
+        let c = 4; // quarter = 1, omega = 1
+        let pe = uv_position_embedding(c, 1, 2, 1.0);
+        let u = -(0.5f64 / 2f64.sqrt()) as f32 as f64;
+        assert!((pe[0] as f64 - 0.1 * u.sin()).abs() < 1e-7); // sin(u), x = 0
+        assert!((pe[2] as f64 - 0.1 * u.cos()).abs() < 1e-7); // cos(u) channel 1
+        assert!((pe[4] as f64).abs() < 1e-9); // sin(v = 0)
+        assert!((pe[6] as f64 - 0.1).abs() < 1e-7); // cos(0) * 0.1
+    }
+
+    #[test]
+    fn linspace_matches_torch_symmetry() {
+        let v = linspace_f32(-0.3, 0.3, 5);
+        assert_eq!(v[0], -0.3f32);
+        assert_eq!(v[4], 0.3f32);
+        assert!((v[2]).abs() < 1e-7);
+    }
+}

@@ -1,0 +1,385 @@
+//! Building blocks shared by the ViT, the aggregator and the camera head: LayerNorm, the MLP,
+//! attention (optionally with qk-norm and 2D RoPE) and the pre-norm transformer block with
+//! LayerScale.
+//!
+//! Every op has two paths. The inference path uses candle's fused kernels
+//! (`layer_norm`, `softmax_last_dim`, `rope`), which have no backward pass in candle 0.11. The
+//! differentiable path spells the same maths out with basic ops. A module picks the
+//! differentiable path when its weights are training variables (`Tensor::is_variable`), so a
+//! model built from a `VarMap` trains and a model built from a checkpoint runs fast.
+
+use candle_core::{DType, Module, Result, Tensor, D};
+use candle_nn::{Linear, VarBuilder};
+
+use super::rope::RopeTables;
+
+/// Upper bound on the elements of one attention score block (heads x queries x keys). Above it
+/// the queries are processed in chunks, so memory stays linear in the number of tokens for long
+/// windows (global attention over S frames would otherwise need an (S*P)^2 matrix per head).
+const MAX_SCORE_ELEMS: usize = 1 << 25; // 128 MiB of f32
+
+/// A linear layer `y = x W^T + b` loaded with PyTorch's layout `[out, in]`.
+pub fn linear(vb: VarBuilder, in_dim: usize, out_dim: usize, bias: bool) -> Result<Linear> {
+    let w = vb.get((out_dim, in_dim), "weight")?;
+    let b = if bias {
+        Some(vb.get(out_dim, "bias")?)
+    } else {
+        None
+    };
+    Ok(Linear::new(w, b))
+}
+
+/// LayerNorm over the last axis with the biased variance and `eps` inside the square root, as
+/// `torch.nn.LayerNorm`. `affine = false` gives the parameter-free variant (camera head adaLN).
+#[derive(Clone, Debug)]
+pub struct LayerNorm {
+    weight: Option<Tensor>,
+    bias: Option<Tensor>,
+    eps: f64,
+}
+
+impl LayerNorm {
+    pub fn new(vb: VarBuilder, dim: usize, eps: f64) -> Result<Self> {
+        Ok(Self {
+            weight: Some(vb.get(dim, "weight")?),
+            bias: Some(vb.get(dim, "bias")?),
+            eps,
+        })
+    }
+
+    pub fn no_affine(eps: f64) -> Self {
+        Self {
+            weight: None,
+            bias: None,
+            eps,
+        }
+    }
+
+    fn differentiable(&self) -> bool {
+        self.weight.as_ref().is_some_and(|w| w.is_variable())
+    }
+
+    /// The spelled-out form: differentiable, and the reference the fused kernel is tested against.
+    pub fn forward_composed(&self, x: &Tensor) -> Result<Tensor> {
+        let mean = x.mean_keepdim(D::Minus1)?;
+        let centred = x.broadcast_sub(&mean)?;
+        let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
+        let mut y = centred.broadcast_div(&(var + self.eps)?.sqrt()?)?;
+        if let Some(w) = &self.weight {
+            y = y.broadcast_mul(w)?;
+        }
+        if let Some(b) = &self.bias {
+            y = y.broadcast_add(b)?;
+        }
+        Ok(y)
+    }
+}
+
+impl Module for LayerNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if self.differentiable() || x.dtype() != DType::F32 {
+            return self.forward_composed(x);
+        }
+        let dim = x.dim(D::Minus1)?;
+        let x = x.contiguous()?;
+        match (&self.weight, &self.bias) {
+            (Some(w), Some(b)) => candle_nn::ops::layer_norm(&x, w, b, self.eps as f32),
+            _ => {
+                let ones = Tensor::ones(dim, x.dtype(), x.device())?;
+                let zeros = Tensor::zeros(dim, x.dtype(), x.device())?;
+                candle_nn::ops::layer_norm(&x, &ones, &zeros, self.eps as f32)
+            }
+        }
+    }
+}
+
+/// Softmax over the last axis: fused for inference, composed (max-subtracted) for training.
+pub fn softmax_last_dim(x: &Tensor, differentiable: bool) -> Result<Tensor> {
+    if differentiable {
+        let max = x.max_keepdim(D::Minus1)?;
+        let e = x.broadcast_sub(&max)?.exp()?;
+        let s = e.sum_keepdim(D::Minus1)?;
+        e.broadcast_div(&s)
+    } else {
+        candle_nn::ops::softmax_last_dim(x)
+    }
+}
+
+/// fc1 -> exact (erf) GELU -> fc2. (candle's `gelu()` is the tanh approximation, which moves
+/// VGGT's outputs by ~1e-3.)
+#[derive(Clone, Debug)]
+pub struct Mlp {
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl Mlp {
+    pub fn new(vb: VarBuilder, dim: usize, hidden: usize, out: usize) -> Result<Self> {
+        Ok(Self {
+            fc1: linear(vb.pp("fc1"), dim, hidden, true)?,
+            fc2: linear(vb.pp("fc2"), hidden, out, true)?,
+        })
+    }
+}
+
+impl Module for Mlp {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.fc2.forward(&self.fc1.forward(x)?.gelu_erf()?)
+    }
+}
+
+/// Multi-head self-attention. The qkv projection is ordered `[q (all heads), k, v]` with heads
+/// as contiguous blocks of `head_dim`. In the aggregator, q and k get a per-head LayerNorm and
+/// then 2D RoPE; the ViT and the camera trunk use neither.
+#[derive(Clone, Debug)]
+pub struct Attention {
+    qkv: Linear,
+    proj: Linear,
+    num_heads: usize,
+    head_dim: usize,
+    q_norm: Option<LayerNorm>,
+    k_norm: Option<LayerNorm>,
+    differentiable: bool,
+}
+
+impl Attention {
+    pub fn new(vb: VarBuilder, dim: usize, num_heads: usize, qk_norm: bool) -> Result<Self> {
+        if num_heads == 0 || dim % num_heads != 0 {
+            candle_core::bail!("attention width {dim} is not divisible by {num_heads} heads");
+        }
+        let head_dim = dim / num_heads;
+        let qkv = linear(vb.pp("qkv"), dim, 3 * dim, true)?;
+        let differentiable = qkv.weight().is_variable();
+        let (q_norm, k_norm) = if qk_norm {
+            (
+                Some(LayerNorm::new(vb.pp("q_norm"), head_dim, 1e-5)?),
+                Some(LayerNorm::new(vb.pp("k_norm"), head_dim, 1e-5)?),
+            )
+        } else {
+            (None, None)
+        };
+        Ok(Self {
+            qkv,
+            proj: linear(vb.pp("proj"), dim, dim, true)?,
+            num_heads,
+            head_dim,
+            q_norm,
+            k_norm,
+            differentiable,
+        })
+    }
+
+    /// `x`: [B, N, C]; `rope`: per-token tables for the N tokens (same for every batch item).
+    pub fn forward(&self, x: &Tensor, rope: Option<&RopeTables>) -> Result<Tensor> {
+        let (b, n, c) = x.dims3()?;
+        let qkv = self
+            .qkv
+            .forward(x)?
+            .reshape((b, n, 3, self.num_heads, self.head_dim))?
+            .permute((2, 0, 3, 1, 4))?; // [3, B, heads, N, hd]
+        let mut q = qkv.get(0)?.contiguous()?;
+        let mut k = qkv.get(1)?.contiguous()?;
+        let v = qkv.get(2)?.contiguous()?;
+        if let (Some(qn), Some(kn)) = (&self.q_norm, &self.k_norm) {
+            q = qn.forward(&q)?;
+            k = kn.forward(&k)?;
+        }
+        if let Some(rope) = rope {
+            q = rope.apply(&q, self.differentiable)?;
+            k = rope.apply(&k, self.differentiable)?;
+        }
+        let out = scaled_dot_product_attention(&q, &k, &v, self.differentiable)?; // [B, heads, N, hd]
+        let out = out.transpose(1, 2)?.reshape((b, n, c))?;
+        self.proj.forward(&out)
+    }
+}
+
+/// softmax(q k^T / sqrt(hd)) v for q, k, v of shape [B, heads, N, hd], computed in query chunks
+/// when the full score matrix would exceed `MAX_SCORE_ELEMS` (exact: every chunk still sees all
+/// keys, so no online rescaling is needed).
+pub fn scaled_dot_product_attention(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    differentiable: bool,
+) -> Result<Tensor> {
+    let (b, h, n, hd) = q.dims4()?;
+    let nk = k.dim(2)?;
+    let scale = 1.0 / (hd as f64).sqrt();
+    let kt = k.t()?;
+    let rows_per_chunk = (MAX_SCORE_ELEMS / (b * h * nk).max(1)).max(1);
+    if rows_per_chunk >= n {
+        let scores = (q.matmul(&kt)? * scale)?;
+        return softmax_last_dim(&scores, differentiable)?.matmul(v);
+    }
+    let mut chunks = Vec::with_capacity(n.div_ceil(rows_per_chunk));
+    let mut start = 0;
+    while start < n {
+        let len = rows_per_chunk.min(n - start);
+        let qc = q.narrow(2, start, len)?;
+        let scores = (qc.matmul(&kt)? * scale)?;
+        chunks.push(softmax_last_dim(&scores, differentiable)?.matmul(v)?);
+        start += len;
+    }
+    let _ = (hd, b, h);
+    Tensor::cat(&chunks, 2)
+}
+
+/// `x * gamma` (DINOv2/VGGT LayerScale).
+#[derive(Clone, Debug)]
+pub struct LayerScale {
+    gamma: Tensor,
+}
+
+impl LayerScale {
+    pub fn new(vb: VarBuilder, dim: usize) -> Result<Self> {
+        Ok(Self {
+            gamma: vb.get(dim, "gamma")?,
+        })
+    }
+}
+
+impl Module for LayerScale {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        x.broadcast_mul(&self.gamma)
+    }
+}
+
+/// Pre-norm transformer block: `x += ls1(attn(norm1 x)); x += ls2(mlp(norm2 x))`.
+#[derive(Clone, Debug)]
+pub struct Block {
+    norm1: LayerNorm,
+    attn: Attention,
+    ls1: LayerScale,
+    norm2: LayerNorm,
+    mlp: Mlp,
+    ls2: LayerScale,
+}
+
+/// The knobs that differ between the ViT, aggregator and camera-trunk blocks.
+#[derive(Clone, Copy, Debug)]
+pub struct BlockSpec {
+    pub dim: usize,
+    pub num_heads: usize,
+    pub mlp_ratio: f64,
+    pub norm_eps: f64,
+    pub qk_norm: bool,
+}
+
+impl Block {
+    pub fn new(vb: VarBuilder, spec: BlockSpec) -> Result<Self> {
+        let hidden = (spec.dim as f64 * spec.mlp_ratio) as usize;
+        Ok(Self {
+            norm1: LayerNorm::new(vb.pp("norm1"), spec.dim, spec.norm_eps)?,
+            attn: Attention::new(vb.pp("attn"), spec.dim, spec.num_heads, spec.qk_norm)?,
+            ls1: LayerScale::new(vb.pp("ls1"), spec.dim)?,
+            norm2: LayerNorm::new(vb.pp("norm2"), spec.dim, spec.norm_eps)?,
+            mlp: Mlp::new(vb.pp("mlp"), spec.dim, hidden, spec.dim)?,
+            ls2: LayerScale::new(vb.pp("ls2"), spec.dim)?,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor, rope: Option<&RopeTables>) -> Result<Tensor> {
+        let a = self.attn.forward(&self.norm1.forward(x)?, rope)?;
+        let x = (x + self.ls1.forward(&a)?)?;
+        let m = self.mlp.forward(&self.norm2.forward(&x)?)?;
+        x + self.ls2.forward(&m)?
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
+    #[test]
+    fn fused_and_composed_layer_norm_agree() {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 3.0, (4, 7, 32), &dev).unwrap();
+        let w = Tensor::randn(1f32, 0.2, 32, &dev).unwrap();
+        let b = Tensor::randn(0f32, 0.2, 32, &dev).unwrap();
+        let ln = LayerNorm {
+            weight: Some(w),
+            bias: Some(b),
+            eps: 1e-5,
+        };
+        let d = max_abs(&ln.forward(&x).unwrap(), &ln.forward_composed(&x).unwrap());
+        assert!(d < 1e-5, "fused vs composed layer norm differ by {d}");
+    }
+
+    /// A wrong eps (1e-5 vs 1e-6) is a silent porting trap; it must be visible on data with a
+    /// small variance, which is what the LayerNorm eps acts on.
+    #[test]
+    fn layer_norm_eps_matters_on_low_variance_input() {
+        let dev = Device::Cpu;
+        let x = (Tensor::randn(0f32, 1.0, (2, 64), &dev).unwrap() * 1e-3).unwrap();
+        let a = LayerNorm::no_affine(1e-6).forward(&x).unwrap();
+        let b = LayerNorm::no_affine(1e-5).forward(&x).unwrap();
+        assert!(max_abs(&a, &b) > 1e-3);
+        // And the value itself is torch's: (x - mean) / sqrt(var + eps).
+        let v: Vec<f32> = Tensor::new(&[1f32, 2.0, 3.0, 4.0], &dev)
+            .unwrap()
+            .reshape((1, 4))
+            .unwrap()
+            .apply(&LayerNorm::no_affine(1e-6))
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let expect = -1.5 / (1.25f32 + 1e-6).sqrt();
+        assert!((v[0] - expect).abs() < 1e-6, "{} vs {expect}", v[0]);
+    }
+
+    #[test]
+    fn gelu_is_exact_erf_not_tanh() {
+        // GELU(1) = 0.5 * (1 + erf(1/sqrt 2)) = 0.8413447; the tanh form gives 0.8411920.
+        let x = Tensor::new(&[1f32, -2.0], &Device::Cpu).unwrap();
+        let y: Vec<f32> = x.gelu_erf().unwrap().to_vec1().unwrap();
+        assert!((y[0] - 0.841_344_7).abs() < 1e-6);
+        assert!((y[1] - (-0.045_500_26)).abs() < 1e-6);
+        let tanh: Vec<f32> = x.gelu().unwrap().to_vec1().unwrap();
+        assert!(
+            (tanh[0] - y[0]).abs() > 1e-4,
+            "the approximation must differ"
+        );
+    }
+
+    #[test]
+    fn chunked_attention_equals_single_shot() {
+        let dev = Device::Cpu;
+        let q = Tensor::randn(0f32, 1.0, (1, 2, 300, 8), &dev).unwrap();
+        let k = Tensor::randn(0f32, 1.0, (1, 2, 300, 8), &dev).unwrap();
+        let v = Tensor::randn(0f32, 1.0, (1, 2, 300, 8), &dev).unwrap();
+        let full = {
+            let s = (q.matmul(&k.t().unwrap()).unwrap() * (1.0 / 8f64.sqrt())).unwrap();
+            candle_nn::ops::softmax_last_dim(&s)
+                .unwrap()
+                .matmul(&v)
+                .unwrap()
+        };
+        // Force chunking by calling the chunk loop with a tiny budget through the public fn on
+        // a long sequence: 300 rows * 600 keys * 2 heads fits, so emulate with many keys.
+        let k_long = Tensor::cat(&vec![k.clone(); 200], 2).unwrap(); // 60000 keys
+        let v_long = Tensor::cat(&vec![v.clone(); 200], 2).unwrap();
+        let chunked = scaled_dot_product_attention(&q, &k_long, &v_long, false).unwrap();
+        // Repeating every key 200 times leaves the softmax-weighted average unchanged.
+        let d = max_abs(&full, &chunked);
+        assert!(d < 1e-4, "chunked attention differs by {d}");
+        let composed = scaled_dot_product_attention(&q, &k, &v, true).unwrap();
+        assert!(max_abs(&full, &composed) < 1e-5);
+    }
+}
