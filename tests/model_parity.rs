@@ -149,3 +149,33 @@ fn fixture_config_json_loads() {
     let c = ModelConfig::from_name_or_path(p.to_str().unwrap()).unwrap();
     assert_eq!(c, ModelConfig::tiny());
 }
+
+/// The same weights written as a PyTorch zip checkpoint (plain and with a `state_dict` wrapper)
+/// load through the pickle reader and give the same outputs.
+#[test]
+fn tiny_a_from_pytorch_pt_file() {
+    let dir = tempfile::tempdir().unwrap();
+    for wrap in [None, Some("state_dict")] {
+        let pt = dir.path().join("model.pt");
+        let script =
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/python/safetensors_to_pt.py");
+        let mut cmd = std::process::Command::new("python3");
+        cmd.arg(&script)
+            .arg(fixture("weights.safetensors"))
+            .arg(&pt);
+        if let Some(w) = wrap {
+            cmd.args(["--wrap", w]);
+        }
+        let status = cmd.status().expect("python3 is needed for this test");
+        assert!(status.success(), "converter failed");
+        let model = Dept3r::load(
+            &pt,
+            Some(ModelConfig::tiny()),
+            &LoadOptions::default(),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let out = run(&model);
+        compare(&model, &out, "pt");
+    }
+}

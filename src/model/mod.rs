@@ -19,6 +19,7 @@ pub mod config;
 pub mod dino;
 pub mod dpt;
 pub mod embeddings;
+pub mod input;
 pub mod layers;
 pub mod loading;
 pub mod resize;
@@ -432,5 +433,25 @@ impl Dept3r {
     /// parity tests of the bicubic resize).
     pub fn vit_pos_embed(&self, hp: usize, wp: usize) -> anyhow::Result<Tensor> {
         Ok(self.aggregator.patch_embed.interpolated_pos_embed(hp, wp)?)
+    }
+}
+
+/// The compute device by name: `cpu`, `cuda` or `cuda:N` (needs the `cuda` cargo feature).
+pub fn device_from_name(name: &str) -> anyhow::Result<Device> {
+    match name {
+        "cpu" => Ok(Device::Cpu),
+        n if n == "cuda" || n.starts_with("cuda:") => {
+            let ordinal: usize = match n.strip_prefix("cuda:") {
+                Some(i) => i
+                    .parse()
+                    .with_context(|| format!("bad CUDA device index in {n:?}"))?,
+                None => 0,
+            };
+            if !cfg!(feature = "cuda") {
+                bail!("device {n:?} needs a build with `--features cuda`; this binary is CPU-only");
+            }
+            Ok(Device::new_cuda(ordinal)?)
+        }
+        other => bail!("unknown device {other:?}: use cpu, cuda or cuda:N"),
     }
 }

@@ -1,6 +1,8 @@
 //! `dept3r`: the command-line front end. Each subcommand lives in its own file and only parses
 //! arguments and calls the library.
 
+mod infer;
+
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
@@ -15,7 +17,10 @@ struct Cli {
 }
 
 #[derive(Subcommand)]
-enum Command {}
+enum Command {
+    /// Run the network once on a set of frames (safetensors or an image folder).
+    Infer(infer::Args),
+}
 
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
@@ -26,5 +31,7 @@ fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
-    match cli.command {}
+    match cli.command {
+        Command::Infer(a) => infer::run(a),
+    }
 }
