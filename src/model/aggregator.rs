@@ -114,9 +114,11 @@ impl Aggregator {
         let mean = Tensor::new(&RESNET_MEAN, dev)?.reshape((1, 1, 3, 1, 1))?;
         let std = Tensor::new(&RESNET_STD, dev)?.reshape((1, 1, 3, 1, 1))?;
         let normed = images.broadcast_sub(&mean)?.broadcast_div(&std)?;
+        let t0 = std::time::Instant::now();
         let vit = self
             .patch_embed
             .forward(&normed.reshape((b * s, c, h, w))?)?; // [B*S, Np, E]
+        tracing::debug!("ViT patch embed: {:.3?}", t0.elapsed());
         let mut patches = vit.reshape((b, s, hp * wp, e))?;
         if let (Some(embed), Some(k)) = (&self.intrinsic_embed, intrinsics) {
             let add = embed.forward(k, h, w)?.unsqueeze(2)?; // [B, S, 1, E]

@@ -273,6 +273,7 @@ impl Dept3r {
         let keep: Vec<bool> = (0..depth)
             .map(|i| opts.keep_all_levels || needed.contains(&i))
             .collect();
+        let t_start = std::time::Instant::now();
         let agg = self.aggregator.forward(
             &images,
             intrinsics.as_ref(),
@@ -280,6 +281,7 @@ impl Dept3r {
             &keep,
             opts.keep_vit_tokens,
         )?;
+        let t_agg = t_start.elapsed();
         let last = agg.levels[depth - 1]
             .as_ref()
             .context("last aggregator level missing")?;
@@ -293,8 +295,11 @@ impl Dept3r {
             .dpt_frames_chunk
             .unwrap_or_else(|| ((2 * 518 * 518) / (h * w)).clamp(1, 8));
         let ps = agg.patch_start_idx;
+        let t_cam = t_start.elapsed();
         let depth_out = self.depth_head.forward(&agg.levels, ps, (h, w), s, chunk)?;
+        let t_depth = t_start.elapsed();
         let point_out = self.point_head.forward(&agg.levels, ps, (h, w), s, chunk)?;
+        let t_point = t_start.elapsed();
         let (motion, motion_conf) = match &self.motion_head {
             Some(head) => {
                 let m = head.forward(&agg.levels, ps, (h, w), s, chunk)?;
@@ -302,6 +307,14 @@ impl Dept3r {
             }
             None => (None, None),
         };
+        tracing::debug!(
+            "forward {b}x{s} frames {w}x{h}: aggregator {:.3?}, camera head {:.3?}, depth head {:.3?}, point head {:.3?}, motion head {:.3?}",
+            t_agg,
+            t_cam - t_agg,
+            t_depth - t_cam,
+            t_point - t_depth,
+            t_start.elapsed() - t_point
+        );
         Ok(Predictions {
             pose_enc,
             pose_enc_list,

@@ -1,6 +1,7 @@
 //! `dept3r`: the command-line front end. Each subcommand lives in its own file and only parses
 //! arguments and calls the library.
 
+mod bench;
 mod infer;
 
 use clap::{Parser, Subcommand};
@@ -20,6 +21,8 @@ struct Cli {
 enum Command {
     /// Run the network once on a set of frames (safetensors or an image folder).
     Infer(infer::Args),
+    /// Time one forward pass and report peak memory (README performance table).
+    Bench(bench::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -33,5 +36,6 @@ fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Command::Infer(a) => infer::run(a),
+        Command::Bench(a) => bench::run(a),
     }
 }
