@@ -1,0 +1,17 @@
+# One dense 3D point track: the scene point seen at pixel (u, v) of its anchor frame, followed
+# through the sliding window. Positions are in the frame_id of the enclosing TrackArray header,
+# at the model's scale (up to an unknown factor unless WindowState says otherwise).
+
+# Stable while the anchor frame stays in the window; a new anchor starts new ids.
+uint64 id
+
+# Pixel of the anchor frame (input image pixels, origin at the centre of the top-left pixel).
+float32 u
+float32 v
+
+# stamps[i] is the time of positions[i] (a window frame's stamp), oldest first.
+builtin_interfaces/Time[] stamps
+geometry_msgs/Point[] positions
+
+# Per-position confidence of the model (larger is more confident; not a probability).
+float32[] confidences
