@@ -1,0 +1,180 @@
+//! Resize and crop to the model input, with the intrinsics moved along.
+//!
+//! VGGT's "crop" preprocessing: scale the image to the model width W keeping the aspect ratio,
+//! then centre-crop the height to a multiple of 14 (the patch size), at most `max_height`. The
+//! intrinsic embedding of DePT3R reads the intrinsics of exactly this model input, so they are
+//! transformed with the same scale and crop (pixel-centre convention: a pixel's centre at integer
+//! coordinates, so `c' = (c + 0.5)·s − 0.5`).
+
+use super::image::RgbFrame;
+use anyhow::{bail, Context};
+
+/// Patch size of the ViT; the model input height and width must be multiples of it.
+pub const PATCH: usize = 14;
+
+/// One frame at the model input size.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Preprocessed {
+    /// `[3, H, W]` RGB in [0, 1].
+    pub chw: Vec<f32>,
+    /// `[H, W, 3]` RGB8 of the same pixels (colours of the output clouds).
+    pub rgb: Vec<u8>,
+    pub width: usize,
+    pub height: usize,
+    /// Intrinsics in model-input pixels.
+    pub k: [[f64; 3]; 3],
+    /// Horizontal and vertical scale from input pixels to resized pixels.
+    pub scale: (f64, f64),
+    /// Rows removed at the top by the centre crop (in resized pixels).
+    pub crop_top: usize,
+}
+
+impl Preprocessed {
+    /// Maps a model-input pixel back to the input image's pixel coordinates.
+    pub fn to_input_pixel(&self, u: f64, v: f64) -> (f64, f64) {
+        (
+            (u + 0.5) / self.scale.0 - 0.5,
+            (v + self.crop_top as f64 + 0.5) / self.scale.1 - 0.5,
+        )
+    }
+}
+
+/// The resized height and the cropped (model input) height for an input of `w × h`.
+pub fn input_size(
+    w: u32,
+    h: u32,
+    model_width: usize,
+    max_height: usize,
+) -> anyhow::Result<(usize, usize)> {
+    if model_width == 0 || model_width % PATCH != 0 {
+        bail!("model input width {model_width} is not a positive multiple of {PATCH}");
+    }
+    if w == 0 || h == 0 {
+        bail!("cannot preprocess an empty {w}x{h} image");
+    }
+    let resized_h = ((h as f64 * model_width as f64 / w as f64).round() as usize).max(1);
+    let crop_h = (resized_h / PATCH * PATCH).min(max_height / PATCH * PATCH);
+    if crop_h == 0 {
+        bail!(
+            "a {w}x{h} image scaled to width {model_width} is {resized_h} rows high, fewer than one {PATCH}-pixel patch"
+        );
+    }
+    Ok((resized_h, crop_h))
+}
+
+/// Resizes (bilinear) and centre-crops `frame`, adjusting the intrinsics `k`.
+pub fn preprocess(
+    frame: &RgbFrame,
+    k: &[[f64; 3]; 3],
+    model_width: usize,
+    max_height: usize,
+) -> anyhow::Result<Preprocessed> {
+    let (resized_h, crop_h) = input_size(frame.width, frame.height, model_width, max_height)?;
+    let src = ::image::RgbImage::from_raw(frame.width, frame.height, frame.data.clone())
+        .with_context(|| {
+            format!(
+                "RGB buffer of {} bytes does not hold {}x{} pixels",
+                frame.data.len(),
+                frame.width,
+                frame.height
+            )
+        })?;
+    let resized = if src.width() as usize == model_width && src.height() as usize == resized_h {
+        src
+    } else {
+        ::image::imageops::resize(
+            &src,
+            model_width as u32,
+            resized_h as u32,
+            ::image::imageops::FilterType::Triangle,
+        )
+    };
+    let top = (resized_h - crop_h) / 2;
+    let row = model_width * 3;
+    let rgb = resized.as_raw()[top * row..(top + crop_h) * row].to_vec();
+    let plane = crop_h * model_width;
+    let mut chw = vec![0f32; 3 * plane];
+    for (i, px) in rgb.chunks_exact(3).enumerate() {
+        for c in 0..3 {
+            chw[c * plane + i] = px[c] as f32 / 255.0;
+        }
+    }
+    let sx = model_width as f64 / frame.width as f64;
+    let sy = resized_h as f64 / frame.height as f64;
+    let mut k2 = *k;
+    k2[0][0] = k[0][0] * sx;
+    k2[0][1] = k[0][1] * sx;
+    k2[0][2] = (k[0][2] + 0.5) * sx - 0.5;
+    k2[1][1] = k[1][1] * sy;
+    k2[1][2] = (k[1][2] + 0.5) * sy - 0.5 - top as f64;
+    Ok(Preprocessed {
+        chw,
+        rgb,
+        width: model_width,
+        height: crop_h,
+        k: k2,
+        scale: (sx, sy),
+        crop_top: top,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame(w: u32, h: u32) -> RgbFrame {
+        let mut data = Vec::new();
+        for y in 0..h {
+            for x in 0..w {
+                data.extend_from_slice(&[(x % 256) as u8, (y % 256) as u8, 7]);
+            }
+        }
+        RgbFrame {
+            width: w,
+            height: h,
+            data,
+        }
+    }
+
+    fn k(fx: f64, cx: f64, cy: f64) -> [[f64; 3]; 3] {
+        [[fx, 0.0, cx], [0.0, fx, cy], [0.0, 0.0, 1.0]]
+    }
+
+    #[test]
+    fn sizes_follow_the_vggt_crop_rule() {
+        assert_eq!(input_size(640, 480, 518, 518).unwrap(), (389, 378));
+        assert_eq!(input_size(1920, 1080, 518, 518).unwrap(), (291, 280));
+        // Portrait: capped at max_height.
+        assert_eq!(input_size(480, 640, 518, 518).unwrap(), (691, 518));
+        assert!(input_size(640, 480, 500, 518).is_err());
+        assert!(input_size(1000, 10, 14, 518).is_err());
+    }
+
+    #[test]
+    fn principal_point_stays_on_the_same_scene_point() {
+        // A camera whose principal point is the image centre keeps it at the centre of the
+        // cropped model input; the focal length scales with the width.
+        let f = frame(640, 480);
+        let p = preprocess(&f, &k(500.0, 319.5, 239.5), 518, 518).unwrap();
+        assert_eq!((p.width, p.height), (518, 378));
+        assert!((p.k[0][2] - 258.5).abs() < 1e-9, "{:?}", p.k);
+        assert!((p.k[1][2] - 188.5).abs() < 0.6, "{:?}", p.k);
+        assert!((p.k[0][0] - 500.0 * 518.0 / 640.0).abs() < 1e-9);
+        let (u, v) = p.to_input_pixel(p.k[0][2], p.k[1][2]);
+        assert!(
+            (u - 319.5).abs() < 1e-9 && (v - 239.5).abs() < 1e-9,
+            "{u} {v}"
+        );
+    }
+
+    #[test]
+    fn identity_size_keeps_pixels_and_normalises() {
+        let f = frame(28, 28);
+        let p = preprocess(&f, &k(10.0, 13.5, 13.5), 28, 518).unwrap();
+        assert_eq!(p.rgb, f.data);
+        assert_eq!(p.chw.len(), 3 * 28 * 28);
+        assert!((p.chw[5] - 5.0 / 255.0).abs() < 1e-7);
+        assert!((p.chw[2 * 784] - 7.0 / 255.0).abs() < 1e-7);
+        assert_eq!(p.k, k(10.0, 13.5, 13.5));
+    }
+}

@@ -1,0 +1,130 @@
+//! A deterministic stand-in for the network, for tests of the pipeline, the replay and the bag
+//! round trip: every camera sees a fronto-parallel plane at depth 1 from the identity pose, and
+//! every point moves by a constant vector per frame of distance to the query. Row 0 of each frame
+//! gets a low confidence so the NaN masking of the outputs is exercised.
+
+use super::{WindowInput, WindowModel, WindowPrediction};
+
+/// Plane at depth 1, identity poses, constant motion.
+#[derive(Debug, Clone)]
+pub struct PlaneModel {
+    /// Model input width (a multiple of 14).
+    pub width: usize,
+    /// Motion per frame of distance to the query, in world units; `None` = reconstruction only.
+    pub motion: Option<[f32; 3]>,
+    /// Confidence of the good pixels (row 0 gets `LOW_CONF`).
+    pub conf: f32,
+    /// Number of `predict` calls so far.
+    pub calls: usize,
+}
+
+impl PlaneModel {
+    /// Confidence given to row 0 of every frame.
+    pub const LOW_CONF: f32 = 1.0;
+
+    pub fn new(width: usize) -> Self {
+        PlaneModel {
+            width,
+            motion: Some([0.01, 0.0, 0.0]),
+            conf: 3.0,
+            calls: 0,
+        }
+    }
+}
+
+impl WindowModel for PlaneModel {
+    fn predict(&mut self, input: &WindowInput) -> anyhow::Result<WindowPrediction> {
+        self.calls += 1;
+        let (s, h, w) = (input.frames, input.height, input.width);
+        if input.images.len() != s * 3 * h * w {
+            anyhow::bail!(
+                "test model got {} image values for S={s} H={h} W={w}",
+                input.images.len()
+            );
+        }
+        let hw = h * w;
+        let mut depth = vec![1.0f32; s * hw];
+        let mut conf = vec![self.conf; s * hw];
+        let mut points = vec![0f32; s * hw * 3];
+        let mut motion = vec![0f32; s * hw * 3];
+        for f in 0..s {
+            let k = input.intrinsics[f];
+            let (fx, fy) = (k[0][0].max(1e-9), k[1][1].max(1e-9));
+            for y in 0..h {
+                for x in 0..w {
+                    let i = f * hw + y * w + x;
+                    depth[i] = 1.0;
+                    if y == 0 {
+                        conf[i] = Self::LOW_CONF;
+                    }
+                    points[3 * i] = ((x as f64 - k[0][2]) / fx) as f32;
+                    points[3 * i + 1] = ((y as f64 - k[1][2]) / fy) as f32;
+                    points[3 * i + 2] = 1.0;
+                    if let Some(m) = self.motion {
+                        let steps = input.query as f32 - f as f32;
+                        for c in 0..3 {
+                            motion[3 * i + c] = m[c] * steps;
+                        }
+                    }
+                }
+            }
+        }
+        let identity = [
+            [1.0, 0.0, 0.0, 0.0],
+            [0.0, 1.0, 0.0, 0.0],
+            [0.0, 0.0, 1.0, 0.0],
+        ];
+        Ok(WindowPrediction {
+            extrinsics: vec![identity; s],
+            intrinsics: input.intrinsics.clone(),
+            depth,
+            depth_conf: conf.clone(),
+            world_points: points,
+            world_points_conf: conf.clone(),
+            motion: self.motion.map(|_| motion),
+            motion_conf: self.motion.map(|_| conf),
+        })
+    }
+
+    fn has_motion(&self) -> bool {
+        self.motion.is_some()
+    }
+
+    fn input_width(&self) -> usize {
+        self.width
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn plane_points_unproject_at_depth_one_and_validate() {
+        let mut m = PlaneModel::new(28);
+        let k = [[10.0, 0.0, 14.0], [0.0, 10.0, 7.0], [0.0, 0.0, 1.0]];
+        let input = WindowInput {
+            images: vec![0.5; 2 * 3 * 14 * 28],
+            frames: 2,
+            height: 14,
+            width: 28,
+            intrinsics: vec![k; 2],
+            query: 1,
+        };
+        let p = m.predict(&input).unwrap();
+        p.validate(&input).unwrap();
+        // Pixel (x=24, y=7) of frame 0: ((24-14)/10, 0, 1), moving by one step to the query.
+        let i = 7 * 28 + 24;
+        assert_eq!(&p.world_points[3 * i..3 * i + 3], &[1.0, 0.0, 1.0]);
+        assert_eq!(p.motion.as_ref().unwrap()[3 * i], 0.01);
+        // The query frame does not move.
+        let iq = 14 * 28 + i;
+        assert_eq!(p.motion.as_ref().unwrap()[3 * iq], 0.0);
+        assert_eq!(p.depth_conf[0], PlaneModel::LOW_CONF);
+        let bad = WindowInput {
+            images: vec![0.0; 3],
+            ..input
+        };
+        assert!(m.predict(&bad).is_err());
+    }
+}
