@@ -1,6 +1,8 @@
 //! `dept3r`: the command-line front end. Each subcommand lives in its own file and only parses
 //! arguments and calls the library.
 
+mod replay;
+
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
@@ -15,7 +17,10 @@ struct Cli {
 }
 
 #[derive(Subcommand)]
-enum Command {}
+enum Command {
+    /// Run the pipeline over a ROS 2 MCAP bag and write the outputs to a new bag.
+    Replay(replay::Args),
+}
 
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
@@ -26,5 +31,7 @@ fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
-    match cli.command {}
+    match cli.command {
+        Command::Replay(args) => replay::run(args),
+    }
 }

@@ -1,0 +1,495 @@
+//! Replay: read images and CameraInfo from a bag, run the pipeline, write the outputs to a new
+//! bag. The library function behind `dept3r replay`, taking the model as `&mut dyn WindowModel`
+//! so tests can drive it with the deterministic test model.
+
+use super::reader::{BagReader, DEFAULT_RECORD_LENGTH_LIMIT};
+use super::writer::{BagWriter, Qos};
+use crate::msgs::dept3r::{TrackArray, WindowState};
+use crate::msgs::sensor::{CameraInfo, CompressedImage, Image, PointCloud2};
+use crate::msgs::tf2::TFMessage;
+use crate::msgs::visualization::MarkerArray;
+use crate::msgs::{from_cdr, Header, RosMessage};
+use crate::pipeline::engine::{Engine, EngineConfig, Outputs, Step};
+use crate::pipeline::image::{decode_compressed, decode_image, DecodeError, RgbFrame};
+use crate::pipeline::sync::{CameraInfoSync, Paired, SyncConfig};
+use crate::pipeline::WindowModel;
+use anyhow::{bail, Context};
+use std::collections::{BTreeMap, BTreeSet};
+use std::fmt;
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+/// Replay settings.
+#[derive(Debug, Clone)]
+pub struct ReplayOptions {
+    /// Image topic (`sensor_msgs/Image` or `CompressedImage`); default: the first one in the bag.
+    pub image_topic: Option<String>,
+    /// CameraInfo topic; default: the first CameraInfo topic in the bag's namespace of the image
+    /// topic, else the first CameraInfo topic.
+    pub info_topic: Option<String>,
+    /// Skip images logged earlier than this many seconds after the bag's first message.
+    pub start: Option<f64>,
+    /// Stop at images logged later than this many seconds after the bag's first message.
+    pub end: Option<f64>,
+    /// Stop after this many images of the image topic (within the time range).
+    pub max_frames: Option<usize>,
+    /// Largest MCAP record accepted from the input.
+    pub record_length_limit: usize,
+    /// Show a progress bar (only drawn when stderr is a terminal).
+    pub progress: bool,
+    /// Namespace of the output topics (`/dept3r/points`, ...); `/tf` is global.
+    pub namespace: String,
+    pub engine: EngineConfig,
+    pub sync: SyncConfig,
+}
+
+impl Default for ReplayOptions {
+    fn default() -> Self {
+        ReplayOptions {
+            image_topic: None,
+            info_topic: None,
+            start: None,
+            end: None,
+            max_frames: None,
+            record_length_limit: DEFAULT_RECORD_LENGTH_LIMIT,
+            progress: true,
+            namespace: "/dept3r".into(),
+            engine: EngineConfig::default(),
+            sync: SyncConfig::default(),
+        }
+    }
+}
+
+/// What a replay did.
+#[derive(Debug, Clone, Default)]
+pub struct ReplaySummary {
+    pub input: PathBuf,
+    pub output: PathBuf,
+    pub image_topic: Option<String>,
+    pub info_topic: Option<String>,
+    /// All messages read from the input.
+    pub messages_read: u64,
+    /// Images on the image topic within the time range.
+    pub frames_read: u64,
+    /// Images that entered the window.
+    pub frames_used: u64,
+    /// Dropped images by reason.
+    pub dropped: BTreeMap<String, u64>,
+    /// CameraInfo messages that could not be decoded.
+    pub bad_camera_infos: u64,
+    /// Model runs (one per output set).
+    pub windows: u64,
+    pub resets: u64,
+    pub latencies: Vec<Duration>,
+    pub messages_written: u64,
+    /// Set when the input was cut short; the outputs cover the part before the cut.
+    pub truncated: Option<String>,
+}
+
+impl ReplaySummary {
+    pub fn frames_dropped(&self) -> u64 {
+        self.dropped.values().sum()
+    }
+
+    pub fn mean_latency(&self) -> Option<Duration> {
+        let n = self.latencies.len() as u32;
+        (n > 0).then(|| self.latencies.iter().sum::<Duration>() / n)
+    }
+
+    /// 95th percentile (nearest rank).
+    pub fn p95_latency(&self) -> Option<Duration> {
+        let mut v = self.latencies.clone();
+        v.sort();
+        let n = v.len();
+        (n > 0).then(|| v[((n as f64 * 0.95).ceil() as usize).clamp(1, n) - 1])
+    }
+
+    fn drop_frame(&mut self, reason: impl Into<String>) {
+        *self.dropped.entry(reason.into()).or_insert(0) += 1;
+    }
+}
+
+impl fmt::Display for ReplaySummary {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(
+            f,
+            "replay {} -> {}",
+            self.input.display(),
+            self.output.display()
+        )?;
+        writeln!(
+            f,
+            "  topics: image {}, camera_info {}",
+            self.image_topic.as_deref().unwrap_or("(none)"),
+            self.info_topic.as_deref().unwrap_or("(none)")
+        )?;
+        writeln!(
+            f,
+            "  frames: {} read, {} used, {} dropped",
+            self.frames_read,
+            self.frames_used,
+            self.frames_dropped()
+        )?;
+        for (reason, n) in &self.dropped {
+            writeln!(f, "    dropped {n}: {reason}")?;
+        }
+        if self.bad_camera_infos > 0 {
+            writeln!(f, "  undecodable camera_info messages: {}", self.bad_camera_infos)?;
+        }
+        writeln!(
+            f,
+            "  windows: {} ({} resets), {} messages written",
+            self.windows, self.resets, self.messages_written
+        )?;
+        match (self.mean_latency(), self.p95_latency()) {
+            (Some(m), Some(p)) => writeln!(
+                f,
+                "  latency: mean {:.1} ms, p95 {:.1} ms",
+                m.as_secs_f64() * 1e3,
+                p.as_secs_f64() * 1e3
+            )?,
+            _ => writeln!(f, "  latency: no model runs")?,
+        }
+        if let Some(t) = &self.truncated {
+            writeln!(f, "  WARNING: input truncated, processed up to the cut: {t}")?;
+        }
+        Ok(())
+    }
+}
+
+/// Output channel ids.
+struct Topics {
+    points: u16,
+    motion: u16,
+    markers: u16,
+    tracks: u16,
+    depth: u16,
+    tf: u16,
+    state: u16,
+}
+
+impl Topics {
+    fn add(w: &mut BagWriter, ns: &str) -> anyhow::Result<Self> {
+        let ns = ns.trim_end_matches('/');
+        let t = |s: &str| format!("{ns}/{s}");
+        let q = Qos::default();
+        Ok(Topics {
+            points: w.add_topic::<PointCloud2>(&t("points"), &q)?,
+            motion: w.add_topic::<PointCloud2>(&t("motion"), &q)?,
+            markers: w.add_topic::<MarkerArray>(&t("tracks/markers"), &q)?,
+            tracks: w.add_topic::<TrackArray>(&t("tracks"), &q)?,
+            depth: w.add_topic::<Image>(&t("depth"), &q)?,
+            tf: w.add_topic::<TFMessage>(
+                "/tf",
+                &Qos {
+                    depth: 100,
+                    ..Qos::default()
+                },
+            )?,
+            state: w.add_topic::<WindowState>(&t("window_state"), &q)?,
+        })
+    }
+
+    fn write(&self, w: &mut BagWriter, o: &Outputs, log_time: u64) -> anyhow::Result<()> {
+        w.write(self.points, &o.cloud, log_time)?;
+        if let Some(m) = &o.motion {
+            w.write(self.motion, m, log_time)?;
+        }
+        w.write(self.markers, &o.markers, log_time)?;
+        w.write(self.tracks, &o.tracks, log_time)?;
+        w.write(self.depth, &o.depth, log_time)?;
+        w.write(self.tf, &o.tf, log_time)?;
+        w.write(self.state, &o.state, log_time)
+    }
+}
+
+/// One image waiting for pairing: header, decoded pixels, log time.
+type Pending = (Header, RgbFrame, u64);
+
+struct Run<'a, 'm> {
+    engine: Engine<'m>,
+    writer: &'a mut BagWriter,
+    topics: &'a Topics,
+    summary: &'a mut ReplaySummary,
+}
+
+impl Run<'_, '_> {
+    fn handle(&mut self, p: Paired<Pending>) -> anyhow::Result<()> {
+        match p {
+            Paired::Unpaired { .. } => self.summary.drop_frame("no camera_info received yet"),
+            Paired::Matched {
+                image: (header, rgb, log_time),
+                info,
+                ..
+            } => match self.engine.push(header, &rgb, &info)? {
+                Step::Rejected(r) => {
+                    tracing::debug!("frame dropped: {}: {}", r.reason, r.detail);
+                    self.summary.drop_frame(r.reason);
+                }
+                Step::Buffered => self.summary.frames_used += 1,
+                Step::Ran(o) => {
+                    self.summary.frames_used += 1;
+                    self.summary.windows += 1;
+                    self.summary.latencies.push(o.latency);
+                    self.topics.write(self.writer, &o, log_time)?;
+                }
+            },
+        }
+        Ok(())
+    }
+}
+
+const IMAGE: &str = "sensor_msgs/msg/Image";
+const COMPRESSED: &str = "sensor_msgs/msg/CompressedImage";
+
+fn namespace_of(topic: &str) -> &str {
+    let t = topic.trim_end_matches("/compressed");
+    t.rsplit_once('/').map(|(ns, _)| ns).unwrap_or("")
+}
+
+/// Replays `input` (an `.mcap` or a rosbag2 directory) into a new bag at `output`.
+///
+/// Errors: the input is not MCAP or is corrupt, it has no messages, or no usable image topic, or
+/// the model fails. A truncated input is not an error: it is processed up to the cut and
+/// [`ReplaySummary::truncated`] says so. The output appears only when complete.
+pub fn replay(
+    input: &Path,
+    output: &Path,
+    model: &mut dyn WindowModel,
+    opts: &ReplayOptions,
+) -> anyhow::Result<ReplaySummary> {
+    if let (Ok(a), Ok(b)) = (input.canonicalize(), output.canonicalize()) {
+        if a == b {
+            bail!("output {} would overwrite the input", output.display());
+        }
+    }
+    if let (Some(s), Some(e)) = (opts.start, opts.end) {
+        if e < s {
+            bail!("--end {e} is before --start {s}");
+        }
+    }
+    let mut reader = BagReader::open(input, opts.record_length_limit)?;
+    if reader.profile() != "ros2" {
+        tracing::warn!(
+            "{} has MCAP profile {:?}, not \"ros2\"; decoding ROS 2 channels anyway",
+            reader.path().display(),
+            reader.profile()
+        );
+    }
+    let mut summary = ReplaySummary {
+        input: reader.path().to_path_buf(),
+        output: output.to_path_buf(),
+        image_topic: opts.image_topic.clone(),
+        info_topic: opts.info_topic.clone(),
+        ..Default::default()
+    };
+    let mut writer = BagWriter::create(output)?;
+    let topics = Topics::add(&mut writer, &opts.namespace)?;
+    let bar = if opts.progress && std::io::stderr().is_terminal() {
+        let b = indicatif::ProgressBar::new(reader.size());
+        b.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{bar:40} {bytes}/{total_bytes} {msg} [{elapsed_precise}<{eta}]",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        b
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+
+    let mut run = Run {
+        engine: Engine::new(model, opts.engine.clone())?,
+        writer: &mut writer,
+        topics: &topics,
+        summary: &mut summary,
+    };
+    let mut sync: CameraInfoSync<Pending> = CameraInfoSync::new(opts.sync);
+    let mut topics_seen: BTreeSet<(String, String)> = BTreeSet::new();
+    let mut first_log: Option<u64> = None;
+    let (start_ns, end_ns) = (
+        opts.start.map(|s| (s * 1e9) as u64),
+        opts.end.map(|e| (e * 1e9) as u64),
+    );
+    let mut image_topic = opts.image_topic.clone();
+    let mut info_topic = opts.info_topic.clone();
+    let mut last_bar = 0u64;
+
+    while let Some(msg) = reader.next_message()? {
+        run.summary.messages_read += 1;
+        let ch = &msg.channel;
+        let schema = ch.schema.as_ref().map(|s| s.name.as_str()).unwrap_or("");
+        if topics_seen.insert((ch.topic.clone(), schema.to_string())) {
+            if image_topic.is_none() && (schema == IMAGE || schema == COMPRESSED) {
+                tracing::info!("using image topic {} ({schema})", ch.topic);
+                image_topic = Some(ch.topic.clone());
+            }
+            if info_topic.is_none() && schema == CameraInfo::type_name() {
+                let fits = image_topic
+                    .as_deref()
+                    .is_none_or(|t| namespace_of(t) == namespace_of(&ch.topic));
+                if fits {
+                    tracing::info!("using camera_info topic {}", ch.topic);
+                    info_topic = Some(ch.topic.clone());
+                }
+            }
+        }
+        let first = *first_log.get_or_insert(msg.log_time);
+        let rel = msg.log_time.saturating_sub(first);
+        let bytes = reader.bytes_read();
+        if bytes - last_bar > 1 << 16 {
+            bar.set_position(bytes);
+            bar.set_message(format!(
+                "{} frames, {} windows",
+                run.summary.frames_read, run.summary.windows
+            ));
+            last_bar = bytes;
+        }
+
+        if Some(ch.topic.as_str()) == info_topic.as_deref() {
+            if schema != CameraInfo::type_name() || ch.message_encoding != "cdr" {
+                bail!(
+                    "camera_info topic {} has type {schema:?} encoded as {:?}, expected {} as cdr",
+                    ch.topic,
+                    ch.message_encoding,
+                    CameraInfo::type_name()
+                );
+            }
+            match from_cdr::<CameraInfo>(&msg.data) {
+                Ok(info) => {
+                    if let Some(p) = sync.push_info(info) {
+                        run.handle(p)?;
+                    }
+                }
+                Err(e) => {
+                    tracing::warn!("undecodable camera_info at log time {}: {e}", msg.log_time);
+                    run.summary.bad_camera_infos += 1;
+                }
+            }
+            continue;
+        }
+        if Some(ch.topic.as_str()) != image_topic.as_deref() {
+            continue;
+        }
+        if schema != IMAGE && schema != COMPRESSED || ch.message_encoding != "cdr" {
+            bail!(
+                "image topic {} has type {schema:?} encoded as {:?}, expected {IMAGE} or {COMPRESSED} as cdr",
+                ch.topic,
+                ch.message_encoding
+            );
+        }
+        if end_ns.is_some_and(|e| rel > e) {
+            break;
+        }
+        if start_ns.is_some_and(|s| rel < s) {
+            continue;
+        }
+        if opts
+            .max_frames
+            .is_some_and(|m| run.summary.frames_read >= m as u64)
+        {
+            break;
+        }
+        run.summary.frames_read += 1;
+        let decoded: Result<(Header, Result<RgbFrame, DecodeError>), String> = if schema == IMAGE {
+            from_cdr::<Image>(&msg.data)
+                .map(|m| (m.header.clone(), decode_image(&m)))
+                .map_err(|e| e.to_string())
+        } else {
+            from_cdr::<CompressedImage>(&msg.data)
+                .map(|m| (m.header.clone(), decode_compressed(&m)))
+                .map_err(|e| e.to_string())
+        };
+        let (header, rgb) = match decoded {
+            Ok((h, Ok(rgb))) => (h, rgb),
+            Ok((_, Err(DecodeError::UnsupportedEncoding(enc)))) => {
+                run.summary.drop_frame(format!("unsupported encoding {enc}"));
+                continue;
+            }
+            Ok((_, Err(DecodeError::UnsupportedFormat(f)))) => {
+                run.summary
+                    .drop_frame(format!("unsupported compressed format {f}"));
+                continue;
+            }
+            Ok((_, Err(e))) => {
+                tracing::warn!("image at log time {}: {e}", msg.log_time);
+                run.summary.drop_frame("undecodable image data");
+                continue;
+            }
+            Err(e) => {
+                tracing::warn!("image at log time {}: {e}", msg.log_time);
+                run.summary.drop_frame("undecodable CDR");
+                continue;
+            }
+        };
+        let stamp = header.stamp.to_nanos();
+        for p in sync.push_image(stamp, (header, rgb, msg.log_time)) {
+            run.handle(p)?;
+        }
+    }
+    if let Some(p) = sync.flush() {
+        run.handle(p)?;
+    }
+    run.summary.resets = run.engine.resets();
+    drop(run);
+    bar.finish_and_clear();
+    summary.truncated = reader.truncated().map(str::to_string);
+    summary.image_topic = image_topic;
+    summary.info_topic = info_topic;
+    let seen = || {
+        topics_seen
+            .iter()
+            .map(|(t, s)| format!("{t} ({s})"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    if summary.messages_read == 0 {
+        match &summary.truncated {
+            Some(t) => bail!("no messages could be read before the cut: {t}"),
+            None => bail!("{} contains no messages", summary.input.display()),
+        }
+    }
+    match &summary.image_topic {
+        None => bail!(
+            "{} has no {IMAGE} or {COMPRESSED} topic (topics: {})",
+            summary.input.display(),
+            seen()
+        ),
+        Some(t) if !topics_seen.iter().any(|(x, _)| x == t) => {
+            bail!("image topic {t} is not in {} (topics: {})", summary.input.display(), seen())
+        }
+        _ => {}
+    }
+    summary.messages_written = writer.messages();
+    writer
+        .finish()
+        .with_context(|| format!("cannot complete output {}", output.display()))?;
+    Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn latency_statistics() {
+        let mut s = ReplaySummary::default();
+        assert!(s.mean_latency().is_none());
+        s.latencies = (1..=20).map(Duration::from_millis).collect();
+        assert_eq!(s.mean_latency().unwrap(), Duration::from_micros(10_500));
+        assert_eq!(s.p95_latency().unwrap(), Duration::from_millis(19));
+        s.drop_frame("x");
+        s.drop_frame("x");
+        assert_eq!(s.frames_dropped(), 2);
+        let text = s.to_string();
+        assert!(text.contains("dropped 2: x") && text.contains("p95 19.0 ms"), "{text}");
+    }
+
+    #[test]
+    fn namespaces_pair_image_and_info_topics() {
+        assert_eq!(namespace_of("/cam/image_raw"), "/cam");
+        assert_eq!(namespace_of("/cam/image_raw/compressed"), "/cam");
+        assert_eq!(namespace_of("/cam/camera_info"), "/cam");
+    }
+}

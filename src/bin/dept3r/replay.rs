@@ -1,0 +1,98 @@
+//! `dept3r replay IN.mcap --out OUT.mcap`: run the pipeline over a ROS 2 bag and write its
+//! outputs to a new bag. Argument parsing only; the work is `dept3r::bag::replay`.
+
+use anyhow::Context;
+use dept3r::bag::{replay, ReplayOptions, DEFAULT_RECORD_LENGTH_LIMIT};
+use dept3r::pipeline::{EngineConfig, MotionSource, TrackMode, WindowModel};
+use std::path::{Path, PathBuf};
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Input bag: a ROS 2 .mcap file or a rosbag2 directory holding one.
+    pub input: PathBuf,
+    /// Output .mcap (written to a temporary name and renamed when complete).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Image topic (sensor_msgs/Image or CompressedImage); default: the first in the bag.
+    #[arg(long)]
+    pub image_topic: Option<String>,
+    /// CameraInfo topic; default: the one beside the image topic, else the first.
+    #[arg(long)]
+    pub info_topic: Option<String>,
+    /// Window size N (frames per forward pass).
+    #[arg(long, default_value_t = 8)]
+    pub window: usize,
+    /// Run the model every K frames.
+    #[arg(long, default_value_t = 1)]
+    pub stride: usize,
+    /// Model weights (safetensors).
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// Model config (JSON).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Start this many seconds after the bag's first message.
+    #[arg(long)]
+    pub start: Option<f64>,
+    /// End this many seconds after the bag's first message.
+    #[arg(long)]
+    pub end: Option<f64>,
+    /// Process at most this many images.
+    #[arg(long)]
+    pub max_frames: Option<usize>,
+    /// Confidence under which points are NaN and no track starts.
+    #[arg(long, default_value_t = 1.5)]
+    pub conf_threshold: f32,
+    /// Source frame of the motion field.
+    #[arg(long, value_enum, default_value_t = MotionSource::Oldest)]
+    pub motion_source: MotionSource,
+    /// `over-window` runs the model once per window time for full tracks (about N times slower).
+    #[arg(long, value_enum, default_value_t = TrackMode::Query)]
+    pub tracks: TrackMode,
+    /// World frame name announced on /tf.
+    #[arg(long, default_value = "dept3r_world")]
+    pub world_frame: String,
+    /// Namespace of the output topics.
+    #[arg(long, default_value = "/dept3r")]
+    pub namespace: String,
+    /// Largest input MCAP record in MiB (protects against corrupt length fields).
+    #[arg(long, default_value_t = DEFAULT_RECORD_LENGTH_LIMIT >> 20)]
+    pub record_limit_mib: usize,
+}
+
+// ---------------------------------------------------------------------------------------------
+// MODEL WIRING POINT: the model owner replaces this body with the real loader after merging.
+// ---------------------------------------------------------------------------------------------
+/// Loads the DePT3R/VGGT model behind the pipeline's `WindowModel` trait.
+fn load_model(weights: Option<&Path>, config: Option<&Path>) -> anyhow::Result<Box<dyn WindowModel>> {
+    let _ = (weights, config);
+    anyhow::bail!("model loading not wired yet")
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let mut model = load_model(args.weights.as_deref(), args.config.as_deref())?;
+    let opts = ReplayOptions {
+        image_topic: args.image_topic,
+        info_topic: args.info_topic,
+        start: args.start,
+        end: args.end,
+        max_frames: args.max_frames,
+        record_length_limit: args.record_limit_mib.max(1) << 20,
+        progress: true,
+        namespace: args.namespace,
+        engine: EngineConfig {
+            window: args.window,
+            stride: args.stride,
+            conf_threshold: args.conf_threshold,
+            motion_source: args.motion_source,
+            track_mode: args.tracks,
+            world_frame: args.world_frame,
+            ..EngineConfig::default()
+        },
+        ..ReplayOptions::default()
+    };
+    let summary = replay(&args.input, &args.out, model.as_mut(), &opts)
+        .with_context(|| format!("replay of {} failed", args.input.display()))?;
+    eprint!("{summary}");
+    Ok(())
+}
