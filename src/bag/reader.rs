@@ -49,7 +49,10 @@ pub fn read_profile(path: &Path) -> anyhow::Result<String> {
         );
     }
     if n < head.len() || head[8] != 0x01 {
-        bail!("{} has no MCAP header record after the magic", path.display());
+        bail!(
+            "{} has no MCAP header record after the magic",
+            path.display()
+        );
     }
     let len = u32::from_le_bytes([head[17], head[18], head[19], head[20]]) as usize;
     if len > 4096 {
@@ -190,7 +193,8 @@ mod tests {
         let mut w = BagWriter::create(&p).unwrap();
         let ch = w.add_topic::<Time>("/t", &Qos::default()).unwrap();
         for i in 0..50 {
-            w.write(ch, &Time { sec: i, nanosec: 0 }, i as u64 * 1000).unwrap();
+            w.write(ch, &Time { sec: i, nanosec: 0 }, i as u64 * 1000)
+                .unwrap();
         }
         w.finish().unwrap();
         p

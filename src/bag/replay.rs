@@ -135,7 +135,11 @@ impl fmt::Display for ReplaySummary {
             writeln!(f, "    dropped {n}: {reason}")?;
         }
         if self.bad_camera_infos > 0 {
-            writeln!(f, "  undecodable camera_info messages: {}", self.bad_camera_infos)?;
+            writeln!(
+                f,
+                "  undecodable camera_info messages: {}",
+                self.bad_camera_infos
+            )?;
         }
         writeln!(
             f,
@@ -152,7 +156,10 @@ impl fmt::Display for ReplaySummary {
             _ => writeln!(f, "  latency: no model runs")?,
         }
         if let Some(t) = &self.truncated {
-            writeln!(f, "  WARNING: input truncated, processed up to the cut: {t}")?;
+            writeln!(
+                f,
+                "  WARNING: input truncated, processed up to the cut: {t}"
+            )?;
         }
         Ok(())
     }
@@ -404,7 +411,8 @@ pub fn replay(
         let (header, rgb) = match decoded {
             Ok((h, Ok(rgb))) => (h, rgb),
             Ok((_, Err(DecodeError::UnsupportedEncoding(enc)))) => {
-                run.summary.drop_frame(format!("unsupported encoding {enc}"));
+                run.summary
+                    .drop_frame(format!("unsupported encoding {enc}"));
                 continue;
             }
             Ok((_, Err(DecodeError::UnsupportedFormat(f)))) => {
@@ -457,7 +465,11 @@ pub fn replay(
             seen()
         ),
         Some(t) if !topics_seen.iter().any(|(x, _)| x == t) => {
-            bail!("image topic {t} is not in {} (topics: {})", summary.input.display(), seen())
+            bail!(
+                "image topic {t} is not in {} (topics: {})",
+                summary.input.display(),
+                seen()
+            )
         }
         _ => {}
     }
@@ -483,7 +495,10 @@ mod tests {
         s.drop_frame("x");
         assert_eq!(s.frames_dropped(), 2);
         let text = s.to_string();
-        assert!(text.contains("dropped 2: x") && text.contains("p95 19.0 ms"), "{text}");
+        assert!(
+            text.contains("dropped 2: x") && text.contains("p95 19.0 ms"),
+            "{text}"
+        );
     }
 
     #[test]

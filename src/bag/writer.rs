@@ -65,8 +65,8 @@ impl BagWriter {
             name.to_string_lossy(),
             std::process::id()
         ));
-        let file = File::create(&tmp)
-            .with_context(|| format!("cannot create {}", tmp.display()))?;
+        let file =
+            File::create(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
         let writer = mcap::WriteOptions::new()
             .profile("ros2")
             .library(concat!("dept3r ", env!("CARGO_PKG_VERSION")))
@@ -83,9 +83,7 @@ impl BagWriter {
     }
 
     fn w(&mut self) -> anyhow::Result<&mut mcap::Writer<BufWriter<File>>> {
-        self.writer
-            .as_mut()
-            .context("bag writer already finished")
+        self.writer.as_mut().context("bag writer already finished")
     }
 
     /// Adds a topic of type `T`; returns its channel id.
@@ -177,7 +175,9 @@ mod tests {
         }
         .to_yaml();
         assert!(y.starts_with("- history: keep_last\n  depth: 1\n"), "{y}");
-        assert!(y.contains("reliability: best_effort") && y.contains("durability: transient_local"));
+        assert!(
+            y.contains("reliability: best_effort") && y.contains("durability: transient_local")
+        );
     }
 
     #[test]

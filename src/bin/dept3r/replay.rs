@@ -64,7 +64,10 @@ pub struct Args {
 // MODEL WIRING POINT: the model owner replaces this body with the real loader after merging.
 // ---------------------------------------------------------------------------------------------
 /// Loads the DePT3R/VGGT model behind the pipeline's `WindowModel` trait.
-fn load_model(weights: Option<&Path>, config: Option<&Path>) -> anyhow::Result<Box<dyn WindowModel>> {
+fn load_model(
+    weights: Option<&Path>,
+    config: Option<&Path>,
+) -> anyhow::Result<Box<dyn WindowModel>> {
     let _ = (weights, config);
     anyhow::bail!("model loading not wired yet")
 }
