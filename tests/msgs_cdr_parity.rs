@@ -218,8 +218,8 @@ fn cdr_bytes_equal_rosbags_for_every_type() {
             rotation: Quaternion {
                 x: 0.0,
                 y: 0.0,
-                z: 0.70710678,
-                w: 0.70710678,
+                z: std::f64::consts::FRAC_1_SQRT_2,
+                w: std::f64::consts::FRAC_1_SQRT_2,
             },
         },
     };

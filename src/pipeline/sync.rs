@@ -41,7 +41,8 @@ pub enum Paired<I> {
     Matched {
         image: I,
         stamp_ns: i64,
-        info: CameraInfo,
+        /// Boxed: CameraInfo is large and `Unpaired` is common at start-up.
+        info: Box<CameraInfo>,
         how: Match,
     },
     /// No CameraInfo had been received.
@@ -74,7 +75,7 @@ impl<I> CameraInfoSync<I> {
         }
         if matches!(self.pending, Some((s, _)) if s == stamp) {
             let (stamp_ns, image) = self.pending.take()?;
-            let info = self.infos.back()?.clone();
+            let info = Box::new(self.infos.back()?.clone());
             return Some(Paired::Matched {
                 image,
                 stamp_ns,
@@ -98,7 +99,7 @@ impl<I> CameraInfoSync<I> {
             out.push(Paired::Matched {
                 image,
                 stamp_ns,
-                info: info.clone(),
+                info: Box::new(info.clone()),
                 how: Match::Exact,
             });
         } else {
@@ -120,13 +121,13 @@ impl<I> CameraInfoSync<I> {
             (Some((d, info)), _) => Paired::Matched {
                 image,
                 stamp_ns,
-                info: info.clone(),
+                info: Box::new(info.clone()),
                 how: if d == 0 { Match::Exact } else { Match::Nearest },
             },
             (None, Some(info)) => Paired::Matched {
                 image,
                 stamp_ns,
-                info: info.clone(),
+                info: Box::new(info.clone()),
                 how: Match::Latest,
             },
             (None, None) => Paired::Unpaired { image, stamp_ns },

@@ -1,0 +1,312 @@
+//! Replay on bad and unusual input: truncated, corrupt, empty and topic-less bags, unsupported
+//! encodings, compressed images, missing CameraInfo, resolution changes, time ranges, and the
+//! CLI's error when no model is wired.
+
+#[path = "python/pyrun.rs"]
+mod pyrun;
+
+use dept3r::bag::{replay, BagWriter, Qos, ReplayOptions};
+use dept3r::msgs::sensor::{CameraInfo, CompressedImage, Image};
+use dept3r::msgs::{Header, Time};
+use dept3r::pipeline::test_model::PlaneModel;
+use dept3r::pipeline::EngineConfig;
+use std::path::{Path, PathBuf};
+
+fn make_bag(writer: &str, out: &Path, extra: &[&str]) {
+    let mut args = vec![writer.as_ref(), out.as_os_str()];
+    args.extend(extra.iter().map(|s| std::ffi::OsStr::new(*s)));
+    pyrun::run_python("make_bag.py", &args);
+}
+
+fn opts() -> ReplayOptions {
+    ReplayOptions {
+        progress: false,
+        engine: EngineConfig {
+            window: 3,
+            ..EngineConfig::default()
+        },
+        ..ReplayOptions::default()
+    }
+}
+
+fn run(input: &Path, out: &Path, o: &ReplayOptions) -> anyhow::Result<dept3r::bag::ReplaySummary> {
+    replay(input, out, &mut PlaneModel::new(28), o)
+}
+
+/// A chunked mcap-ros2 bag: about one frame per chunk, so a cut keeps the frames before it.
+fn chunked_bag(dir: &Path, frames: usize) -> PathBuf {
+    let p = dir.join("in.mcap");
+    make_bag(
+        "mcap",
+        &p,
+        &["--frames", &frames.to_string(), "--chunk-size", "4096"],
+    );
+    p
+}
+
+#[test]
+fn truncated_bag_is_processed_up_to_the_cut() {
+    let d = tempfile::tempdir().unwrap();
+    let p = chunked_bag(d.path(), 12);
+    let bytes = std::fs::read(&p).unwrap();
+    let cut = d.path().join("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() * 6 / 10]).unwrap();
+    let out = d.path().join("out.mcap");
+    let s = run(&cut, &out, &opts()).unwrap();
+    let t = s.truncated.as_deref().expect("truncation not reported");
+    assert!(t.contains("ends in the middle of a record"), "{t}");
+    assert!(s.to_string().contains("WARNING: input truncated"), "{s}");
+    assert!(s.frames_read >= 4 && s.frames_read < 12, "{s}");
+    assert_eq!(s.windows, s.frames_used - 2, "{s}");
+    // The output is a complete bag.
+    let ob = std::fs::read(&out).unwrap();
+    let summary = mcap::Summary::read(&ob).unwrap().unwrap();
+    assert_eq!(summary.stats.unwrap().message_count, s.messages_written);
+}
+
+#[test]
+fn corrupt_length_is_an_error_not_an_abort() {
+    let d = tempfile::tempdir().unwrap();
+    let p = chunked_bag(d.path(), 4);
+    let mut bytes = std::fs::read(&p).unwrap();
+    // The record after the header: overwrite its u64 length with an absurd value, which
+    // without a record-length limit makes the mcap crate attempt a huge allocation.
+    let header_len = u64::from_le_bytes(bytes[9..17].try_into().unwrap()) as usize;
+    let rec = 8 + 9 + header_len;
+    bytes[rec + 1..rec + 9].copy_from_slice(&(1u64 << 60).to_le_bytes());
+    let bad = d.path().join("bad.mcap");
+    std::fs::write(&bad, &bytes).unwrap();
+    let out = d.path().join("out.mcap");
+    let e = run(&bad, &out, &opts()).unwrap_err();
+    let msg = format!("{e:#}");
+    assert!(msg.contains("corrupt"), "{msg}");
+    assert!(!out.exists(), "a failed replay left an output");
+    assert_eq!(
+        std::fs::read_dir(d.path()).unwrap().count(),
+        2,
+        "temporary file left behind"
+    );
+}
+
+#[test]
+fn random_byte_damage_never_panics() {
+    let d = tempfile::tempdir().unwrap();
+    let p = chunked_bag(d.path(), 4);
+    let bytes = std::fs::read(&p).unwrap();
+    let bad = d.path().join("bad.mcap");
+    let out = d.path().join("out.mcap");
+    let mut errors = 0;
+    let n = 60;
+    for k in 0..n {
+        let mut b = bytes.clone();
+        let i = 8 + (k * 7919) % (b.len() - 8);
+        b[i] ^= 1 << (k % 8);
+        std::fs::write(&bad, &b).unwrap();
+        if run(&bad, &out, &opts()).is_err() {
+            errors += 1;
+        }
+    }
+    assert!(errors > 0 && errors <= n, "{errors}");
+}
+
+#[test]
+fn empty_bags_are_errors_from_both_writers() {
+    let d = tempfile::tempdir().unwrap();
+    for (w, name) in [("rosbags", "r_empty"), ("mcap", "m_empty.mcap")] {
+        let p = d.path().join(name);
+        make_bag(w, &p, &["--kind", "empty"]);
+        let out = d.path().join("out.mcap");
+        let e = format!("{:#}", run(&p, &out, &opts()).unwrap_err());
+        assert!(e.contains("contains no messages"), "{w}: {e}");
+        assert!(!out.exists());
+    }
+}
+
+#[test]
+fn topicless_bags_are_errors_naming_the_topics() {
+    let d = tempfile::tempdir().unwrap();
+    for (w, name) in [("rosbags", "r_chat"), ("mcap", "m_chat.mcap")] {
+        let p = d.path().join(name);
+        make_bag(w, &p, &["--kind", "topicless"]);
+        let out = d.path().join("out.mcap");
+        let e = format!("{:#}", run(&p, &out, &opts()).unwrap_err());
+        assert!(e.contains("has no sensor_msgs/msg/Image"), "{w}: {e}");
+        assert!(e.contains("/chatter (std_msgs/msg/String)"), "{w}: {e}");
+    }
+    // A named topic that is not there.
+    let p = d.path().join("in.mcap");
+    make_bag("mcap", &p, &[]);
+    let o = ReplayOptions {
+        image_topic: Some("/nope".into()),
+        ..opts()
+    };
+    let e = format!("{:#}", run(&p, &d.path().join("o.mcap"), &o).unwrap_err());
+    assert!(e.contains("image topic /nope is not in"), "{e}");
+}
+
+#[test]
+fn time_range_and_max_frames() {
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path().join("in.mcap");
+    make_bag("mcap", &p, &["--frames", "8"]);
+    let o = ReplayOptions {
+        max_frames: Some(5),
+        ..opts()
+    };
+    let s = run(&p, &d.path().join("a.mcap"), &o).unwrap();
+    assert_eq!((s.frames_read, s.windows), (5, 3), "{s}");
+    // Frames are 0.1 s apart; [0.25, 0.55] holds frames 3, 4, 5.
+    let o = ReplayOptions {
+        start: Some(0.25),
+        end: Some(0.55),
+        ..opts()
+    };
+    let s = run(&p, &d.path().join("b.mcap"), &o).unwrap();
+    assert_eq!((s.frames_read, s.windows), (3, 1), "{s}");
+    let o = ReplayOptions {
+        start: Some(1.0),
+        end: Some(0.5),
+        ..opts()
+    };
+    assert!(run(&p, &d.path().join("c.mcap"), &o).is_err());
+}
+
+fn header(i: i64) -> Header {
+    Header {
+        stamp: Time::from_nanos(1_000_000_000 + i * 50_000_000),
+        frame_id: "cam".into(),
+    }
+}
+
+fn info(i: i64, w: u32, h: u32) -> CameraInfo {
+    CameraInfo {
+        header: header(i),
+        width: w,
+        height: h,
+        k: [
+            40.0,
+            0.0,
+            w as f64 / 2.0,
+            0.0,
+            40.0,
+            h as f64 / 2.0,
+            0.0,
+            0.0,
+            1.0,
+        ],
+        ..Default::default()
+    }
+}
+
+fn encode(w: u32, h: u32, fmt: image::ImageFormat) -> Vec<u8> {
+    let img = image::RgbImage::from_fn(w, h, |x, y| image::Rgb([x as u8 * 4, y as u8 * 4, 90]));
+    let mut v = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut v), fmt)
+        .unwrap();
+    v
+}
+
+#[test]
+fn compressed_images_decode_and_unknown_formats_are_counted() {
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path().join("c.mcap");
+    let mut w = BagWriter::create(&p).unwrap();
+    let ci = w
+        .add_topic::<CompressedImage>("/cam/image_raw/compressed", &Qos::default())
+        .unwrap();
+    let cc = w
+        .add_topic::<CameraInfo>("/cam/camera_info", &Qos::default())
+        .unwrap();
+    for i in 0..6i64 {
+        let (format, data) = match i {
+            3 => ("tiff".to_string(), vec![1, 2, 3]),
+            _ if i % 2 == 0 => (
+                "rgb8; jpeg compressed bgr8".to_string(),
+                encode(56, 42, image::ImageFormat::Jpeg),
+            ),
+            _ => ("png".to_string(), encode(56, 42, image::ImageFormat::Png)),
+        };
+        let t = header(i).stamp.to_nanos() as u64;
+        w.write(cc, &info(i, 56, 42), t).unwrap();
+        w.write(
+            ci,
+            &CompressedImage {
+                header: header(i),
+                format,
+                data,
+            },
+            t + 1,
+        )
+        .unwrap();
+    }
+    w.finish().unwrap();
+    let s = run(&p, &d.path().join("o.mcap"), &opts()).unwrap();
+    assert_eq!(s.image_topic.as_deref(), Some("/cam/image_raw/compressed"));
+    assert_eq!(s.info_topic.as_deref(), Some("/cam/camera_info"));
+    assert_eq!((s.frames_read, s.frames_used, s.windows), (6, 5, 3), "{s}");
+    assert_eq!(
+        s.dropped.get("unsupported compressed format tiff"),
+        Some(&1),
+        "{s}"
+    );
+}
+
+#[test]
+fn images_without_camera_info_are_dropped_and_resolution_changes_reset() {
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path().join("i.mcap");
+    let mut w = BagWriter::create(&p).unwrap();
+    let ci = w
+        .add_topic::<Image>("/cam/image_raw", &Qos::default())
+        .unwrap();
+    let cc = w
+        .add_topic::<CameraInfo>("/cam/camera_info", &Qos::default())
+        .unwrap();
+    let img = |i: i64, wd: u32, h: u32| Image {
+        header: header(i),
+        width: wd,
+        height: h,
+        encoding: "rgb8".into(),
+        step: 3 * wd,
+        data: vec![100; (3 * wd * h) as usize],
+        ..Default::default()
+    };
+    // Two images before any CameraInfo, then 4 at 56x42, then 4 at 70x42.
+    for i in 0..10i64 {
+        let t = header(i).stamp.to_nanos() as u64;
+        let (wd, h) = if i < 6 { (56, 42) } else { (70, 42) };
+        w.write(ci, &img(i, wd, h), t).unwrap();
+        if i >= 2 {
+            w.write(cc, &info(i, wd, h), t + 1).unwrap();
+        }
+    }
+    w.finish().unwrap();
+    let s = run(&p, &d.path().join("o.mcap"), &opts()).unwrap();
+    assert_eq!(
+        s.dropped.get("no camera_info received yet"),
+        Some(&2),
+        "{s}"
+    );
+    assert_eq!((s.frames_used, s.resets, s.windows), (8, 1, 4), "{s}");
+}
+
+#[test]
+fn cli_reports_that_no_model_is_wired() {
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path().join("in.mcap");
+    make_bag("mcap", &p, &[]);
+    let out = d.path().join("out.mcap");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_dept3r"))
+        .args([
+            "replay".as_ref(),
+            p.as_os_str(),
+            "--out".as_ref(),
+            out.as_os_str(),
+        ])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("model loading not wired yet"), "{err}");
+    assert!(!out.exists());
+}
