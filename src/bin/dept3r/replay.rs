@@ -3,7 +3,7 @@
 
 use anyhow::Context;
 use dept3r::bag::{replay, ReplayOptions, DEFAULT_RECORD_LENGTH_LIMIT};
-use dept3r::pipeline::{EngineConfig, MotionSource, TrackMode, WindowModel};
+use dept3r::pipeline::{EngineConfig, MotionSource, SyncConfig, TrackMode, WindowModel};
 use std::path::{Path, PathBuf};
 
 #[derive(clap::Args, Debug)]
@@ -49,6 +49,12 @@ pub struct Args {
     /// `over-window` runs the model once per window time for full tracks (about N times slower).
     #[arg(long, value_enum, default_value_t = TrackMode::Query)]
     pub tracks: TrackMode,
+    /// Grid spacing of the tracks in model-input pixels.
+    #[arg(long, default_value_t = 16)]
+    pub track_step: usize,
+    /// Largest stamp difference (ms) for pairing an image with a CameraInfo of another stamp.
+    #[arg(long, default_value_t = 20.0)]
+    pub slop_ms: f64,
     /// World frame name announced on /tf.
     #[arg(long, default_value = "dept3r_world")]
     pub world_frame: String,
@@ -90,7 +96,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             motion_source: args.motion_source,
             track_mode: args.tracks,
             world_frame: args.world_frame,
+            track_step: args.track_step,
             ..EngineConfig::default()
+        },
+        sync: SyncConfig {
+            slop_ns: (args.slop_ms.max(0.0) * 1e6) as i64,
+            ..SyncConfig::default()
         },
         ..ReplayOptions::default()
     };

@@ -1,0 +1,124 @@
+//! Frame conventions of the outputs with a model whose query camera is rotated and translated:
+//! the cloud, motion and tracks must be in the query camera frame (through the predicted
+//! camera-from-world extrinsics), and TF / WindowState must carry the inverse (the camera's pose
+//! in the window-frame-0 world).
+
+use dept3r::msgs::sensor::{CameraInfo, PointCloud2};
+use dept3r::msgs::{Header, Time};
+use dept3r::pipeline::engine::Step;
+use dept3r::pipeline::test_model::PlaneModel;
+use dept3r::pipeline::{
+    Engine, EngineConfig, RgbFrame, WindowInput, WindowModel, WindowPrediction,
+};
+
+/// The plane model, but the query camera is rotated 90° about z and shifted.
+struct Moved(PlaneModel);
+
+const E: [[f64; 4]; 3] = [
+    [0.0, -1.0, 0.0, 0.5],
+    [1.0, 0.0, 0.0, -0.25],
+    [0.0, 0.0, 1.0, 2.0],
+];
+
+impl WindowModel for Moved {
+    fn predict(&mut self, input: &WindowInput) -> anyhow::Result<WindowPrediction> {
+        let mut p = self.0.predict(input)?;
+        let q = input.query;
+        p.extrinsics[q] = E;
+        Ok(p)
+    }
+    fn has_motion(&self) -> bool {
+        true
+    }
+    fn input_width(&self) -> usize {
+        self.0.width
+    }
+}
+
+fn xyz(c: &PointCloud2, i: usize, first_field: usize) -> [f32; 3] {
+    let o = i * c.point_step as usize + 4 * first_field;
+    let f = |k: usize| f32::from_le_bytes(c.data[o + 4 * k..o + 4 * k + 4].try_into().unwrap());
+    [f(0), f(1), f(2)]
+}
+
+fn apply(p: [f32; 3]) -> [f32; 3] {
+    let mut out = [0f32; 3];
+    for (r, o) in out.iter_mut().enumerate() {
+        *o = (E[r][0] * p[0] as f64 + E[r][1] * p[1] as f64 + E[r][2] * p[2] as f64 + E[r][3])
+            as f32;
+    }
+    out
+}
+
+#[test]
+fn outputs_are_in_the_query_camera_frame_and_tf_is_the_inverse() {
+    let mut model = Moved(PlaneModel::new(28));
+    let cfg = EngineConfig {
+        window: 2,
+        track_step: 7,
+        ..EngineConfig::default()
+    };
+    let mut engine = Engine::new(&mut model, cfg).unwrap();
+    let info = CameraInfo {
+        width: 28,
+        height: 28,
+        k: [20.0, 0.0, 13.5, 0.0, 20.0, 13.5, 0.0, 0.0, 1.0],
+        ..Default::default()
+    };
+    let frame = RgbFrame {
+        width: 28,
+        height: 28,
+        data: vec![10; 28 * 28 * 3],
+    };
+    let h = |s| Header {
+        stamp: Time { sec: s, nanosec: 0 },
+        frame_id: "cam".into(),
+    };
+    assert!(matches!(
+        engine.push(h(0), &frame, &info).unwrap(),
+        Step::Buffered
+    ));
+    let Step::Ran(o) = engine.push(h(1), &frame, &info).unwrap() else {
+        panic!("no run")
+    };
+    // Pixel (x=20, y=10) of the query frame: world point ((20-13.5)/20, (10-13.5)/20, 1).
+    let i = 10 * 28 + 20;
+    let world = [(20.0 - 13.5) / 20.0, (10.0 - 13.5) / 20.0, 1.0];
+    let got = xyz(&o.cloud, i, 0);
+    let want = apply(world);
+    for k in 0..3 {
+        assert!((got[k] - want[k]).abs() < 1e-6, "{got:?} vs {want:?}");
+    }
+    // Motion: source (oldest) points in the query frame, displacement rotated only.
+    let m = o.motion.as_ref().unwrap();
+    let d = xyz(m, i, 3);
+    // Plane motion is +0.01 x in the world; R maps x to y.
+    assert!(
+        d[0].abs() < 1e-6 && (d[1] - 0.01).abs() < 1e-6 && d[2].abs() < 1e-6,
+        "{d:?}"
+    );
+    // TF: camera pose in the world = inverse of E: R^T, -R^T t.
+    let tf = &o.tf.transforms[0].transform;
+    assert!((tf.translation.x - 0.25).abs() < 1e-9, "{tf:?}");
+    assert!((tf.translation.y - 0.5).abs() < 1e-9, "{tf:?}");
+    assert!((tf.translation.z + 2.0).abs() < 1e-9, "{tf:?}");
+    // Rotation by -90° about z.
+    let s = std::f64::consts::FRAC_1_SQRT_2;
+    assert!(
+        (tf.rotation.z + s).abs() < 1e-9 && (tf.rotation.w - s).abs() < 1e-9,
+        "{tf:?}"
+    );
+    let pose = o.state.camera_poses[1];
+    assert_eq!(pose.position.x, tf.translation.x);
+    assert_eq!(pose.orientation, tf.rotation);
+    // Frame 0 is the world itself.
+    assert_eq!(o.state.camera_poses[0].position.z, 0.0);
+    assert_eq!(o.state.camera_poses[0].orientation.w, 1.0);
+    // Tracks: anchor positions are the oldest frame's points through E.
+    let t = &o.tracks.tracks[0];
+    assert_eq!(o.tracks.header.frame_id, "cam");
+    assert_eq!(t.positions.len(), 2);
+    assert!(((t.positions[1].y - t.positions[0].y) - 0.01).abs() < 1e-6);
+    // The anchor pixel maps back to input pixels (same size here).
+    assert_eq!((t.u, t.v), (3.0, 3.0));
+}
