@@ -103,7 +103,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             slop_ns: (args.slop_ms.max(0.0) * 1e6) as i64,
             ..SyncConfig::default()
         },
-        ..ReplayOptions::default()
     };
     let summary = replay(&args.input, &args.out, model.as_mut(), &opts)
         .with_context(|| format!("replay of {} failed", args.input.display()))?;
