@@ -393,3 +393,26 @@ fn cdr_bytes_equal_rosbags_for_every_type() {
         "{out}"
     );
 }
+
+#[test]
+fn marker_definitions_match_both_distros_whatever_the_feature() {
+    use dept3r::msgs::visualization::{
+        MARKER_ARRAY_HUMBLE, MARKER_ARRAY_JAZZY, MARKER_HUMBLE, MARKER_JAZZY,
+    };
+    let defs = serde_json::json!({
+        "humble": {
+            MARKER_HUMBLE.name: MARKER_HUMBLE.definition(),
+            MARKER_ARRAY_HUMBLE.name: MARKER_ARRAY_HUMBLE.definition(),
+        },
+        "jazzy": {
+            MARKER_JAZZY.name: MARKER_JAZZY.definition(),
+            MARKER_ARRAY_JAZZY.name: MARKER_ARRAY_JAZZY.definition(),
+        },
+    });
+    assert_ne!(MARKER_HUMBLE.definition(), MARKER_JAZZY.definition());
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("defs.json");
+    std::fs::write(&path, defs.to_string()).unwrap();
+    let out = pyrun::run_python("check_defs.py", &[path.as_os_str()]);
+    assert!(out.contains("checked 4 definitions"), "{out}");
+}

@@ -101,10 +101,10 @@ macro_rules! marker_fields_text {
     };
 }
 
-#[cfg(not(feature = "jazzy"))]
-const MARKER_TEXT: &str = concat!(marker_types_text!(), marker_fields_text!());
-#[cfg(feature = "jazzy")]
-const MARKER_TEXT: &str = concat!(
+/// Humble's Marker definition text.
+pub const MARKER_TEXT_HUMBLE: &str = concat!(marker_types_text!(), marker_fields_text!());
+/// Jazzy's Marker definition text (adds `ARROW_STRIP`).
+pub const MARKER_TEXT_JAZZY: &str = concat!(
     marker_types_text!(),
     "int32 ARROW_STRIP=12\n",
     marker_fields_text!()
@@ -117,26 +117,49 @@ pub const DISTRO: &str = if cfg!(feature = "jazzy") {
     "humble"
 };
 
-pub static MARKER: MsgDesc = MsgDesc {
+const MARKER_DEPS: &[&MsgDesc] = &[
+    &HEADER,
+    &POSE,
+    &VECTOR3,
+    &COLOR_RGBA,
+    &DURATION,
+    &POINT,
+    &COMPRESSED_IMAGE,
+    &UV_COORDINATE,
+    &MESH_FILE,
+];
+
+/// Both distros' descriptions are always compiled, so the tests can check both texts; the
+/// `jazzy` feature picks which one the types use.
+pub static MARKER_HUMBLE: MsgDesc = MsgDesc {
     name: "visualization_msgs/msg/Marker",
-    text: MARKER_TEXT,
-    deps: &[
-        &HEADER,
-        &POSE,
-        &VECTOR3,
-        &COLOR_RGBA,
-        &DURATION,
-        &POINT,
-        &COMPRESSED_IMAGE,
-        &UV_COORDINATE,
-        &MESH_FILE,
-    ],
+    text: MARKER_TEXT_HUMBLE,
+    deps: MARKER_DEPS,
 };
-pub static MARKER_ARRAY: MsgDesc = MsgDesc {
+pub static MARKER_JAZZY: MsgDesc = MsgDesc {
+    name: "visualization_msgs/msg/Marker",
+    text: MARKER_TEXT_JAZZY,
+    deps: MARKER_DEPS,
+};
+pub static MARKER_ARRAY_HUMBLE: MsgDesc = MsgDesc {
     name: "visualization_msgs/msg/MarkerArray",
     text: "visualization_msgs/Marker[] markers\n",
-    deps: &[&MARKER],
+    deps: &[&MARKER_HUMBLE],
 };
+pub static MARKER_ARRAY_JAZZY: MsgDesc = MsgDesc {
+    name: "visualization_msgs/msg/MarkerArray",
+    text: "visualization_msgs/Marker[] markers\n",
+    deps: &[&MARKER_JAZZY],
+};
+
+#[cfg(not(feature = "jazzy"))]
+pub static MARKER: &MsgDesc = &MARKER_HUMBLE;
+#[cfg(feature = "jazzy")]
+pub static MARKER: &MsgDesc = &MARKER_JAZZY;
+#[cfg(not(feature = "jazzy"))]
+pub static MARKER_ARRAY: &MsgDesc = &MARKER_ARRAY_HUMBLE;
+#[cfg(feature = "jazzy")]
+pub static MARKER_ARRAY: &MsgDesc = &MARKER_ARRAY_JAZZY;
 
 impl RosMessage for UVCoordinate {
     const DESC: &'static MsgDesc = &UV_COORDINATE;
@@ -145,8 +168,8 @@ impl RosMessage for MeshFile {
     const DESC: &'static MsgDesc = &MESH_FILE;
 }
 impl RosMessage for Marker {
-    const DESC: &'static MsgDesc = &MARKER;
+    const DESC: &'static MsgDesc = MARKER;
 }
 impl RosMessage for MarkerArray {
-    const DESC: &'static MsgDesc = &MARKER_ARRAY;
+    const DESC: &'static MsgDesc = MARKER_ARRAY;
 }
