@@ -291,6 +291,37 @@ fn images_without_camera_info_are_dropped_and_resolution_changes_reset() {
 }
 
 #[test]
+fn camera_info_from_another_namespace_is_used_when_none_is_beside_the_image() {
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path().join("ns.mcap");
+    let mut w = BagWriter::create(&p).unwrap();
+    let ci = w
+        .add_topic::<Image>("/cam/image_raw", &Qos::default())
+        .unwrap();
+    let cc = w
+        .add_topic::<CameraInfo>("/calib/camera_info", &Qos::default())
+        .unwrap();
+    for i in 0..4i64 {
+        let t = header(i).stamp.to_nanos() as u64;
+        let img = Image {
+            header: header(i),
+            width: 28,
+            height: 28,
+            encoding: "mono8".into(),
+            step: 28,
+            data: vec![50; 28 * 28],
+            ..Default::default()
+        };
+        w.write(ci, &img, t).unwrap();
+        w.write(cc, &info(i, 28, 28), t + 1).unwrap();
+    }
+    w.finish().unwrap();
+    let s = run(&p, &d.path().join("o.mcap"), &opts()).unwrap();
+    assert_eq!(s.info_topic.as_deref(), Some("/calib/camera_info"), "{s}");
+    assert_eq!((s.frames_used, s.windows), (4, 2), "{s}");
+}
+
+#[test]
 fn cli_reports_that_no_model_is_wired() {
     let d = tempfile::tempdir().unwrap();
     let p = d.path().join("in.mcap");

@@ -321,6 +321,7 @@ pub fn replay(
     );
     let mut image_topic = opts.image_topic.clone();
     let mut info_topic = opts.info_topic.clone();
+    let mut fallback_info: Option<String> = None;
     let mut last_bar = 0u64;
 
     while let Some(msg) = reader.next_message()? {
@@ -339,8 +340,20 @@ pub fn replay(
                 if fits {
                     tracing::info!("using camera_info topic {}", ch.topic);
                     info_topic = Some(ch.topic.clone());
+                } else if fallback_info.is_none() {
+                    fallback_info = Some(ch.topic.clone());
                 }
             }
+        }
+        // No CameraInfo beside the image topic: take the first one seen elsewhere, from its
+        // first message on, rather than dropping every frame.
+        if info_topic.is_none() && fallback_info.as_deref() == Some(ch.topic.as_str()) {
+            tracing::warn!(
+                "no camera_info topic beside {}; using {}",
+                image_topic.as_deref().unwrap_or("the image topic"),
+                ch.topic
+            );
+            info_topic = fallback_info.take();
         }
         let first = *first_log.get_or_insert(msg.log_time);
         let rel = msg.log_time.saturating_sub(first);
