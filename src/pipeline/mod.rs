@@ -86,6 +86,15 @@ impl WindowPrediction {
         check("depth_conf", self.depth_conf.len(), s * hw)?;
         check("world_points", self.world_points.len(), s * hw * 3)?;
         check("world_points_conf", self.world_points_conf.len(), s * hw)?;
+        // Non-finite poses would become NaN quaternions on /tf, which TF rejects.
+        if let Some((i, e)) = self
+            .extrinsics
+            .iter()
+            .enumerate()
+            .find(|(_, e)| e.iter().flatten().any(|v| !v.is_finite()))
+        {
+            anyhow::bail!("model output extrinsics of frame {i} are not finite: {e:?}");
+        }
         if let Some(m) = &self.motion {
             check("motion", m.len(), s * hw * 3)?;
             match &self.motion_conf {

@@ -121,6 +121,13 @@ mod tests {
         let iq = 14 * 28 + i;
         assert_eq!(p.motion.as_ref().unwrap()[3 * iq], 0.0);
         assert_eq!(p.depth_conf[0], PlaneModel::LOW_CONF);
+        let mut nan = p.clone();
+        nan.extrinsics[1][0][3] = f64::NAN;
+        let e = nan.validate(&input).unwrap_err();
+        assert!(e.to_string().contains("frame 1"), "{e}");
+        let mut short = p.clone();
+        short.depth.pop();
+        assert!(short.validate(&input).is_err());
         let bad = WindowInput {
             images: vec![0.0; 3],
             ..input
