@@ -7,7 +7,7 @@ mod pyrun;
 
 use dept3r::bag::{replay, ReplayOptions};
 use dept3r::pipeline::test_model::PlaneModel;
-use dept3r::pipeline::EngineConfig;
+use dept3r::pipeline::{EngineConfig, MotionSource, TrackMode};
 use std::path::Path;
 
 const T0: i64 = 1_700_000_000_000_000_000;
@@ -19,20 +19,7 @@ fn make_bag(writer: &str, out: &Path, extra: &[&str]) {
     pyrun::run_python("make_bag.py", &args);
 }
 
-fn opts(window: usize) -> ReplayOptions {
-    ReplayOptions {
-        progress: false,
-        engine: EngineConfig {
-            window,
-            stride: 1,
-            track_step: 7,
-            ..EngineConfig::default()
-        },
-        ..ReplayOptions::default()
-    }
-}
-
-fn replay_and_check(writer: &str, input_name: &str) {
+fn replay_and_check(writer: &str, input_name: &str, over_window: bool) {
     let dir = tempfile::tempdir().unwrap();
     let input = dir.path().join(input_name);
     // Frames 2 and 6 are 16UC1, which the pipeline does not take: they are skipped and counted.
@@ -43,7 +30,27 @@ fn replay_and_check(writer: &str, input_name: &str) {
     );
     let out = dir.path().join("out.mcap");
     let mut model = PlaneModel::new(28);
-    let s = replay(&input, &out, &mut model, &opts(3)).unwrap();
+    let opts = ReplayOptions {
+        progress: false,
+        engine: EngineConfig {
+            window: 3,
+            stride: 1,
+            track_step: 7,
+            track_mode: if over_window {
+                TrackMode::OverWindow
+            } else {
+                TrackMode::Query
+            },
+            motion_source: if over_window {
+                MotionSource::Previous
+            } else {
+                MotionSource::Oldest
+            },
+            ..EngineConfig::default()
+        },
+        ..ReplayOptions::default()
+    };
+    let s = replay(&input, &out, &mut model, &opts).unwrap();
     assert_eq!(s.frames_read, 8, "{s}");
     assert_eq!(s.frames_used, 6, "{s}");
     assert_eq!(s.dropped.get("unsupported encoding 16UC1"), Some(&2), "{s}");
@@ -52,7 +59,8 @@ fn replay_and_check(writer: &str, input_name: &str) {
     assert!(s.truncated.is_none());
     assert_eq!(s.image_topic.as_deref(), Some("/cam/image_raw"));
     assert_eq!(s.info_topic.as_deref(), Some("/cam/camera_info"));
-    assert_eq!(model.calls, 4);
+    // Over the window: one pass per window time.
+    assert_eq!(model.calls, if over_window { 12 } else { 4 });
     // Used frames are 0 1 3 4 5 7; windows of 3 end at frames 3, 4, 5, 7.
     let query: Vec<i64> = [3, 4, 5, 7].iter().map(|i| T0 + i * DT).collect();
     let expect = serde_json::json!({
@@ -66,6 +74,8 @@ fn replay_and_check(writer: &str, input_name: &str) {
         "width": 28,
         "window": 3,
         "has_motion": true,
+        "motion_steps": if over_window { 1 } else { 2 },
+        "track_len": if over_window { 3 } else { 2 },
     });
     let ej = dir.path().join("expect.json");
     std::fs::write(&ej, expect.to_string()).unwrap();
@@ -85,11 +95,16 @@ fn replay_and_check(writer: &str, input_name: &str) {
 #[test]
 fn replay_of_a_rosbags_bag_is_read_by_both_packages() {
     // A rosbag2 directory (metadata.yaml + .mcap); CameraInfo follows each image.
-    replay_and_check("rosbags", "in_rosbags");
+    replay_and_check("rosbags", "in_rosbags", false);
 }
 
 #[test]
 fn replay_of_an_mcap_ros2_bag_is_read_by_both_packages() {
     // A bare zstd .mcap; CameraInfo precedes each image.
-    replay_and_check("mcap", "in.mcap");
+    replay_and_check("mcap", "in.mcap", false);
+}
+
+#[test]
+fn over_window_tracks_and_previous_frame_motion_survive_the_round_trip() {
+    replay_and_check("mcap", "in.mcap", true);
 }

@@ -4,7 +4,8 @@ metadata parsed, every message re-serialized and compared byte for byte with wha
 
 usage: check_output.py OUT.mcap EXPECT.json
 EXPECT: {"stamps": [[sec, nsec], ..], "log_times": [..], "frame_id": .., "world_frame": ..,
-         "namespace": .., "height": H, "width": W, "window": N, "has_motion": bool}
+         "namespace": .., "height": H, "width": W, "window": N, "has_motion": bool,
+         "motion_steps": frames from the motion source to the query, "track_len": positions per track}
 """
 
 import json
@@ -83,7 +84,7 @@ def main():
         check(c.point_step == 28 and len(c.data) == 28 * w * h and (c.height, c.width) == (h, w), "motion size")
         if len(c.data) == 28 * w * h:
             v = np.frombuffer(bytes(c.data), dtype="<f4").reshape(h, w, 7)
-            check(np.allclose(v[1:, :, 3], 0.01 * (exp["window"] - 1), atol=1e-6), "motion dx %s" % v[1, 1, 3])
+            check(np.allclose(v[1:, :, 3], 0.01 * exp["motion_steps"], atol=1e-6), "motion dx %s" % v[1, 1, 3])
     for m in by_topic.get(ns + "/depth", []):
         d = m.ros_msg
         check(d.encoding == "32FC1" and d.step == 4 * w and len(d.data) == 4 * w * h and d.is_bigendian == 0,
@@ -112,7 +113,11 @@ def main():
         tr = m.ros_msg.tracks
         check(len(tr) > 0, "no tracks")
         for t in tr:
-            check(len(t.positions) == len(t.stamps) == len(t.confidences) >= 1, "track lengths")
+            check(len(t.positions) == len(t.stamps) == len(t.confidences) == exp["track_len"],
+                  "track lengths %d %d %d" % (len(t.positions), len(t.stamps), len(t.confidences)))
+            dx = [p.x - t.positions[0].x for p in t.positions]
+            check(np.allclose(dx, [0.01 * k * (exp["window"] - 1) / max(exp["track_len"] - 1, 1)
+                                   for k in range(exp["track_len"])], atol=1e-6), "track motion %s" % dx)
 
     # --- rosbags
     from rosbags.highlevel import AnyReader
