@@ -3,6 +3,7 @@
 
 mod bench;
 mod infer;
+mod replay;
 
 use clap::{Parser, Subcommand};
 
@@ -23,6 +24,8 @@ enum Command {
     Infer(infer::Args),
     /// Time one forward pass and report peak memory (README performance table).
     Bench(bench::Args),
+    /// Run the pipeline over a ROS 2 MCAP bag and write the outputs to a new bag.
+    Replay(replay::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -37,5 +40,6 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Infer(a) => infer::run(a),
         Command::Bench(a) => bench::run(a),
+        Command::Replay(args) => replay::run(args),
     }
 }
