@@ -3,6 +3,8 @@
 
 use clap::{Parser, Subcommand};
 
+mod synth;
+
 #[derive(Parser)]
 #[command(
     name = "dept3r",
@@ -15,7 +17,10 @@ struct Cli {
 }
 
 #[derive(Subcommand)]
-enum Command {}
+enum Command {
+    /// Render a synthetic dynamic sequence with exact ground truth.
+    Synth(synth::Args),
+}
 
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
@@ -26,5 +31,7 @@ fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
-    match cli.command {}
+    match cli.command {
+        Command::Synth(a) => synth::run(a),
+    }
 }
