@@ -1,1 +1,18 @@
-//! Datasets and evaluation.
+//! Datasets and evaluation: the paper's tables (3D tracking and reconstruction, APD/EPE with
+//! global median scaling) for any [`Predictor`], on synthetic sequences or on TAPVid-3D,
+//! TUM RGB-D and PointOdyssey files.
+
+pub mod data;
+pub mod npz;
+pub mod pointodyssey;
+pub mod predictor;
+pub mod protocol;
+pub mod spec;
+pub mod synth;
+pub mod tapvid3d;
+pub mod tum;
+
+pub use data::{DensePoints, EvalSequence, GtTracks};
+pub use predictor::{OraclePredictor, Predictor, SequenceInput, SequencePrediction};
+pub use protocol::{evaluate_sequence, EvalReport, Row, SequenceReport};
+pub use spec::{DataSpec, LoadOptions};

@@ -3,6 +3,7 @@
 
 use clap::{Parser, Subcommand};
 
+mod eval;
 mod synth;
 
 #[derive(Parser)]
@@ -20,6 +21,8 @@ struct Cli {
 enum Command {
     /// Render a synthetic dynamic sequence with exact ground truth.
     Synth(synth::Args),
+    /// Evaluate a model: 3D tracking and reconstruction tables (APD, EPE) with baselines.
+    Eval(eval::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -33,5 +36,6 @@ fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Command::Synth(a) => synth::run(a),
+        Command::Eval(a) => eval::run(a),
     }
 }

@@ -1,0 +1,132 @@
+//! `dept3r eval`: the paper's tables (3D tracking, reconstruction) with the static baseline.
+
+use anyhow::Context;
+use dept3r::eval::{
+    evaluate_sequence, DataSpec, EvalReport, LoadOptions, OraclePredictor, Predictor,
+};
+use dept3r::synth::{Preset, SynthConfig};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+
+/// What produces the predictions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum PredictorKind {
+    /// The network loaded from --weights.
+    Model,
+    /// Ground truth (optionally scaled and noisy): checks the protocol, scores APD ~ 100.
+    Oracle,
+    /// Ground-truth point maps without a motion head, like a plain VGGT checkpoint.
+    OracleNoMotion,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Checkpoint (safetensors) for --predictor model.
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// Model configuration (JSON) beside the checkpoint.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// synth:N[:seed] | tapvid3d:DIR | tum:DIR | pointodyssey:DIR
+    #[arg(long)]
+    pub data: DataSpec,
+    #[arg(long, value_enum, default_value_t = PredictorKind::Model)]
+    pub predictor: PredictorKind,
+    /// Frames per sequence (the model runs once per frame for tracking).
+    #[arg(long, default_value_t = 8)]
+    pub frames: usize,
+    /// Take every n-th frame of real datasets.
+    #[arg(long, default_value_t = 1)]
+    pub stride: usize,
+    /// Model-input width for real datasets (height: same aspect, multiple of 14).
+    #[arg(long, default_value_t = 224)]
+    pub width: usize,
+    /// Size of synthetic sequences, WxH.
+    #[arg(long, default_value = "224x168", value_parser = crate::synth::parse_size)]
+    pub size: (usize, usize),
+    /// Scene family of synthetic sequences.
+    #[arg(long, value_enum, default_value_t = Preset::Default)]
+    pub preset: Preset,
+    /// Global scale the oracle multiplies its output by (the metrics must not care).
+    #[arg(long, default_value_t = 1.0)]
+    pub oracle_scale: f32,
+    /// Uniform noise (+- metres per coordinate) the oracle adds to its point maps.
+    #[arg(long, default_value_t = 0.0)]
+    pub oracle_noise: f32,
+    /// Print the tables as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+// ---------------------------------------------------------------------------------------------
+// MODEL WIRING POINT: the model owner replaces this body with the real loader after merging
+// (build the DePT3R/VGGT network from `weights` and `config`, wrap it in a `Predictor`).
+// ---------------------------------------------------------------------------------------------
+/// Loads the network as a [`Predictor`].
+fn load_predictor(weights: &Path, config: Option<&Path>) -> anyhow::Result<Box<dyn Predictor>> {
+    let _ = (weights, config);
+    anyhow::bail!("model loading not wired yet")
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    anyhow::ensure!(args.frames >= 1, "--frames must be at least 1");
+    anyhow::ensure!(args.width >= 14, "--width must be at least 14");
+    let model = match args.predictor {
+        PredictorKind::Model => {
+            let w = args
+                .weights
+                .as_deref()
+                .context("--weights is required with --predictor model")?;
+            Some(load_predictor(w, args.config.as_deref())?)
+        }
+        _ => None,
+    };
+    let opts = LoadOptions {
+        frames: args.frames,
+        stride: args.stride,
+        width: args.width,
+        synth: SynthConfig {
+            width: args.size.0,
+            height: args.size.1,
+            preset: args.preset,
+            ..Default::default()
+        },
+    };
+    let list = args.data.list()?;
+    let bar = ProgressBar::new(list.len() as u64);
+    if !std::io::stderr().is_terminal() {
+        bar.set_draw_target(ProgressDrawTarget::hidden());
+    }
+    bar.set_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} sequences, {elapsed} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let mut reports = Vec::with_capacity(list.len());
+    for (i, r) in list.iter().enumerate() {
+        let seq = r.load(&opts)?;
+        bar.set_message(seq.name.clone());
+        let report = match &model {
+            Some(m) => evaluate_sequence(m.as_ref(), &seq)?,
+            None => {
+                let o = OraclePredictor::new(&seq, args.oracle_scale, args.oracle_noise, i as u64);
+                let o = if args.predictor == PredictorKind::OracleNoMotion {
+                    o.without_motion()
+                } else {
+                    o
+                };
+                evaluate_sequence(&o, &seq)?
+            }
+        };
+        reports.push(report);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let report = EvalReport::from_sequences(reports);
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report.to_json())?);
+    } else {
+        print!("{}", report.to_table());
+    }
+    Ok(())
+}
