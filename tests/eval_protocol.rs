@@ -1,0 +1,133 @@
+//! The evaluation protocol with reference predictors on synthetic sequences.
+
+use dept3r::eval::synth::from_synth;
+use dept3r::eval::{
+    evaluate_sequence, EvalReport, EvalSequence, OraclePredictor, Predictor, SequenceInput,
+    SequencePrediction,
+};
+use dept3r::synth::{Preset, Sequence, SynthConfig};
+
+fn seq(seed: u64, preset: Preset, frames: usize) -> EvalSequence {
+    let s = Sequence::render(&SynthConfig {
+        seed,
+        preset,
+        frames,
+        width: 56,
+        height: 42,
+        ..Default::default()
+    })
+    .unwrap();
+    from_synth(&s, format!("test-{seed}"))
+}
+
+#[test]
+fn oracle_scores_100_at_any_global_scale_and_static_does_not() {
+    let s = seq(100, Preset::Default, 6);
+    for scale in [1.0f32, 0.01, 37.0] {
+        let r = evaluate_sequence(&OraclePredictor::new(&s, scale, 0.0, 0), &s).unwrap();
+        let tm = r.tracking_model.unwrap();
+        assert!(tm.apd > 99.999 && tm.epe < 1e-4, "scale {scale}: {tm:?}");
+        assert!(
+            (tm.scale * scale as f64 - 1.0).abs() < 1e-4,
+            "median scale undoes {scale}"
+        );
+        let rec = r.reconstruction_model.unwrap();
+        assert!(rec.apd > 99.999 && rec.epe < 1e-4);
+        let st = r.tracking_static.unwrap();
+        assert!(
+            st.apd < 97.0 && st.epe > 0.01,
+            "the scene must move: {st:?}"
+        );
+        assert_eq!(st.count, tm.count);
+    }
+}
+
+#[test]
+fn noise_lowers_apd_and_raises_epe_by_about_its_size() {
+    let s = seq(101, Preset::Default, 4);
+    let r = evaluate_sequence(&OraclePredictor::new(&s, 2.0, 0.2, 9), &s).unwrap();
+    let rec = r.reconstruction_model.unwrap();
+    // Uniform +-0.2 per axis: mean norm about 0.2; some points beyond 0.1 and 0.3.
+    assert!(rec.epe > 0.1 && rec.epe < 0.3, "{rec:?}");
+    assert!(rec.apd < 90.0 && rec.apd > 40.0, "{rec:?}");
+}
+
+#[test]
+fn frozen_scenes_make_the_static_baseline_exact() {
+    // Only the camera moves: in frame-0 camera coordinates nothing moves.
+    let s = seq(102, Preset::Frozen, 5);
+    let r = evaluate_sequence(&OraclePredictor::new(&s, 1.0, 0.0, 0), &s).unwrap();
+    let sg = r.tracking_static_gt.unwrap();
+    assert!(sg.apd > 99.999 && sg.epe < 1e-4, "{sg:?}");
+}
+
+#[test]
+fn a_checkpoint_without_motion_gets_reconstruction_and_static_rows_only() {
+    let s = seq(103, Preset::Default, 3);
+    let o = OraclePredictor::new(&s, 1.0, 0.0, 0).without_motion();
+    assert!(!o.has_motion());
+    let r = evaluate_sequence(&o, &s).unwrap();
+    assert!(r.tracking_model.is_none() && r.tracking_model_per_trajectory.is_none());
+    assert!(r.tracking_static.is_some() && r.reconstruction_model.is_some());
+    let report = EvalReport::from_sequences(vec![r]);
+    let j = report.to_json();
+    assert_eq!(j["sequences"], 1);
+    assert!(j["tracking"].get("model").is_none());
+    assert!(j["tracking"]["static"]["apd"].is_number());
+    assert!(j["reconstruction"]["model"]["epe"].is_number());
+    let table = report.to_table();
+    assert!(table.contains("static (motion = 0)") && table.contains("no model tracking row"));
+}
+
+#[test]
+fn rows_average_over_sequences() {
+    let a = seq(104, Preset::Default, 3);
+    let b = seq(105, Preset::Busy, 3);
+    let ra = evaluate_sequence(&OraclePredictor::new(&a, 1.0, 0.0, 0), &a).unwrap();
+    let rb = evaluate_sequence(&OraclePredictor::new(&b, 1.0, 0.0, 0), &b).unwrap();
+    let (sa, sb) = (ra.tracking_static.unwrap(), rb.tracking_static.unwrap());
+    let rep = EvalReport::from_sequences(vec![ra, rb]);
+    let row = rep.tracking_static.unwrap();
+    assert!((row.apd - (sa.apd + sb.apd) / 2.0).abs() < 1e-9);
+    assert_eq!(row.sequences, 2);
+    assert_eq!(row.points, sa.count + sb.count);
+}
+
+/// Returns buffers of the wrong size.
+struct Broken;
+
+impl Predictor for Broken {
+    fn predict(&self, _: &SequenceInput) -> anyhow::Result<SequencePrediction> {
+        Ok(SequencePrediction {
+            world_points: vec![0.0; 7],
+            ..Default::default()
+        })
+    }
+    fn has_motion(&self) -> bool {
+        true
+    }
+}
+
+/// Passes the query through so the test can check the protocol's calls.
+struct Recorder(std::sync::Mutex<Vec<usize>>, OraclePredictor);
+
+impl Predictor for Recorder {
+    fn predict(&self, input: &SequenceInput) -> anyhow::Result<SequencePrediction> {
+        self.0.lock().unwrap().push(input.query);
+        assert!(input.intrinsics.is_some());
+        self.1.predict(input)
+    }
+    fn has_motion(&self) -> bool {
+        true
+    }
+}
+
+#[test]
+fn bad_predictions_are_errors_and_each_query_runs_once() {
+    let s = seq(106, Preset::Default, 4);
+    let e = evaluate_sequence(&Broken, &s).unwrap_err();
+    assert!(format!("{e:#}").contains("point values"), "{e:#}");
+    let rec = Recorder(Default::default(), OraclePredictor::new(&s, 1.0, 0.0, 0));
+    evaluate_sequence(&rec, &s).unwrap();
+    assert_eq!(*rec.0.lock().unwrap(), vec![0, 1, 2, 3]);
+}
