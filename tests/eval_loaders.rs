@@ -113,7 +113,7 @@ fn tapvid3d_reads_tracks_video_and_intrinsics() {
     // Track 0 at frame 0: (-0.1, 0, 2) -> u = 20 * -0.05 + 14 = 13, v = 14.
     assert!((t.pixels[0][0] - 13.0).abs() < 1e-5 && (t.pixels[0][1] - 14.0).abs() < 1e-5);
     assert_eq!(t.positions[2 * 3 + 1], [0.0, 0.1, 2.2]);
-    assert_eq!(t.visible[3 + 1], false);
+    assert!(!t.visible[3 + 1]);
     assert!(seq.points.is_none());
     assert!((seq.images[0] - 128.0 / 255.0).abs() < 1e-6);
     // The whole protocol runs on it; the oracle is exact.
@@ -238,7 +238,7 @@ fn tum_associates_frames_unprojects_depth_and_applies_poses() {
     assert!((a[2] - 2.0).abs() < 1e-6 && (b[2] - 2.0).abs() < 1e-6);
     assert!((b[0] - a[0] - 0.2).abs() < 1e-5, "{a:?} {b:?}");
     // Colour is resized, not garbled.
-    assert!((seq.images[hw * 1 + 5] - 200.0 / 255.0).abs() < 1e-3);
+    assert!((seq.images[hw + 5] - 200.0 / 255.0).abs() < 1e-3);
     assert!(seq.tracks.is_none());
     let named = root.path().join("rgbd_dataset_freiburg1_xyz");
     assert_eq!(

@@ -149,29 +149,6 @@ pub fn push_image_chw(img: &image::RgbImage, nw: usize, nh: usize, out: &mut Vec
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn model_size_keeps_aspect_in_multiples_of_14() {
-        assert_eq!(model_size(640, 480, 224), (224, 168));
-        assert_eq!(model_size(960, 540, 518), (518, 294));
-    }
-
-    #[test]
-    fn resized_intrinsics_map_pixel_centres() {
-        // A point at source pixel centre u projects to (u + 0.5) * s - 0.5 after a 2x downscale.
-        let k = Matrix3::new(100.0, 0.0, 63.5, 0.0, 100.0, 47.5, 0.0, 0.0, 1.0);
-        let k2 = scale_intrinsics(&k, 128, 96, 64, 48);
-        assert!((k2[(0, 2)] - 31.5).abs() < 1e-12 && (k2[(1, 2)] - 23.5).abs() < 1e-12);
-        assert!((k2[(0, 0)] - 50.0).abs() < 1e-12);
-        assert_eq!(nearest_source(0, 128, 64), 1);
-        assert_eq!(nearest_source(63, 128, 64), 127);
-        assert_eq!(nearest_source(5, 10, 10), 5);
-    }
-}
-
 /// Reads an image file as RGB, naming the file in the error.
 pub fn read_rgb(path: &std::path::Path) -> anyhow::Result<image::RgbImage> {
     let img = image::open(path)
@@ -214,4 +191,27 @@ pub fn list_images(dir: &std::path::Path) -> anyhow::Result<Vec<std::path::PathB
 /// Frame indices `0, stride, 2 stride, ...`, at most `frames` of them below `available`.
 pub fn pick_frames(available: usize, frames: usize, stride: usize) -> Vec<usize> {
     (0..available).step_by(stride.max(1)).take(frames).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn model_size_keeps_aspect_in_multiples_of_14() {
+        assert_eq!(model_size(640, 480, 224), (224, 168));
+        assert_eq!(model_size(960, 540, 518), (518, 294));
+    }
+
+    #[test]
+    fn resized_intrinsics_map_pixel_centres() {
+        // A point at source pixel centre u projects to (u + 0.5) * s - 0.5 after a 2x downscale.
+        let k = Matrix3::new(100.0, 0.0, 63.5, 0.0, 100.0, 47.5, 0.0, 0.0, 1.0);
+        let k2 = scale_intrinsics(&k, 128, 96, 64, 48);
+        assert!((k2[(0, 2)] - 31.5).abs() < 1e-12 && (k2[(1, 2)] - 23.5).abs() < 1e-12);
+        assert!((k2[(0, 0)] - 50.0).abs() < 1e-12);
+        assert_eq!(nearest_source(0, 128, 64), 1);
+        assert_eq!(nearest_source(63, 128, 64), 127);
+        assert_eq!(nearest_source(5, 10, 10), 5);
+    }
 }

@@ -134,6 +134,6 @@ mod tests {
         assert!((fit.translation - truth.translation).norm() < 1e-9);
         assert!(fit.rotation.determinant() > 0.0);
         assert!(umeyama_sim3(&src[..2], &dst[..2]).is_none());
-        assert!(umeyama_sim3(&vec![src[0]; 5], &dst[..5]).is_none());
+        assert!(umeyama_sim3(&[src[0]; 5], &dst[..5]).is_none());
     }
 }

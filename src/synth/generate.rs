@@ -136,10 +136,16 @@ pub fn build_scene(cfg: &SynthConfig) -> anyhow::Result<Scene> {
         rng.gen_range(-0.03..0.06),
     );
     let sway = Vector3::new(rng.gen_range(0.1..0.3), rng.gen_range(0.02..0.1), 0.1);
-    let (w_c, ph_c) = (rng.gen_range(0.2..0.5), rng.gen_range(0.0..6.28));
+    let (w_c, ph_c) = (
+        rng.gen_range(0.2..0.5),
+        rng.gen_range(0.0..std::f64::consts::TAU),
+    );
     let target0 = Vector3::new(rng.gen_range(-0.5..0.5), rng.gen_range(-0.2..0.3), 4.5);
     let target_sway = Vector3::new(rng.gen_range(0.3..0.8), rng.gen_range(0.05..0.2), 0.0);
-    let (w_t, ph_t) = (rng.gen_range(0.15..0.4), rng.gen_range(0.0..6.28));
+    let (w_t, ph_t) = (
+        rng.gen_range(0.15..0.4),
+        rng.gen_range(0.0..std::f64::consts::TAU),
+    );
     let roll_amp = rng.gen_range(0.0..0.06);
     let mut centers = Vec::with_capacity(cfg.frames);
     let mut rotations = Vec::with_capacity(cfg.frames);
@@ -215,12 +221,13 @@ pub fn build_scene(cfg: &SynthConfig) -> anyhow::Result<Scene> {
             rng.gen_range(0.0..0.2),
         );
         let sway_freq = rng.gen_range(0.3..0.9);
-        let sway_phase = rng.gen_range(0.0..6.28);
-        let rot0 = Rotation3::from_axis_angle(&unit(&mut rng), rng.gen_range(0.0..3.14));
+        let sway_phase = rng.gen_range(0.0..std::f64::consts::TAU);
+        let rot0 =
+            Rotation3::from_axis_angle(&unit(&mut rng), rng.gen_range(0.0..std::f64::consts::PI));
         let spin_axis = unit(&mut rng);
         let spin_rate = sign(&mut rng) * rng.gen_range(0.05..0.2) * speed;
         let pulse_freq = rng.gen_range(0.4..0.9);
-        let pulse_phase = rng.gen_range(0.0..6.28);
+        let pulse_phase = rng.gen_range(0.0..std::f64::consts::TAU);
         let tex = texture(&mut rng, half.mean());
         let mut obj = Object {
             shape,

@@ -53,6 +53,9 @@ fn to3(v: &Vector3<f64>) -> [f32; 3] {
 /// Relative tolerance on the ray parameter when deciding that nothing lies in front of a point.
 const VISIBILITY_TOL: f64 = 1e-6;
 
+/// One shaded pixel: r, g, b, depth, world point, object id, surface.
+type Pixel = (u8, u8, u8, f32, [f32; 3], u8, SurfaceRef);
+
 impl Scene {
     /// Renders frame `k`.
     pub fn render_frame(&self, k: usize) -> Frame {
@@ -62,7 +65,7 @@ impl Scene {
         let rot = self.camera.rotations[k];
         let o = self.camera.centers[k];
         let t = k as f64;
-        let rows: Vec<Vec<(u8, u8, u8, f32, [f32; 3], u8, SurfaceRef)>> = (0..h)
+        let rows: Vec<Vec<Pixel>> = (0..h)
             .into_par_iter()
             .map(|v| {
                 (0..w)
