@@ -222,3 +222,36 @@ fn object_counts_sizes_and_textures() {
     })
     .is_err());
 }
+
+#[test]
+fn normalised_ground_truth_has_unit_mean_distance_and_stays_consistent() {
+    let seq = render(6, Preset::Default);
+    let n = seq.normalization().unwrap();
+    let (h, w) = (seq.height(), seq.width());
+    let mut sum = 0.0f64;
+    let mut count = 0usize;
+    for f in &seq.frames {
+        for p in &f.points {
+            sum += v(&n.point(p)).norm();
+            count += 1;
+        }
+    }
+    assert!((sum / count as f64 - 1.0).abs() < 1e-4);
+    // Normalised depth unprojects with normalised extrinsics to the normalised points, and
+    // normalised P + M is the normalised position at the query time.
+    let k = 3;
+    let f = &seq.frames[k];
+    let nd: Vec<f32> = f.depth.iter().map(|d| n.depth(*d)).collect();
+    let e = n.extrinsic(&seq.extrinsics()[k]);
+    let u = unproject_depth(&nd, h, w, &e, &seq.intrinsics()[k]).unwrap();
+    let m = seq.motion_map(k, 0);
+    for i in (0..f.points.len()).step_by(97) {
+        assert!((v(&u.points[i]) - v(&n.point(&f.points[i]))).norm() < 1e-4);
+        let moved = v(&n.point(&f.points[i])) + v(&n.vector(&m.motion[i]));
+        let truth = seq.scene.position(&f.surfaces[i], 0.0);
+        let truth = v(&n.point(&[truth.x as f32, truth.y as f32, truth.z as f32]));
+        assert!((moved - truth).norm() < 1e-4);
+    }
+    let e0 = n.extrinsic(&seq.extrinsics()[0]);
+    assert!(e0.column(3).norm() < 1e-9);
+}

@@ -84,6 +84,11 @@ pub fn load(path: &Path, opts: &LoadOptions) -> anyhow::Result<EvalSequence> {
         let v = npz.u8("video", &[4])?;
         anyhow::ensure!(v.shape[3] == 3, "{name}: video must be [T, H, W, 3] RGB");
         let (h, w) = (v.shape[1], v.shape[2]);
+        anyhow::ensure!(
+            h > 0 && w > 0,
+            "{name}: video frames are empty ({:?})",
+            v.shape
+        );
         v.data
             .chunks(h * w * 3)
             .map(|c| image::RgbImage::from_raw(w as u32, h as u32, c.to_vec()))

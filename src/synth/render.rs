@@ -201,6 +201,27 @@ impl Sequence {
         vec![self.scene.intrinsics; self.len()]
     }
 
+    /// The ground-truth normalisation of dept3r_additions.md §2 for this sequence (frame 0's
+    /// camera as the origin, mean distance of all frames' points = 1): training targets are
+    /// `norm.point`, `norm.vector` (motion), `norm.depth` and `norm.extrinsic` of the GT here.
+    pub fn normalization(&self) -> anyhow::Result<crate::geometry::GtNormalization> {
+        let points: Vec<[f32; 3]> = self
+            .frames
+            .iter()
+            .flat_map(|f| f.points.iter().copied())
+            .collect();
+        let valid: Vec<bool> = self
+            .frames
+            .iter()
+            .flat_map(|f| f.depth.iter().map(|d| *d > crate::geometry::DEPTH_EPS))
+            .collect();
+        Ok(crate::geometry::GtNormalization::fit(
+            &self.extrinsics()[0],
+            &points,
+            &valid,
+        )?)
+    }
+
     /// `M_{t->q}` for every pixel of frame `t`, and visibility of those points in frame `q`.
     pub fn motion_map(&self, t: usize, q: usize) -> MotionMap {
         let frame = &self.frames[t];
