@@ -131,3 +131,57 @@ fn bad_predictions_are_errors_and_each_query_runs_once() {
     evaluate_sequence(&rec, &s).unwrap();
     assert_eq!(*rec.0.lock().unwrap(), vec![0, 1, 2, 3]);
 }
+
+/// Returns ground-truth depth and cameras (relative to frame 0, at 2x scale) and point maps.
+struct DepthRoute {
+    depth: Vec<f32>,
+    extrinsics: Vec<nalgebra::Matrix3x4<f64>>,
+    intrinsics: Vec<nalgebra::Matrix3<f64>>,
+    oracle: OraclePredictor,
+}
+
+impl Predictor for DepthRoute {
+    fn predict(&self, input: &SequenceInput) -> anyhow::Result<SequencePrediction> {
+        let mut p = self.oracle.predict(input)?;
+        p.depth = Some(self.depth.clone());
+        p.extrinsics = Some(self.extrinsics.clone());
+        p.intrinsics = Some(self.intrinsics.clone());
+        Ok(p)
+    }
+    fn has_motion(&self) -> bool {
+        false
+    }
+}
+
+#[test]
+fn the_depth_unprojection_route_is_scored_in_frame_0_coordinates() {
+    let s = Sequence::render(&SynthConfig {
+        seed: 107,
+        frames: 3,
+        width: 56,
+        height: 42,
+        ..Default::default()
+    })
+    .unwrap();
+    let e = from_synth(&s, "depth".into());
+    let scale = 2.0;
+    let mut extrinsics = dept3r::geometry::relative_to_first(&s.extrinsics());
+    for x in &mut extrinsics {
+        let t = x.column(3) * scale;
+        x.set_column(3, &t);
+    }
+    let pred = DepthRoute {
+        depth: s
+            .frames
+            .iter()
+            .flat_map(|f| f.depth.iter().map(|d| d * scale as f32))
+            .collect(),
+        extrinsics,
+        intrinsics: s.intrinsics(),
+        oracle: OraclePredictor::new(&e, 1.0, 0.0, 0),
+    };
+    let r = evaluate_sequence(&pred, &e).unwrap();
+    let d = r.reconstruction_depth.unwrap();
+    assert!(d.apd > 99.999 && d.epe < 1e-3, "{d:?}");
+    assert!((d.scale - 0.5).abs() < 1e-4);
+}
