@@ -255,3 +255,22 @@ fn normalised_ground_truth_has_unit_mean_distance_and_stays_consistent() {
     let e0 = n.extrinsic(&seq.extrinsics()[0]);
     assert!(e0.column(3).norm() < 1e-9);
 }
+
+#[test]
+fn long_sequences_keep_the_camera_inside_the_room() {
+    let seq = Sequence::render(&SynthConfig {
+        seed: 9,
+        frames: 120,
+        width: 14,
+        height: 14,
+        ..Default::default()
+    })
+    .unwrap();
+    let room = &seq.scene.room;
+    for c in &seq.scene.camera.centers {
+        for i in 0..3 {
+            assert!(c[i] > room.min[i] && c[i] < room.max[i]);
+        }
+    }
+    assert!(seq.frames.iter().all(|f| f.depth.iter().all(|d| *d > 0.0)));
+}

@@ -163,6 +163,9 @@ pub fn build_scene(cfg: &SynthConfig) -> anyhow::Result<Scene> {
             + drift * t
             + Vector3::new(sway.x * s, sway.y * (1.3 * w_c * t).sin(), sway.z * s)
             + jitter_c;
+        // Long sequences would drift out of the room: keep the centre 0.3 m inside the walls
+        // (rays are cast from inside the room only).
+        let c = Vector3::from_fn(|i, _| c[i].clamp(room.min[i] + 0.3, room.max[i] - 0.3));
         let target = target0 + target_sway * (w_t * t + ph_t).sin();
         let r = look_at(&c, &target, roll_amp * (0.5 * t).sin());
         centers.push(c);
