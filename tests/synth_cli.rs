@@ -109,3 +109,70 @@ fn synth_rejects_bad_arguments_without_panicking() {
         assert!(!err.contains("panicked"), "{err}");
     }
 }
+
+#[test]
+fn sequence_folders_read_back_and_evaluate() {
+    use dept3r::eval::spec::SequenceRef;
+    use dept3r::synth::{read_sequence, write_sequence, Sequence, SynthConfig, WriteOptions};
+    let dir = tempfile::tempdir().unwrap();
+    let seq = Sequence::render(&SynthConfig {
+        seed: 8,
+        frames: 3,
+        width: 42,
+        height: 28,
+        ..Default::default()
+    })
+    .unwrap();
+    let out = dir.path().join("a");
+    write_sequence(
+        &seq,
+        &out,
+        &WriteOptions {
+            query: 2,
+            track_stride: 4,
+        },
+    )
+    .unwrap();
+    let f = read_sequence(&out).unwrap();
+    assert_eq!((f.frames, f.width, f.height, f.query), (3, 42, 28, 2));
+    assert_eq!(f.rgb[1].as_raw(), &seq.frames[1].rgb);
+    assert_eq!(f.world_points[..42 * 28], seq.frames[0].points[..]);
+    // JSON keeps the cameras to within an ulp or so (serde_json's float parsing).
+    for (a, b) in f.extrinsics.iter().zip(seq.extrinsics()) {
+        assert!((a - b).norm() < 1e-12);
+    }
+    assert_eq!(f.track_uv.len(), 10 * 7);
+
+    // Evaluation through synthdir: (DIR holding sequence folders).
+    let list = dept3r::eval::DataSpec::SynthDir(dir.path().to_owned())
+        .list()
+        .unwrap();
+    assert_eq!(list.len(), 1);
+    let e = SequenceRef::SynthDir(out.clone())
+        .load(&Default::default())
+        .unwrap();
+    let r =
+        dept3r::eval::evaluate_sequence(&dept3r::eval::OraclePredictor::new(&e, 1.0, 0.0, 0), &e)
+            .unwrap();
+    assert!(r.tracking_model.unwrap().apd > 99.999);
+    assert_eq!(r.tracking_static.unwrap().count, 3 * 70);
+
+    // Broken files are named.
+    std::fs::write(out.join("cameras.json"), "{ not json").unwrap();
+    let err = format!("{:#}", read_sequence(&out).unwrap_err());
+    assert!(
+        err.contains("cameras.json") && err.contains("JSON"),
+        "{err}"
+    );
+    let out2 = dir.path().join("b");
+    write_sequence(&seq, &out2, &WriteOptions::default()).unwrap();
+    let gt = out2.join("gt.safetensors");
+    let bytes = std::fs::read(&gt).unwrap();
+    std::fs::write(&gt, &bytes[..bytes.len() / 2]).unwrap();
+    let err = format!("{:#}", read_sequence(&out2).unwrap_err());
+    assert!(err.contains("gt.safetensors"), "{err}");
+    std::fs::remove_file(out2.join("rgb/00001.png")).unwrap();
+    std::fs::write(&gt, &bytes).unwrap();
+    let err = format!("{:#}", read_sequence(&out2).unwrap_err());
+    assert!(err.contains("00001.png"), "{err}");
+}

@@ -15,6 +15,8 @@ pub enum DataSpec {
     Tum(PathBuf),
     /// `pointodyssey:DIR`: one PointOdyssey sequence folder.
     PointOdyssey(PathBuf),
+    /// `synthdir:DIR`: folders written by `dept3r synth` (DIR or its subfolders).
+    SynthDir(PathBuf),
 }
 
 /// How to cut and size the sequences.
@@ -47,7 +49,7 @@ impl std::str::FromStr for DataSpec {
     fn from_str(s: &str) -> Result<Self, String> {
         let (kind, rest) = s
             .split_once(':')
-            .ok_or_else(|| format!("expected KIND:ARG (synth:N[:seed], tapvid3d:DIR, tum:DIR, pointodyssey:DIR), got {s:?}"))?;
+            .ok_or_else(|| format!("expected KIND:ARG (synth:N[:seed], synthdir:DIR, tapvid3d:DIR, tum:DIR, pointodyssey:DIR), got {s:?}"))?;
         let path = || {
             if rest.is_empty() {
                 Err(format!("{kind}: a path is required"))
@@ -76,8 +78,9 @@ impl std::str::FromStr for DataSpec {
             "tapvid3d" => Ok(Self::TapVid3d(path()?)),
             "tum" => Ok(Self::Tum(path()?)),
             "pointodyssey" => Ok(Self::PointOdyssey(path()?)),
+            "synthdir" => Ok(Self::SynthDir(path()?)),
             other => Err(format!(
-                "unknown dataset kind {other:?} (synth, tapvid3d, tum, pointodyssey)"
+                "unknown dataset kind {other:?} (synth, synthdir, tapvid3d, tum, pointodyssey)"
             )),
         }
     }
@@ -90,6 +93,7 @@ pub enum SequenceRef {
     TapVid3d(PathBuf),
     Tum(PathBuf),
     PointOdyssey(PathBuf),
+    SynthDir(PathBuf),
 }
 
 impl DataSpec {
@@ -105,6 +109,10 @@ impl DataSpec {
                 .collect(),
             DataSpec::Tum(p) => vec![SequenceRef::Tum(p.clone())],
             DataSpec::PointOdyssey(p) => vec![SequenceRef::PointOdyssey(p.clone())],
+            DataSpec::SynthDir(p) => super::synth::list_dirs(p)?
+                .into_iter()
+                .map(SequenceRef::SynthDir)
+                .collect(),
         })
     }
 }
@@ -122,6 +130,7 @@ impl SequenceRef {
             SequenceRef::TapVid3d(p) => super::tapvid3d::load(p, opts)?,
             SequenceRef::Tum(p) => super::tum::load(p, opts)?,
             SequenceRef::PointOdyssey(p) => super::pointodyssey::load(p, opts)?,
+            SequenceRef::SynthDir(p) => super::synth::load_dir(p, opts.frames)?,
         };
         seq.check()?;
         Ok(seq)

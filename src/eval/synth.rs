@@ -67,3 +67,66 @@ pub fn load(seed: u64, index: usize, base: &SynthConfig) -> anyhow::Result<EvalS
     let seq = Sequence::render(&cfg)?;
     Ok(from_synth(&seq, format!("synth-{}", cfg.seed)))
 }
+
+/// A folder written by `dept3r synth` (`synthdir:DIR`): dense point maps and the sparse
+/// tracks of the file (frames and size as written; `--frames` keeps the first ones).
+pub fn load_dir(dir: &std::path::Path, max_frames: usize) -> anyhow::Result<EvalSequence> {
+    let f = crate::synth::read_sequence(dir)?;
+    let s = f.frames.min(max_frames.max(1));
+    let (h, w) = (f.height, f.width);
+    let hw = h * w;
+    let e0 = f.extrinsics[0];
+    let to_cam0 = |p: &[f32; 3]| -> [f32; 3] {
+        let c = cam_from_world(&e0, &Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64));
+        [c.x as f32, c.y as f32, c.z as f32]
+    };
+    let mut images = Vec::with_capacity(s * 3 * hw);
+    for img in &f.rgb[..s] {
+        super::data::push_image_chw(img, w, h, &mut images);
+    }
+    let n = f.track_uv.len();
+    Ok(EvalSequence {
+        name: dir.display().to_string(),
+        frames: s,
+        height: h,
+        width: w,
+        images,
+        intrinsics: Some(f.intrinsics[..s].to_vec()),
+        points: Some(DensePoints {
+            points: f.world_points[..s * hw].iter().map(to_cam0).collect(),
+            valid: f.depth[..s * hw].iter().map(|d| *d > 0.0).collect(),
+        }),
+        tracks: Some(GtTracks {
+            count: n,
+            pixels: f
+                .track_uv
+                .iter()
+                .map(|p| [p[0] as f64, p[1] as f64])
+                .collect(),
+            positions: f.tracks_xyz[..s * n].iter().map(to_cam0).collect(),
+            valid: vec![true; s * n],
+            visible: f.tracks_visible[..s * n].to_vec(),
+        }),
+    })
+}
+
+/// Sequence folders of `synthdir:DIR`: DIR itself if it holds `cameras.json`, else its
+/// subfolders that do, sorted.
+pub fn list_dirs(dir: &std::path::Path) -> anyhow::Result<Vec<std::path::PathBuf>> {
+    if dir.join("cameras.json").is_file() {
+        return Ok(vec![dir.to_owned()]);
+    }
+    let rd = std::fs::read_dir(dir)
+        .map_err(|e| anyhow::anyhow!("{}: cannot list the folder: {e}", dir.display()))?;
+    let mut v: Vec<_> = rd
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.join("cameras.json").is_file())
+        .collect();
+    v.sort();
+    anyhow::ensure!(
+        !v.is_empty(),
+        "{}: no sequence folder (with cameras.json) found",
+        dir.display()
+    );
+    Ok(v)
+}

@@ -133,3 +133,176 @@ pub fn write_sequence(seq: &Sequence, dir: &Path, opts: &WriteOptions) -> anyhow
         .with_context(|| format!("cannot write {}", json_path.display()))?;
     Ok(())
 }
+
+/// A sequence folder read back (for training loaders and `synthdir:` evaluation).
+#[derive(Debug, Clone)]
+pub struct SequenceFiles {
+    pub frames: usize,
+    pub width: usize,
+    pub height: usize,
+    pub query: usize,
+    /// `[S]` RGB images.
+    pub rgb: Vec<image::RgbImage>,
+    pub intrinsics: Vec<nalgebra::Matrix3<f64>>,
+    pub extrinsics: Vec<nalgebra::Matrix3x4<f64>>,
+    /// `[S*H*W]` each (see the README for the meaning of every tensor).
+    pub depth: Vec<f32>,
+    pub world_points: Vec<[f32; 3]>,
+    pub object_id: Vec<u8>,
+    pub motion: Vec<[f32; 3]>,
+    pub visible: Vec<bool>,
+    /// `[N]` frame-0 pixels and `[S*N]` positions / visibility of the sparse tracks.
+    pub track_uv: Vec<[f32; 2]>,
+    pub tracks_xyz: Vec<[f32; 3]>,
+    pub tracks_visible: Vec<bool>,
+}
+
+fn tensor<'a>(
+    st: &'a safetensors::SafeTensors<'a>,
+    path: &Path,
+    name: &str,
+    dtype: Dtype,
+    shape: &[usize],
+) -> anyhow::Result<&'a [u8]> {
+    let t = st
+        .tensor(name)
+        .map_err(|e| anyhow::anyhow!("{}: tensor '{name}': {e}", path.display()))?;
+    anyhow::ensure!(
+        t.dtype() == dtype && t.shape() == shape,
+        "{}: tensor '{name}' is {:?} {:?}, expected {dtype:?} {shape:?}",
+        path.display(),
+        t.dtype(),
+        t.shape()
+    );
+    Ok(t.data())
+}
+
+fn to_f32(b: &[u8]) -> Vec<f32> {
+    b.chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
+}
+
+fn to_vec3(b: &[u8]) -> Vec<[f32; 3]> {
+    to_f32(b)
+        .chunks_exact(3)
+        .map(|c| [c[0], c[1], c[2]])
+        .collect()
+}
+
+fn matrices<const R: usize, const C: usize>(
+    v: &serde_json::Value,
+    key: &str,
+    frames: usize,
+    path: &Path,
+) -> anyhow::Result<Vec<nalgebra::SMatrix<f64, R, C>>> {
+    let bad = || {
+        anyhow::anyhow!(
+            "{}: '{key}' must be [{frames}][{R}][{C}] numbers",
+            path.display()
+        )
+    };
+    let arr = v.get(key).and_then(|a| a.as_array()).ok_or_else(bad)?;
+    anyhow::ensure!(arr.len() == frames, bad());
+    arr.iter()
+        .map(|m| {
+            let rows = m.as_array().filter(|r| r.len() == R).ok_or_else(bad)?;
+            let mut out = nalgebra::SMatrix::<f64, R, C>::zeros();
+            for (i, row) in rows.iter().enumerate() {
+                let row = row.as_array().filter(|r| r.len() == C).ok_or_else(bad)?;
+                for (j, x) in row.iter().enumerate() {
+                    out[(i, j)] = x.as_f64().ok_or_else(bad)?;
+                }
+            }
+            Ok(out)
+        })
+        .collect()
+}
+
+/// Reads a folder written by [`write_sequence`]; errors name the file and the problem.
+pub fn read_sequence(dir: &Path) -> anyhow::Result<SequenceFiles> {
+    let json_path = dir.join("cameras.json");
+    let text = std::fs::read_to_string(&json_path)
+        .map_err(|e| anyhow::anyhow!("{}: cannot read: {e}", json_path.display()))?;
+    let cams: serde_json::Value = serde_json::from_str(&text)
+        .map_err(|e| anyhow::anyhow!("{}: not valid JSON: {e}", json_path.display()))?;
+    anyhow::ensure!(
+        cams.get("format").and_then(|f| f.as_str()) == Some(FORMAT),
+        "{}: 'format' is not {FORMAT}",
+        json_path.display()
+    );
+    let num = |key: &str| -> anyhow::Result<usize> {
+        cams.get(key)
+            .and_then(|v| v.as_u64())
+            .map(|v| v as usize)
+            .ok_or_else(|| anyhow::anyhow!("{}: missing integer '{key}'", json_path.display()))
+    };
+    let (s, w, h, query) = (num("frames")?, num("width")?, num("height")?, num("query")?);
+    anyhow::ensure!(
+        s >= 1 && w >= 1 && h >= 1 && query < s,
+        "{}: bad sizes",
+        json_path.display()
+    );
+    let intrinsics = matrices::<3, 3>(&cams, "intrinsics", s, &json_path)?;
+    let extrinsics = matrices::<3, 4>(&cams, "extrinsics", s, &json_path)?;
+
+    let gt_path = dir.join("gt.safetensors");
+    let bytes = std::fs::read(&gt_path)
+        .map_err(|e| anyhow::anyhow!("{}: cannot read: {e}", gt_path.display()))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes)
+        .map_err(|e| anyhow::anyhow!("{}: not a safetensors file: {e}", gt_path.display()))?;
+    let g = &gt_path;
+    let n = st
+        .tensor("track_uv")
+        .map(|t| t.shape().first().copied().unwrap_or(0))
+        .map_err(|e| anyhow::anyhow!("{}: tensor 'track_uv': {e}", g.display()))?;
+    let depth = to_f32(tensor(&st, g, "depth", Dtype::F32, &[s, h, w])?);
+    let world_points = to_vec3(tensor(&st, g, "world_points", Dtype::F32, &[s, h, w, 3])?);
+    let object_id = tensor(&st, g, "object_id", Dtype::U8, &[s, h, w])?.to_vec();
+    let motion = to_vec3(tensor(&st, g, "motion", Dtype::F32, &[s, h, w, 3])?);
+    let visible = tensor(&st, g, "visible", Dtype::U8, &[s, h, w])?
+        .iter()
+        .map(|v| *v != 0)
+        .collect();
+    let track_uv = to_f32(tensor(&st, g, "track_uv", Dtype::F32, &[n, 2])?)
+        .chunks_exact(2)
+        .map(|c| [c[0], c[1]])
+        .collect();
+    let tracks_xyz = to_vec3(tensor(&st, g, "tracks_xyz", Dtype::F32, &[s, n, 3])?);
+    let tracks_visible = tensor(&st, g, "tracks_visible", Dtype::U8, &[s, n])?
+        .iter()
+        .map(|v| *v != 0)
+        .collect();
+
+    let mut rgb = Vec::with_capacity(s);
+    for k in 0..s {
+        let p = dir.join("rgb").join(format!("{k:05}.png"));
+        let img = image::open(&p)
+            .map_err(|e| anyhow::anyhow!("{}: cannot read image: {e}", p.display()))?
+            .to_rgb8();
+        anyhow::ensure!(
+            img.dimensions() == (w as u32, h as u32),
+            "{}: image is {:?}, cameras.json says {w}x{h}",
+            p.display(),
+            img.dimensions()
+        );
+        rgb.push(img);
+    }
+    Ok(SequenceFiles {
+        frames: s,
+        width: w,
+        height: h,
+        query,
+        rgb,
+        intrinsics,
+        extrinsics,
+        depth,
+        world_points,
+        object_id,
+        motion,
+        visible,
+        track_uv,
+        tracks_xyz,
+        tracks_visible,
+    })
+}

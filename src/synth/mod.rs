@@ -20,6 +20,6 @@ pub mod scene;
 pub mod texture;
 
 pub use generate::{build_scene, Preset, SynthConfig};
-pub use io::{write_sequence, WriteOptions};
+pub use io::{read_sequence, write_sequence, SequenceFiles, WriteOptions};
 pub use render::{Frame, MotionMap, Sequence, Tracks};
 pub use scene::{Object, Room, Scene, Shape, SurfaceRef};

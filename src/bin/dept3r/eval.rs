@@ -28,7 +28,7 @@ pub struct Args {
     /// Model configuration (JSON) beside the checkpoint.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// synth:N[:seed] | tapvid3d:DIR | tum:DIR | pointodyssey:DIR
+    /// synth:N[:seed] | synthdir:DIR | tapvid3d:DIR | tum:DIR | pointodyssey:DIR
     #[arg(long)]
     pub data: DataSpec,
     #[arg(long, value_enum, default_value_t = PredictorKind::Model)]
