@@ -2,8 +2,10 @@
 //! arguments and calls the library.
 
 mod bench;
+mod eval;
 mod infer;
 mod replay;
+mod synth;
 
 use clap::{Parser, Subcommand};
 
@@ -26,6 +28,10 @@ enum Command {
     Bench(bench::Args),
     /// Run the pipeline over a ROS 2 MCAP bag and write the outputs to a new bag.
     Replay(replay::Args),
+    /// Render a synthetic dynamic sequence with exact ground truth.
+    Synth(synth::Args),
+    /// Evaluate a model: 3D tracking and reconstruction tables (APD, EPE) with baselines.
+    Eval(eval::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -41,5 +47,7 @@ fn main() -> anyhow::Result<()> {
         Command::Infer(a) => infer::run(a),
         Command::Bench(a) => bench::run(a),
         Command::Replay(args) => replay::run(args),
+        Command::Synth(a) => synth::run(a),
+        Command::Eval(a) => eval::run(a),
     }
 }
