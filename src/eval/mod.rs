@@ -3,6 +3,7 @@
 //! TUM RGB-D and PointOdyssey files.
 
 pub mod data;
+pub mod model_predictor;
 pub mod npz;
 pub mod pointodyssey;
 pub mod predictor;

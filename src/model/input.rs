@@ -223,7 +223,7 @@ mod tests {
         image::RgbImage::from_pixel(300, 600, image::Rgb([255, 0, 0]))
             .save(&b)
             .unwrap();
-        let (t, tr) = load_and_preprocess_images(&[a.clone()], &Device::Cpu).unwrap();
+        let (t, tr) = load_and_preprocess_images(std::slice::from_ref(&a), &Device::Cpu).unwrap();
         assert_eq!(t.dims(), &[1, 3, 392, 518]);
         let min: f32 = t
             .flatten_all()

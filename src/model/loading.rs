@@ -38,10 +38,13 @@ fn to_candle_dtype(d: safetensors::Dtype) -> anyhow::Result<DType> {
     })
 }
 
+/// dtype, shape and byte range of one tensor inside the data section.
+type TensorEntry = (DType, Vec<usize>, (usize, usize));
+
 struct MmapSafetensors {
     mmap: memmap2::Mmap,
     data_start: usize,
-    infos: HashMap<String, (DType, Vec<usize>, (usize, usize))>,
+    infos: HashMap<String, TensorEntry>,
 }
 
 enum Source {
@@ -227,10 +230,13 @@ pub enum Substitute {
 
 type Requested = Arc<Mutex<BTreeMap<String, Vec<usize>>>>;
 
+/// Maps a tensor name the checkpoint lacks to where it comes from instead (or `None`: missing).
+pub type SubstituteFn = Arc<dyn Fn(&str) -> Option<Substitute> + Send + Sync>;
+
 /// A strict `VarBuilder` backend over a checkpoint that records every tensor the model asks for.
 pub struct StrictBackend {
     ckpt: Arc<Checkpoint>,
-    substitute: Arc<dyn Fn(&str) -> Option<Substitute> + Send + Sync>,
+    substitute: SubstituteFn,
     requested: Requested,
 }
 
@@ -305,7 +311,7 @@ impl SimpleBackend for StrictBackend {
 /// [`check_unexpected`]).
 pub fn strict_var_builder(
     ckpt: Arc<Checkpoint>,
-    substitute: Arc<dyn Fn(&str) -> Option<Substitute> + Send + Sync>,
+    substitute: SubstituteFn,
     dtype: DType,
     dev: &Device,
 ) -> (VarBuilder<'static>, Requested) {

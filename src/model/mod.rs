@@ -16,6 +16,7 @@
 pub mod aggregator;
 pub mod camera_head;
 pub mod config;
+pub mod dense;
 pub mod dino;
 pub mod dpt;
 pub mod embeddings;
@@ -185,7 +186,7 @@ impl Dept3r {
                 config.intrinsic_embed = false;
             }
         }
-        let substitute: Arc<dyn Fn(&str) -> Option<Substitute> + Send + Sync> = if init {
+        let substitute: loading::SubstituteFn = if init {
             Arc::new(|name: &str| {
                 if let Some(rest) = name.strip_prefix("motion_head.") {
                     Some(Substitute::Rename(format!("point_head.{rest}")))
@@ -466,5 +467,22 @@ pub fn device_from_name(name: &str) -> anyhow::Result<Device> {
             Ok(Device::new_cuda(ordinal)?)
         }
         other => bail!("unknown device {other:?}: use cpu, cuda or cuda:N"),
+    }
+}
+
+/// The model a command runs: `weights` with an optional `config` (preset name or JSON path),
+/// or, without weights, the default model embedded in the binary (when this build has one).
+pub fn load_for_cli(
+    weights: Option<&Path>,
+    config: Option<&str>,
+    device: &Device,
+) -> anyhow::Result<Dept3r> {
+    let config = config.map(ModelConfig::from_name_or_path).transpose()?;
+    match weights {
+        Some(w) => Dept3r::load(w, config, &LoadOptions::default(), device),
+        None => bail!(
+            "no --weights given and this build bundles no default model yet; pass --weights \
+             (e.g. tests/fixtures/vggt_tiny_a/weights.safetensors with --config tiny)"
+        ),
     }
 }

@@ -12,6 +12,7 @@
 
 pub mod engine;
 pub mod image;
+pub mod model;
 pub mod output;
 pub mod preprocess;
 pub mod sync;

@@ -71,7 +71,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .with_context(|| format!("cannot read {}", p.display()))?
             .remove("images")
             .with_context(|| format!("{} has no `images` tensor", p.display()))?,
-        None => Tensor::rand(0f32, 1.0, (args.frames, 3, args.height, args.width), &device)?,
+        None => Tensor::rand(
+            0f32,
+            1.0,
+            (args.frames, 3, args.height, args.width),
+            &device,
+        )?,
     };
     let dims = images.dims().to_vec();
     for _ in 0..args.warmup {
@@ -82,7 +87,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let t = Instant::now();
         let out = model.forward(&images, None, 0)?;
         // Make sure the work is done (a no-op on CPU, a sync on GPU).
-        out.world_points.sum_all()?.to_dtype(DType::F32)?.to_scalar::<f32>()?;
+        out.world_points
+            .sum_all()?
+            .to_dtype(DType::F32)?
+            .to_scalar::<f32>()?;
         times.push(t.elapsed().as_secs_f64());
     }
     let mut sorted = times.clone();

@@ -25,9 +25,10 @@ pub struct Args {
     /// Checkpoint (safetensors) for --predictor model.
     #[arg(long)]
     pub weights: Option<PathBuf>,
-    /// Model configuration (JSON) beside the checkpoint.
+    /// Model config: a preset (vggt-1b, dept3r-1b, tiny) or a JSON file; optional for
+    /// checkpoints that carry their config.
     #[arg(long)]
-    pub config: Option<PathBuf>,
+    pub config: Option<String>,
     /// synth:N[:seed] | synthdir:DIR | tapvid3d:DIR | tum:DIR | pointodyssey:DIR
     #[arg(long)]
     pub data: DataSpec,
@@ -59,14 +60,10 @@ pub struct Args {
     pub json: bool,
 }
 
-// ---------------------------------------------------------------------------------------------
-// MODEL WIRING POINT: the model owner replaces this body with the real loader after merging
-// (build the DePT3R/VGGT network from `weights` and `config`, wrap it in a `Predictor`).
-// ---------------------------------------------------------------------------------------------
 /// Loads the network as a [`Predictor`].
-fn load_predictor(weights: &Path, config: Option<&Path>) -> anyhow::Result<Box<dyn Predictor>> {
-    let _ = (weights, config);
-    anyhow::bail!("model loading not wired yet")
+fn load_predictor(weights: &Path, config: Option<&str>) -> anyhow::Result<Box<dyn Predictor>> {
+    let model = dept3r::model::load_for_cli(Some(weights), config, &candle_core::Device::Cpu)?;
+    Ok(Box::new(model))
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {

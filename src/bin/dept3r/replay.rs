@@ -3,6 +3,7 @@
 
 use anyhow::Context;
 use dept3r::bag::{replay, ReplayOptions, DEFAULT_RECORD_LENGTH_LIMIT};
+use dept3r::pipeline::model::NetworkModel;
 use dept3r::pipeline::{EngineConfig, MotionSource, SyncConfig, TrackMode, WindowModel};
 use std::path::{Path, PathBuf};
 
@@ -28,9 +29,13 @@ pub struct Args {
     /// Model weights (safetensors).
     #[arg(long)]
     pub weights: Option<PathBuf>,
-    /// Model config (JSON).
+    /// Model config: a preset (vggt-1b, dept3r-1b, tiny) or a JSON file; optional for
+    /// checkpoints that carry their config.
     #[arg(long)]
-    pub config: Option<PathBuf>,
+    pub config: Option<String>,
+    /// Model input width in pixels (a multiple of 14); default: the config's img_size.
+    #[arg(long)]
+    pub input_width: Option<usize>,
     /// Start this many seconds after the bag's first message.
     #[arg(long)]
     pub start: Option<f64>,
@@ -66,20 +71,22 @@ pub struct Args {
     pub record_limit_mib: usize,
 }
 
-// ---------------------------------------------------------------------------------------------
-// MODEL WIRING POINT: the model owner replaces this body with the real loader after merging.
-// ---------------------------------------------------------------------------------------------
 /// Loads the DePT3R/VGGT model behind the pipeline's `WindowModel` trait.
 fn load_model(
     weights: Option<&Path>,
-    config: Option<&Path>,
+    config: Option<&str>,
+    input_width: Option<usize>,
 ) -> anyhow::Result<Box<dyn WindowModel>> {
-    let _ = (weights, config);
-    anyhow::bail!("model loading not wired yet")
+    let model = dept3r::model::load_for_cli(weights, config, &candle_core::Device::Cpu)?;
+    Ok(Box::new(NetworkModel::new(model, input_width)?))
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let mut model = load_model(args.weights.as_deref(), args.config.as_deref())?;
+    let mut model = load_model(
+        args.weights.as_deref(),
+        args.config.as_deref(),
+        args.input_width,
+    )?;
     let opts = ReplayOptions {
         image_topic: args.image_topic,
         info_topic: args.info_topic,
