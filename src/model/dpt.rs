@@ -11,6 +11,7 @@ use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
 
 use super::config::ModelConfig;
+use super::conv::Conv3x3;
 use super::layers::LayerNorm;
 use super::resize::Resize2d;
 
@@ -178,15 +179,15 @@ impl ResizeLayer {
 /// the skip carries relu(x).
 #[derive(Clone, Debug)]
 struct ResidualConvUnit {
-    conv1: Conv2d,
-    conv2: Conv2d,
+    conv1: Conv3x3,
+    conv2: Conv3x3,
 }
 
 impl ResidualConvUnit {
     fn new(vb: VarBuilder, f: usize) -> Result<Self> {
         Ok(Self {
-            conv1: conv2d(vb.pp("conv1"), f, f, 3, 1, 1, true)?,
-            conv2: conv2d(vb.pp("conv2"), f, f, 3, 1, 1, true)?,
+            conv1: Conv3x3::new(vb.pp("conv1"), f, f, true)?,
+            conv2: Conv3x3::new(vb.pp("conv2"), f, f, true)?,
         })
     }
 
@@ -311,10 +312,10 @@ pub struct DptHead {
     norm: LayerNorm,
     projects: Vec<(Tensor, Tensor)>, // ([oc, 2E], [oc]) 1x1 convs applied in token space
     resize_layers: Vec<ResizeLayer>,
-    layer_rn: Vec<Conv2d>,
+    layer_rn: Vec<Conv3x3>,
     refinenets: Vec<FusionBlock>, // refinenet1..4
-    output_conv1: Conv2d,
-    output_conv2a: Conv2d,
+    output_conv1: Conv3x3,
+    output_conv2a: Conv3x3,
     output_conv2b: Conv1x1,
     layer_idx: [usize; 4],
     patch: usize,
@@ -355,17 +356,7 @@ impl DptHead {
         ];
         let scratch = vb.pp("scratch");
         let layer_rn = (0..4)
-            .map(|i| {
-                conv2d(
-                    scratch.pp(format!("layer{}_rn", i + 1)),
-                    oc[i],
-                    f,
-                    3,
-                    1,
-                    1,
-                    false,
-                )
-            })
+            .map(|i| Conv3x3::new(scratch.pp(format!("layer{}_rn", i + 1)), oc[i], f, false))
             .collect::<Result<Vec<_>>>()?;
         let refinenets = (1..=4)
             .map(|i| FusionBlock::new(scratch.pp(format!("refinenet{i}")), f, i != 4))
@@ -376,8 +367,8 @@ impl DptHead {
             resize_layers,
             layer_rn,
             refinenets,
-            output_conv1: conv2d(scratch.pp("output_conv1"), f, f / 2, 3, 1, 1, true)?,
-            output_conv2a: conv2d(scratch.pp("output_conv2.0"), f / 2, 32, 3, 1, 1, true)?,
+            output_conv1: Conv3x3::new(scratch.pp("output_conv1"), f, f / 2, true)?,
+            output_conv2a: Conv3x3::new(scratch.pp("output_conv2.0"), f / 2, 32, true)?,
             output_conv2b: Conv1x1::new(scratch.pp("output_conv2.2"), 32, output_dim)?,
             layer_idx: cfg.dpt.intermediate_layer_idx,
             patch: cfg.patch_size,
@@ -508,16 +499,7 @@ mod tests {
     fn residual_unit_adds_relu_of_input() {
         let dev = Device::Cpu;
         let zeros = |shape: &[usize]| Tensor::zeros(shape, candle_core::DType::F32, &dev).unwrap();
-        let conv = || {
-            Conv2d::new(
-                zeros(&[2, 2, 3, 3]),
-                Some(zeros(&[2])),
-                Conv2dConfig {
-                    padding: 1,
-                    ..Default::default()
-                },
-            )
-        };
+        let conv = || Conv3x3::from_tensors(zeros(&[2, 2, 3, 3]), Some(zeros(&[2])));
         let unit = ResidualConvUnit {
             conv1: conv(),
             conv2: conv(),

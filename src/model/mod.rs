@@ -16,6 +16,7 @@
 pub mod aggregator;
 pub mod camera_head;
 pub mod config;
+pub mod conv;
 pub mod dense;
 pub mod dino;
 pub mod dpt;
