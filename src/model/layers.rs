@@ -203,6 +203,9 @@ pub fn scaled_dot_product_attention(
     v: &Tensor,
     differentiable: bool,
 ) -> Result<Tensor> {
+    if !differentiable && q.device().is_cpu() && q.dtype() == candle_core::DType::F32 {
+        return super::attention::blocked_attention(q, k, v);
+    }
     let (b, h, n, hd) = q.dims4()?;
     let nk = k.dim(2)?;
     let scale = 1.0 / (hd as f64).sqrt();
@@ -379,6 +382,9 @@ mod tests {
         // Repeating every key 200 times leaves the softmax-weighted average unchanged.
         let d = max_abs(&full, &chunked);
         assert!(d < 1e-4, "chunked attention differs by {d}");
+        // The differentiable path chunks the queries on the same long case.
+        let chunked_d = scaled_dot_product_attention(&q, &k_long, &v_long, true).unwrap();
+        assert!(max_abs(&full, &chunked_d) < 1e-4);
         let composed = scaled_dot_product_attention(&q, &k, &v, true).unwrap();
         assert!(max_abs(&full, &composed) < 1e-5);
     }

@@ -14,6 +14,7 @@
 //! ```
 
 pub mod aggregator;
+pub mod attention;
 pub mod camera_head;
 pub mod config;
 pub mod conv;
@@ -485,5 +486,19 @@ pub fn load_for_cli(
             "no --weights given and this build bundles no default model yet; pass --weights \
              (e.g. tests/fixtures/vggt_tiny_a/weights.safetensors with --config tiny)"
         ),
+    }
+}
+
+/// Keeps large freed tensor buffers in the process heap instead of returning them to the
+/// kernel. glibc serves allocations above its mmap threshold (at most 32 MB) with fresh
+/// mappings, so every MLP activation or score block of VGGT-1B at 518² is page-faulted and
+/// zeroed anew on every layer (~15% of a forward pass in kernel time). Binaries call this once
+/// at start-up; it is a no-op on other C libraries.
+pub fn tune_allocator() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator parameters; called before threads allocate.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
     }
 }
