@@ -152,7 +152,7 @@ impl Conv3x3 {
             && x.dtype() == DType::F32
             && self.weight.dtype() == DType::F32
             && !self.weight.is_variable()
-            && !x.is_variable()
+            && !x.track_op()
     }
 }
 

@@ -13,7 +13,7 @@ use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
 use super::config::ModelConfig;
 use super::conv::Conv3x3;
 use super::layers::LayerNorm;
-use super::resize::Resize2d;
+use super::resize::resize_bilinear;
 
 /// How the raw output channels become predictions.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -232,7 +232,7 @@ impl FusionBlock {
         let out = self.res2.forward(&out)?;
         let (_, _, h, w) = out.dims4()?;
         let size = size.unwrap_or((2 * h, 2 * w));
-        let out = Resize2d::bilinear((h, w), size, out.device())?.forward(&out)?;
+        let out = resize_bilinear(&out, size.0, size.1)?;
         self.out_conv.forward(&out)
     }
 }
@@ -297,14 +297,51 @@ pub fn uv_position_embedding(c: usize, gh: usize, gw: usize, aspect: f64) -> Vec
     out
 }
 
+/// The UV embedding factorises: channels [0, C/2) depend only on the column, [C/2, C) only on
+/// the row. Returns ([C/2, gw], [C/2, gh]) with the same values as [`uv_position_embedding`]
+/// (O((h + w) C) sin/cos instead of O(h w C): at 518² that is 34 M f64 sin/cos saved per head
+/// and frame).
+pub fn uv_embedding_parts(c: usize, gh: usize, gw: usize, aspect: f64) -> (Vec<f32>, Vec<f32>) {
+    let diag = (aspect * aspect + 1.0).sqrt();
+    let (span_x, span_y) = (aspect / diag, 1.0 / diag);
+    let xs = linspace_f32(
+        -span_x * (gw as f64 - 1.0) / gw as f64,
+        span_x * (gw as f64 - 1.0) / gw as f64,
+        gw,
+    );
+    let ys = linspace_f32(
+        -span_y * (gh as f64 - 1.0) / gh as f64,
+        span_y * (gh as f64 - 1.0) / gh as f64,
+        gh,
+    );
+    let quarter = c / 4;
+    let omega: Vec<f64> = (0..quarter)
+        .map(|d| 1.0 / 100f64.powf(d as f64 / quarter as f64))
+        .collect();
+    let table = |coords: &[f32]| {
+        let n = coords.len();
+        let mut out = vec![0f32; 2 * quarter * n];
+        for (i, &p) in coords.iter().enumerate() {
+            for (d, om) in omega.iter().enumerate() {
+                let a = p as f64 * om;
+                out[d * n + i] = ((a.sin() as f32) as f64 * 0.1) as f32;
+                out[(quarter + d) * n + i] = ((a.cos() as f32) as f64 * 0.1) as f32;
+            }
+        }
+        out
+    };
+    (table(&xs), table(&ys))
+}
+
 fn add_uv_embedding(x: &Tensor, aspect: f64) -> Result<Tensor> {
     let (_, c, h, w) = x.dims4()?;
-    let pe = Tensor::from_vec(
-        uv_position_embedding(c, h, w, aspect),
-        (1, c, h, w),
-        x.device(),
-    )?;
-    x.broadcast_add(&pe)
+    let (ux, vy) = uv_embedding_parts(c, h, w, aspect);
+    let half = c / 2;
+    let ux = Tensor::from_vec(ux, (1, half, 1, w), x.device())?.to_dtype(x.dtype())?;
+    let vy = Tensor::from_vec(vy, (1, half, h, 1), x.device())?.to_dtype(x.dtype())?;
+    let lo = x.narrow(1, 0, half)?.broadcast_add(&ux)?;
+    let hi = x.narrow(1, half, half)?.broadcast_add(&vy)?;
+    Tensor::cat(&[lo, hi], 1)
 }
 
 #[derive(Clone, Debug)]
@@ -431,8 +468,7 @@ impl DptHead {
         let out = self.refinenets[1].forward(&out, Some(&rn[1]), Some(hw(&rn[0])?))?;
         let out = self.refinenets[0].forward(&out, Some(&rn[0]), None)?;
         let out = self.output_conv1.forward(&out)?;
-        let out = Resize2d::bilinear(hw(&out)?, (hp * self.patch, wp * self.patch), out.device())?
-            .forward(&out)?;
+        let out = resize_bilinear(&out, hp * self.patch, wp * self.patch)?;
         let out = add_uv_embedding(&out, aspect)?;
         let out = self.output_conv2a.forward(&out)?.relu()?;
         self.output_conv2b.forward(&out)
@@ -560,6 +596,20 @@ mod tests {
         assert!((pe[2] as f64 - 0.1 * u.cos()).abs() < 1e-7); // cos(u) channel 1
         assert!((pe[4] as f64).abs() < 1e-9); // sin(v = 0)
         assert!((pe[6] as f64 - 0.1).abs() < 1e-7); // cos(0) * 0.1
+    }
+
+    #[test]
+    fn separable_uv_embedding_equals_full_grid() {
+        let (c, h, w, aspect) = (16, 5, 7, 7.0 / 5.0);
+        let full = uv_position_embedding(c, h, w, aspect);
+        let x = Tensor::zeros((1, c, h, w), candle_core::DType::F32, &Device::Cpu).unwrap();
+        let sep: Vec<f32> = add_uv_embedding(&x, aspect)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(full, sep);
     }
 
     #[test]
