@@ -1,6 +1,6 @@
 //! Replay on bad and unusual input: truncated, corrupt, empty and topic-less bags, unsupported
 //! encodings, compressed images, missing CameraInfo, resolution changes, time ranges, and the
-//! CLI's error when no model is wired.
+//! CLI end to end with the real network.
 
 #[path = "python/pyrun.rs"]
 mod pyrun;
@@ -321,12 +321,15 @@ fn camera_info_from_another_namespace_is_used_when_none_is_beside_the_image() {
     assert_eq!((s.frames_used, s.windows), (4, 2), "{s}");
 }
 
+/// The CLI runs the real network (the tiny fixture weights) over a bag end to end.
 #[test]
-fn cli_reports_that_no_model_is_wired() {
+fn cli_replays_a_bag_with_the_network() {
     let d = tempfile::tempdir().unwrap();
     let p = d.path().join("in.mcap");
-    make_bag("mcap", &p, &[]);
+    make_bag("mcap", &p, &["--frames", "4"]);
     let out = d.path().join("out.mcap");
+    let weights = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/vggt_tiny_a/weights.safetensors");
     let o = std::process::Command::new(env!("CARGO_BIN_EXE_dept3r"))
         .args([
             "replay".as_ref(),
@@ -334,10 +337,38 @@ fn cli_reports_that_no_model_is_wired() {
             "--out".as_ref(),
             out.as_os_str(),
         ])
+        .args(["--weights".as_ref(), weights.as_os_str()])
+        .args(["--config", "tiny", "--input-width", "70", "--window", "2"])
+        .output()
+        .unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(o.status.success(), "{text}");
+    assert!(text.contains("frames: 4 read, 4 used"), "{text}");
+    assert!(std::fs::metadata(&out).unwrap().len() > 1000, "{text}");
+    // A missing weights file is a clear error, not a panic.
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_dept3r"))
+        .args([
+            "replay".as_ref(),
+            p.as_os_str(),
+            "--out".as_ref(),
+            out.as_os_str(),
+        ])
+        .args([
+            "--weights",
+            "/nonexistent/w.safetensors",
+            "--config",
+            "tiny",
+        ])
         .output()
         .unwrap();
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("model loading not wired yet"), "{err}");
-    assert!(!out.exists());
+    assert!(
+        err.contains("/nonexistent/w.safetensors") && !err.contains("panicked"),
+        "{err}"
+    );
 }

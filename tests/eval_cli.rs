@@ -67,7 +67,7 @@ fn eval_without_motion_and_eval_errors() {
 
     let out = eval(&["--weights", "w.safetensors", "--data", "synth:1"]);
     assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("model loading not wired yet"));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("w.safetensors"));
 
     let out = eval(&["--predictor", "oracle", "--data", "tum:/nonexistent/seq"]);
     assert!(!out.status.success());
@@ -80,4 +80,41 @@ fn eval_without_motion_and_eval_errors() {
     let out = eval(&["--predictor", "oracle", "--data", "kitti:x"]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("unknown dataset kind"));
+}
+
+/// The real network (the tiny fixture checkpoint: VGGT layout, no motion head) end to end:
+/// reconstruction rows from the model, the static tracking baseline, no model tracking row.
+#[test]
+fn eval_synth_4_with_a_checkpoint() {
+    let weights = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/vggt_tiny_a/weights.safetensors"
+    );
+    let out = eval(&[
+        "--weights",
+        weights,
+        "--config",
+        "tiny",
+        "--data",
+        "synth:4",
+        "--frames",
+        "3",
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(j["sequences"], 4);
+    assert!(j["tracking"].get("model").is_none(), "{j}");
+    let st = j["tracking"]["static"]["apd"].as_f64().unwrap();
+    assert!((0.0..=100.0).contains(&st), "{j}");
+    let rec = j["reconstruction"]["model"]["apd"].as_f64().unwrap();
+    assert!((0.0..=100.0).contains(&rec), "{j}");
+    assert!(
+        j["reconstruction"]["model"]["epe"].as_f64().unwrap() > 0.0,
+        "{j}"
+    );
 }
