@@ -160,6 +160,96 @@ impl Resize2d {
     }
 }
 
+/// Source taps of bilinear align_corners=True along one axis: (i0, i1, weight of i1).
+fn bilinear_taps(n_in: usize, n_out: usize) -> Vec<(usize, usize, f32)> {
+    let scale = if n_out > 1 {
+        (n_in as f64 - 1.0) / (n_out as f64 - 1.0)
+    } else {
+        0.0
+    };
+    (0..n_out)
+        .map(|i| {
+            let src = scale * i as f64;
+            let i0 = (src.floor() as usize).min(n_in - 1);
+            let i1 = (i0 + 1).min(n_in - 1);
+            (i0, i1, (src - i0 as f64) as f32)
+        })
+        .collect()
+}
+
+/// Bilinear (align_corners=True) resize of [N, C, H, W] with two taps per axis: the inference
+/// fast path of [`Resize2d::bilinear`] (the dense matrices cost ~30 GFLOP per DPT head and
+/// frame at 518², the taps ~0.1).
+struct BilinearTaps {
+    out_h: usize,
+    out_w: usize,
+}
+
+impl candle_core::CustomOp1 for BilinearTaps {
+    fn name(&self) -> &'static str {
+        "bilinear-align-corners-taps"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s: &candle_core::CpuStorage,
+        l: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
+        let data = match s {
+            candle_core::CpuStorage::F32(d) => d,
+            _ => candle_core::bail!("bilinear taps: f32 only"),
+        };
+        let x = match l.contiguous_offsets() {
+            Some((a, b)) => &data[a..b],
+            None => candle_core::bail!("bilinear taps: input must be contiguous"),
+        };
+        let (n, c, h, w) = l.shape().dims4()?;
+        let (oh, ow) = (self.out_h, self.out_w);
+        let rows = bilinear_taps(h, oh);
+        let cols = bilinear_taps(w, ow);
+        let mut out = vec![0f32; n * c * oh * ow];
+        out.par_chunks_mut(oh * ow)
+            .zip(x.par_chunks(h * w))
+            .for_each(|(dst, src)| {
+                let mut tmp = vec![0f32; w];
+                for (y, &(y0, y1, ly)) in rows.iter().enumerate() {
+                    let (r0, r1) = (&src[y0 * w..(y0 + 1) * w], &src[y1 * w..(y1 + 1) * w]);
+                    for ((t, a), b) in tmp.iter_mut().zip(r0).zip(r1) {
+                        *t = a + (b - a) * ly;
+                    }
+                    let drow = &mut dst[y * ow..(y + 1) * ow];
+                    for (d, &(x0, x1, lx)) in drow.iter_mut().zip(&cols) {
+                        *d = tmp[x0] + (tmp[x1] - tmp[x0]) * lx;
+                    }
+                }
+            });
+        Ok((
+            candle_core::CpuStorage::F32(out),
+            candle_core::Shape::from((n, c, oh, ow)),
+        ))
+    }
+}
+
+/// Bilinear align_corners=True resize of [N, C, H, W]: two-tap kernel for CPU inference, the
+/// differentiable matrix form otherwise.
+pub fn resize_bilinear(x: &Tensor, out_h: usize, out_w: usize) -> Result<Tensor> {
+    let (_, _, h, w) = x.dims4()?;
+    if (h, w) == (out_h, out_w) {
+        return Ok(x.clone());
+    }
+    if x.device().is_cpu()
+        && x.dtype() == candle_core::DType::F32
+        && !x.is_variable()
+        && !x.track_op()
+    {
+        return x
+            .contiguous()?
+            .apply_op1_no_bwd(&BilinearTaps { out_h, out_w });
+    }
+    Resize2d::bilinear((h, w), (out_h, out_w), x.device())?.forward(x)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -260,94 +350,4 @@ mod tests {
             .unwrap();
         assert!(d < 1e-5, "{d}");
     }
-}
-
-/// Source taps of bilinear align_corners=True along one axis: (i0, i1, weight of i1).
-fn bilinear_taps(n_in: usize, n_out: usize) -> Vec<(usize, usize, f32)> {
-    let scale = if n_out > 1 {
-        (n_in as f64 - 1.0) / (n_out as f64 - 1.0)
-    } else {
-        0.0
-    };
-    (0..n_out)
-        .map(|i| {
-            let src = scale * i as f64;
-            let i0 = (src.floor() as usize).min(n_in - 1);
-            let i1 = (i0 + 1).min(n_in - 1);
-            (i0, i1, (src - i0 as f64) as f32)
-        })
-        .collect()
-}
-
-/// Bilinear (align_corners=True) resize of [N, C, H, W] with two taps per axis: the inference
-/// fast path of [`Resize2d::bilinear`] (the dense matrices cost ~30 GFLOP per DPT head and
-/// frame at 518², the taps ~0.1).
-struct BilinearTaps {
-    out_h: usize,
-    out_w: usize,
-}
-
-impl candle_core::CustomOp1 for BilinearTaps {
-    fn name(&self) -> &'static str {
-        "bilinear-align-corners-taps"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s: &candle_core::CpuStorage,
-        l: &candle_core::Layout,
-    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        use rayon::prelude::*;
-        let data = match s {
-            candle_core::CpuStorage::F32(d) => d,
-            _ => candle_core::bail!("bilinear taps: f32 only"),
-        };
-        let x = match l.contiguous_offsets() {
-            Some((a, b)) => &data[a..b],
-            None => candle_core::bail!("bilinear taps: input must be contiguous"),
-        };
-        let (n, c, h, w) = l.shape().dims4()?;
-        let (oh, ow) = (self.out_h, self.out_w);
-        let rows = bilinear_taps(h, oh);
-        let cols = bilinear_taps(w, ow);
-        let mut out = vec![0f32; n * c * oh * ow];
-        out.par_chunks_mut(oh * ow)
-            .zip(x.par_chunks(h * w))
-            .for_each(|(dst, src)| {
-                let mut tmp = vec![0f32; w];
-                for (y, &(y0, y1, ly)) in rows.iter().enumerate() {
-                    let (r0, r1) = (&src[y0 * w..(y0 + 1) * w], &src[y1 * w..(y1 + 1) * w]);
-                    for ((t, a), b) in tmp.iter_mut().zip(r0).zip(r1) {
-                        *t = a + (b - a) * ly;
-                    }
-                    let drow = &mut dst[y * ow..(y + 1) * ow];
-                    for (d, &(x0, x1, lx)) in drow.iter_mut().zip(&cols) {
-                        *d = tmp[x0] + (tmp[x1] - tmp[x0]) * lx;
-                    }
-                }
-            });
-        Ok((
-            candle_core::CpuStorage::F32(out),
-            candle_core::Shape::from((n, c, oh, ow)),
-        ))
-    }
-}
-
-/// Bilinear align_corners=True resize of [N, C, H, W]: two-tap kernel for CPU inference, the
-/// differentiable matrix form otherwise.
-pub fn resize_bilinear(x: &Tensor, out_h: usize, out_w: usize) -> Result<Tensor> {
-    let (_, _, h, w) = x.dims4()?;
-    if (h, w) == (out_h, out_w) {
-        return Ok(x.clone());
-    }
-    if x.device().is_cpu()
-        && x.dtype() == candle_core::DType::F32
-        && !x.is_variable()
-        && !x.track_op()
-    {
-        return x
-            .contiguous()?
-            .apply_op1_no_bwd(&BilinearTaps { out_h, out_w });
-    }
-    Resize2d::bilinear((h, w), (out_h, out_w), x.device())?.forward(x)
 }
