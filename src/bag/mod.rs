@@ -9,6 +9,7 @@
 
 pub mod reader;
 pub mod replay;
+pub mod synth_bag;
 pub mod writer;
 
 pub use reader::{BagReader, DEFAULT_RECORD_LENGTH_LIMIT};

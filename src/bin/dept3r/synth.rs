@@ -26,8 +26,15 @@ pub fn parse_size(s: &str) -> Result<(usize, usize), String> {
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// Output folder (created): rgb/NNNNN.png, gt.safetensors, cameras.json.
+    #[arg(long, required_unless_present = "bag")]
+    pub out: Option<PathBuf>,
+    /// Also (or instead) write the sequence as a ROS 2 MCAP bag: /camera/image_raw,
+    /// /camera/camera_info, /ground_truth/depth and /ground_truth/tf.
     #[arg(long)]
-    pub out: PathBuf,
+    pub bag: Option<PathBuf>,
+    /// Frame rate of the bag's stamps.
+    #[arg(long, default_value_t = 10.0)]
+    pub fps: f64,
     /// Scene seed: the same seed gives bit-identical output.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -64,16 +71,26 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         query: args.query.unwrap_or(cfg.frames.saturating_sub(1)),
         track_stride: args.track_stride,
     };
-    write_sequence(&seq, &args.out, &opts)
-        .with_context(|| format!("writing the sequence to {}", args.out.display()))?;
+    if let Some(out) = &args.out {
+        write_sequence(&seq, out, &opts)
+            .with_context(|| format!("writing the sequence to {}", out.display()))?;
+    }
+    if let Some(bag) = &args.bag {
+        let bag_opts = dept3r::bag::synth_bag::SynthBagOptions {
+            fps: args.fps,
+            ..Default::default()
+        };
+        let n = dept3r::bag::synth_bag::write_synthetic_bag(&seq, bag, &bag_opts)
+            .with_context(|| format!("writing the bag {}", bag.display()))?;
+        println!("wrote {} ({n} messages)", bag.display());
+    }
     tracing::info!(
-        "rendered {} frames of {}x{} ({} objects) in {:.1} ms, wrote {} in {:.1} ms",
+        "rendered {} frames of {}x{} ({} objects) in {:.1} ms, wrote the output in {:.1} ms",
         cfg.frames,
         cfg.width,
         cfg.height,
         seq.scene.objects.len(),
         rendered.as_secs_f64() * 1e3,
-        args.out.display(),
         (start.elapsed() - rendered).as_secs_f64() * 1e3
     );
     Ok(())
