@@ -4,7 +4,7 @@
 //! Module map (see README.md): `model` is the network, `geometry` the shared camera maths and
 //! metrics, `synth` synthetic scenes with exact ground truth, `eval` datasets and evaluation,
 //! `pipeline` the perception pipeline shared by the node and the replay, `msgs` ROS message types,
-//! `bag` MCAP reading and writing.
+//! `bag` MCAP reading and writing, `ros` the ROS 2 node.
 
 pub mod bag;
 pub mod eval;
@@ -12,4 +12,5 @@ pub mod geometry;
 pub mod model;
 pub mod msgs;
 pub mod pipeline;
+pub mod ros;
 pub mod synth;

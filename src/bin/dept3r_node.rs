@@ -1,0 +1,83 @@
+//! `dept3r_node`: the ROS 2 node. `ros2 run dept3r dept3r_node [--ros-args ...]`.
+//!
+//! Only ROS arguments are taken (`--ros-args -r from:=to -p name:=value --params-file F
+//! --log-level L`); see `dept3r::ros`. SIGINT/SIGTERM stop it cleanly; a second one exits at
+//! once.
+
+use dept3r::ros::{args, dds::DdsEnv, node};
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+const HELP: &str = "\
+dept3r_node: dense 3D reconstruction and point tracking as a ROS 2 node
+
+usage: dept3r_node [--ros-args [-r from:=to] [-p name:=value] [--params-file FILE]
+                   [--log-level LEVEL] [--]]
+
+Subscribes image (sensor_msgs/Image), camera_info (sensor_msgs/CameraInfo) and optionally
+<image>/compressed; publishes ~/points, ~/motion, ~/tracks, ~/track_array, ~/depth, ~/window,
+/tf and /diagnostics. Environment: ROS_DOMAIN_ID, ROS_AUTOMATIC_DISCOVERY_RANGE,
+ROS_LOCALHOST_ONLY. Parameters (ros2 param list /dept3r for all):
+";
+
+fn main() {
+    std::process::exit(match real_main() {
+        Ok(()) => 0,
+        Err(e) => {
+            eprintln!("dept3r_node: error: {e:#}");
+            1
+        }
+    })
+}
+
+fn real_main() -> anyhow::Result<()> {
+    let argv: Vec<String> = std::env::args().skip(1).collect();
+    let (user, ros) = args::split(&argv)?;
+    if user.iter().any(|a| a == "-h" || a == "--help") {
+        print!("{HELP}");
+        for d in dept3r::ros::params::declarations() {
+            println!("  {:<24} {:?}  {}", d.name, d.default, d.description);
+        }
+        return Ok(());
+    }
+    if let Some(a) = user.first() {
+        anyhow::bail!("unexpected argument {a:?}: dept3r_node takes only --ros-args (see --help)");
+    }
+    let filter = match &ros.log_level {
+        Some(l) => tracing_subscriber::EnvFilter::new(l),
+        None => tracing_subscriber::EnvFilter::try_from_default_env()
+            .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+    };
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
+
+    let env = DdsEnv::from_env()?;
+    let launch = node::Launch::new(ros)?;
+    let s = &launch.settings;
+    let device = match s.device.as_str() {
+        "cpu" => candle_core::Device::Cpu,
+        d => {
+            let n = d
+                .strip_prefix("cuda:")
+                .map(str::parse::<usize>)
+                .transpose()?
+                .unwrap_or(0);
+            candle_core::Device::new_cuda(n)
+                .map_err(|e| anyhow::anyhow!("device {d:?} is not available: {e}"))?
+        }
+    };
+    let weights = s.model_weights.as_deref().map(std::path::Path::new);
+    let net = dept3r::model::load_for_cli(weights, s.model_config.as_deref(), &device)?;
+    let model = dept3r::pipeline::model::NetworkModel::new(net, s.model_input_width)?;
+
+    let shutdown = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        // A second signal while shutting down exits at once.
+        signal_hook::flag::register_conditional_shutdown(sig, 130, shutdown.clone())?;
+        signal_hook::flag::register(sig, shutdown.clone())?;
+    }
+    node::run(&launch, &env, Box::new(model), shutdown)?;
+    Ok(())
+}

@@ -1,0 +1,617 @@
+//! The node's parameters: declarations with types and limits, YAML values from `-p` and
+//! `--params-file`, validation, and the typed settings the node runs with.
+//!
+//! Apply order (as in rcl): declared defaults, then each params file in order, then `-p`.
+//! A params file is `{<node key>: {ros__parameters: {...}}}`; the key is the node's fully
+//! qualified name (with or without the leading `/`), or a pattern where `*` matches one name
+//! token and `**` any number (`/**` matches every node). Nested maps flatten to dotted names.
+
+use super::args::RosArgs;
+use anyhow::{anyhow, bail, Context};
+use ros2_client::ParameterValue;
+use serde_yaml::Value;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// Whether a parameter may change while the node runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Change {
+    /// Takes effect at once (window settings: from the next window).
+    Live,
+    /// Fixed at start-up (model, device, QoS, queue): a set is rejected.
+    Startup,
+}
+
+/// One declared parameter.
+pub struct Decl {
+    pub name: &'static str,
+    pub default: ParameterValue,
+    pub change: Change,
+    pub description: &'static str,
+    /// Extra check on a value of the right type; `Err` is the reason.
+    pub check: fn(&ParameterValue) -> Result<(), String>,
+}
+
+fn any(_: &ParameterValue) -> Result<(), String> {
+    Ok(())
+}
+
+fn int_in(v: &ParameterValue, lo: i64, hi: i64) -> Result<(), String> {
+    match v {
+        ParameterValue::Integer(i) if (lo..=hi).contains(i) => Ok(()),
+        ParameterValue::Integer(i) => Err(format!("{i} is outside {lo}..={hi}")),
+        _ => Ok(()),
+    }
+}
+
+fn one_of(v: &ParameterValue, allowed: &[&str]) -> Result<(), String> {
+    match v {
+        ParameterValue::String(s) if allowed.contains(&s.as_str()) => Ok(()),
+        ParameterValue::String(s) => Err(format!("{s:?} is not one of {allowed:?}")),
+        _ => Ok(()),
+    }
+}
+
+fn non_negative(v: &ParameterValue) -> Result<(), String> {
+    match v {
+        ParameterValue::Double(d) if d.is_finite() && *d >= 0.0 => Ok(()),
+        ParameterValue::Double(d) => Err(format!("{d} must be a finite number >= 0")),
+        _ => Ok(()),
+    }
+}
+
+fn frame_id(v: &ParameterValue) -> Result<(), String> {
+    match v {
+        ParameterValue::String(s)
+            if !s.is_empty()
+                && !s.starts_with('/')
+                && s.chars().all(|c| c.is_ascii_alphanumeric() || "_/".contains(c)) =>
+        {
+            Ok(())
+        }
+        ParameterValue::String(s) => Err(format!(
+            "frame id {s:?} must be non-empty, without a leading /, of letters, digits, _ and /"
+        )),
+        _ => Ok(()),
+    }
+}
+
+fn device(v: &ParameterValue) -> Result<(), String> {
+    match v {
+        ParameterValue::String(s)
+            if s == "cpu"
+                || s == "cuda"
+                || s.strip_prefix("cuda:").is_some_and(|n| n.parse::<usize>().is_ok()) =>
+        {
+            Ok(())
+        }
+        ParameterValue::String(s) => Err(format!("device {s:?} is not cpu, cuda or cuda:N")),
+        _ => Ok(()),
+    }
+}
+
+use ParameterValue as P;
+
+/// Every parameter the node declares.
+pub fn declarations() -> Vec<Decl> {
+    let b = |name, default: bool, description| Decl {
+        name,
+        default: P::Boolean(default),
+        change: Change::Live,
+        description,
+        check: any,
+    };
+    vec![
+        Decl {
+            name: "model.weights",
+            default: P::String(String::new()),
+            change: Change::Startup,
+            description: "safetensors weights; empty: the bundled default model",
+            check: any,
+        },
+        Decl {
+            name: "model.config",
+            default: P::String(String::new()),
+            change: Change::Startup,
+            description: "model config name (tiny, vggt-1b, ...) or JSON path; empty: inferred",
+            check: any,
+        },
+        Decl {
+            name: "model.input_width",
+            default: P::Integer(0),
+            change: Change::Startup,
+            description: "model input width in pixels, a multiple of 14; 0: the model's own",
+            check: |v| {
+                int_in(v, 0, 4088)?;
+                match v {
+                    P::Integer(i) if i % 14 != 0 => Err(format!("{i} is not a multiple of 14")),
+                    _ => Ok(()),
+                }
+            },
+        },
+        Decl {
+            name: "device",
+            default: P::String("cpu".into()),
+            change: Change::Startup,
+            description: "cpu, cuda or cuda:N",
+            check: device,
+        },
+        Decl {
+            name: "window_size",
+            default: P::Integer(8),
+            change: Change::Live,
+            description: "frames per window (>= 2); a change applies from the next window",
+            check: |v| int_in(v, 2, 64),
+        },
+        Decl {
+            name: "stride",
+            default: P::Integer(1),
+            change: Change::Live,
+            description: "run the model every `stride` frames",
+            check: |v| int_in(v, 1, 64),
+        },
+        Decl {
+            name: "track_mode",
+            default: P::String("query".into()),
+            change: Change::Live,
+            description: "query (one pass per window) or over_window (one pass per frame time)",
+            check: |v| one_of(v, &["query", "over_window"]),
+        },
+        Decl {
+            name: "motion_source",
+            default: P::String("oldest".into()),
+            change: Change::Live,
+            description: "frame whose motion ~/motion shows: oldest or previous",
+            check: |v| one_of(v, &["oldest", "previous"]),
+        },
+        Decl {
+            name: "confidence_threshold",
+            default: P::Double(1.5),
+            change: Change::Live,
+            description: "pixels under this confidence are NaN and start no track",
+            check: non_negative,
+        },
+        Decl {
+            name: "world_frame",
+            default: P::String("dept3r_world".into()),
+            change: Change::Live,
+            description: "TF parent frame of the camera (the window's reference camera)",
+            check: frame_id,
+        },
+        Decl {
+            name: "sync_slop",
+            default: P::Double(0.02),
+            change: Change::Startup,
+            description: "largest image/camera_info stamp difference for a nearest match, s",
+            check: non_negative,
+        },
+        Decl {
+            name: "queue_size",
+            default: P::Integer(2),
+            change: Change::Startup,
+            description: "paired frames waiting for the worker; when full the oldest is dropped",
+            check: |v| int_in(v, 1, 1000),
+        },
+        Decl {
+            name: "subscribe_compressed",
+            default: P::Boolean(false),
+            change: Change::Startup,
+            description: "also subscribe <image>/compressed (sensor_msgs/CompressedImage)",
+            check: any,
+        },
+        Decl {
+            name: "output_qos.reliability",
+            default: P::String("best_effort".into()),
+            change: Change::Startup,
+            description: "QoS of the large outputs (points, motion, depth, track_array)",
+            check: |v| one_of(v, &["best_effort", "reliable"]),
+        },
+        Decl {
+            name: "output_qos.depth",
+            default: P::Integer(2),
+            change: Change::Startup,
+            description: "history depth of the large outputs",
+            check: |v| int_in(v, 1, 1000),
+        },
+        b("publish_tf", true, "publish world_frame -> camera on /tf"),
+        b("publish_points", true, "publish ~/points"),
+        b("publish_motion", true, "publish ~/motion"),
+        b("publish_tracks", true, "publish ~/tracks (MarkerArray)"),
+        b("publish_track_array", true, "publish ~/track_array"),
+        b("publish_depth", true, "publish ~/depth"),
+        b("publish_window", true, "publish ~/window (WindowState)"),
+        Decl {
+            name: "ipc.enable",
+            default: P::Boolean(false),
+            change: Change::Startup,
+            description: "iceoryx2 zero-copy outputs: declared, not wired in yet (coming)",
+            check: any,
+        },
+    ]
+}
+
+fn type_name(v: &ParameterValue) -> &'static str {
+    match v {
+        P::NotSet => "not set",
+        P::Boolean(_) => "bool",
+        P::Integer(_) => "integer",
+        P::Double(_) => "double",
+        P::String(_) => "string",
+        P::ByteArray(_) => "byte array",
+        P::BooleanArray(_) => "bool array",
+        P::IntegerArray(_) => "integer array",
+        P::DoubleArray(_) => "double array",
+        P::StringArray(_) => "string array",
+    }
+}
+
+/// Checks `value` for the declared parameter `name` and returns it with an integer widened to
+/// a double where a double is declared.
+pub fn validate(name: &str, value: &ParameterValue) -> Result<ParameterValue, String> {
+    let decls = declarations();
+    let Some(d) = decls.iter().find(|d| d.name == name) else {
+        return Err(format!("parameter {name:?} is not declared by this node"));
+    };
+    let v = match (&d.default, value) {
+        (P::Double(_), P::Integer(i)) => P::Double(*i as f64),
+        (a, b) if std::mem::discriminant(a) == std::mem::discriminant(b) => b.clone(),
+        (a, b) => {
+            return Err(format!(
+                "parameter {name}: expected {}, got {} {b:?}",
+                type_name(a),
+                type_name(b)
+            ))
+        }
+    };
+    (d.check)(&v).map_err(|e| format!("parameter {name}: {e}"))?;
+    Ok(v)
+}
+
+/// A YAML value as a parameter value.
+pub fn from_yaml(v: &Value) -> anyhow::Result<ParameterValue> {
+    Ok(match v {
+        Value::Bool(b) => P::Boolean(*b),
+        Value::Number(n) => match n.as_i64() {
+            Some(i) => P::Integer(i),
+            None => P::Double(n.as_f64().ok_or_else(|| anyhow!("number {n} out of range"))?),
+        },
+        Value::String(s) => P::String(s.clone()),
+        Value::Sequence(items) => {
+            let all = |f: fn(&Value) -> bool| items.iter().all(f);
+            if items.is_empty() {
+                bail!("empty lists have no type; give at least one element")
+            } else if all(Value::is_bool) {
+                P::BooleanArray(items.iter().filter_map(Value::as_bool).collect())
+            } else if all(|x| x.is_i64()) {
+                P::IntegerArray(items.iter().filter_map(Value::as_i64).collect())
+            } else if all(Value::is_number) {
+                P::DoubleArray(items.iter().filter_map(Value::as_f64).collect())
+            } else if all(Value::is_string) {
+                P::StringArray(
+                    items
+                        .iter()
+                        .filter_map(|x| x.as_str().map(String::from))
+                        .collect(),
+                )
+            } else {
+                bail!("list {v:?} mixes element types")
+            }
+        }
+        Value::Null => bail!("null is not a parameter value"),
+        Value::Mapping(_) => bail!("a map is not a parameter value here"),
+        Value::Tagged(t) => from_yaml(&t.value)?,
+    })
+}
+
+fn flatten(prefix: &str, v: &Value, out: &mut Vec<(String, Value)>) -> anyhow::Result<()> {
+    match v {
+        Value::Mapping(m) => {
+            for (k, v) in m {
+                let k = match k {
+                    Value::String(s) => s.clone(),
+                    Value::Number(n) => n.to_string(),
+                    Value::Bool(b) => b.to_string(),
+                    other => bail!("parameter key {other:?} under {prefix:?} is not a name"),
+                };
+                let name = if prefix.is_empty() {
+                    k
+                } else {
+                    format!("{prefix}.{k}")
+                };
+                flatten(&name, v, out)?;
+            }
+        }
+        other => out.push((prefix.to_string(), other.clone())),
+    }
+    Ok(())
+}
+
+/// Whether a params-file key (`/ns/name`, `name`, `/**`, `/ns/*`, `/**/name`) selects `fqn`.
+pub fn key_matches(key: &str, fqn: &str) -> bool {
+    let key = key.strip_prefix('/').unwrap_or(key);
+    let k: Vec<&str> = key.split('/').collect();
+    let n: Vec<&str> = fqn.trim_start_matches('/').split('/').collect();
+    fn m(k: &[&str], n: &[&str]) -> bool {
+        match (k.first(), n.first()) {
+            (None, None) => true,
+            (Some(&"**"), _) => m(&k[1..], n) || (!n.is_empty() && m(k, &n[1..])),
+            (Some(&"*"), Some(_)) => m(&k[1..], &n[1..]),
+            (Some(a), Some(b)) if a == b => m(&k[1..], &n[1..]),
+            _ => false,
+        }
+    }
+    m(&k, &n)
+}
+
+/// The `(name, value)` pairs a params file gives the node `fqn`, in file order.
+pub fn params_from_file(path: &Path, fqn: &str) -> anyhow::Result<Vec<(String, Value)>> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read params file {}", path.display()))?;
+    params_from_str(&text, fqn).with_context(|| format!("params file {}", path.display()))
+}
+
+/// [`params_from_file`] on text.
+pub fn params_from_str(text: &str, fqn: &str) -> anyhow::Result<Vec<(String, Value)>> {
+    let doc: Value = serde_yaml::from_str(text).map_err(|e| anyhow!("not YAML: {e}"))?;
+    let Value::Mapping(top) = doc else {
+        bail!("the top level must be a map of node names");
+    };
+    let mut out = Vec::new();
+    for (key, body) in &top {
+        let Some(key) = key.as_str() else {
+            bail!("top-level key {key:?} is not a node name");
+        };
+        if !key_matches(key, fqn) {
+            continue;
+        }
+        let Some(params) = body.get("ros__parameters") else {
+            bail!("entry {key:?} has no ros__parameters map");
+        };
+        if !params.is_mapping() {
+            bail!("{key}.ros__parameters is not a map");
+        }
+        flatten("", params, &mut out)?;
+    }
+    Ok(out)
+}
+
+/// The parameter values at start-up: defaults, then params files, then `-p`. Unknown names and
+/// invalid values are errors naming the parameter and its source.
+pub fn initial_values(ros: &RosArgs, fqn: &str) -> anyhow::Result<BTreeMap<String, ParameterValue>> {
+    let mut values: BTreeMap<String, ParameterValue> = declarations()
+        .into_iter()
+        .map(|d| (d.name.to_string(), d.default))
+        .collect();
+    let mut apply = |name: &str, v: &Value, source: &str| -> anyhow::Result<()> {
+        if name == "use_sim_time" {
+            // Handled by ros2-client (it is always declared); ours is wall time.
+            tracing::warn!("{source}: use_sim_time is not supported by this node and is ignored");
+            return Ok(());
+        }
+        let pv = from_yaml(v).map_err(|e| anyhow!("{source}: parameter {name}: {e}"))?;
+        let pv = validate(name, &pv).map_err(|e| anyhow!("{source}: {e}"))?;
+        values.insert(name.to_string(), pv);
+        Ok(())
+    };
+    for f in &ros.params_files {
+        for (name, v) in params_from_file(f, fqn)? {
+            apply(&name, &v, &format!("params file {}", f.display()))?;
+        }
+    }
+    for (name, v) in &ros.params {
+        apply(name, v, "-p")?;
+    }
+    Ok(values)
+}
+
+/// Typed view of the parameter values.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Settings {
+    pub model_weights: Option<String>,
+    pub model_config: Option<String>,
+    pub model_input_width: Option<usize>,
+    pub device: String,
+    pub window_size: usize,
+    pub stride: usize,
+    pub track_mode: crate::pipeline::TrackMode,
+    pub motion_source: crate::pipeline::MotionSource,
+    pub confidence_threshold: f32,
+    pub world_frame: String,
+    pub sync_slop_ns: i64,
+    pub queue_size: usize,
+    pub subscribe_compressed: bool,
+    pub output_reliable: bool,
+    pub output_depth: usize,
+    pub publish: Publish,
+    pub ipc_enable: bool,
+}
+
+/// The per-output enable flags.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Publish {
+    pub tf: bool,
+    pub points: bool,
+    pub motion: bool,
+    pub tracks: bool,
+    pub track_array: bool,
+    pub depth: bool,
+    pub window: bool,
+}
+
+impl Settings {
+    /// Builds the settings from validated values (missing names fall back to the defaults).
+    pub fn from_values(values: &BTreeMap<String, ParameterValue>) -> Self {
+        let decls = declarations();
+        let get = |n: &str| -> ParameterValue {
+            values
+                .get(n)
+                .cloned()
+                .or_else(|| decls.iter().find(|d| d.name == n).map(|d| d.default.clone()))
+                .unwrap_or(P::NotSet)
+        };
+        let s = |n: &str| match get(n) {
+            P::String(s) => s,
+            _ => String::new(),
+        };
+        let i = |n: &str| match get(n) {
+            P::Integer(i) => i.max(0) as usize,
+            _ => 0,
+        };
+        let f = |n: &str| match get(n) {
+            P::Double(d) => d,
+            P::Integer(i) => i as f64,
+            _ => 0.0,
+        };
+        let b = |n: &str| matches!(get(n), P::Boolean(true));
+        let opt = |v: String| (!v.is_empty()).then_some(v);
+        Settings {
+            model_weights: opt(s("model.weights")),
+            model_config: opt(s("model.config")),
+            model_input_width: Some(i("model.input_width")).filter(|w| *w > 0),
+            device: s("device"),
+            window_size: i("window_size"),
+            stride: i("stride"),
+            track_mode: if s("track_mode") == "over_window" {
+                crate::pipeline::TrackMode::OverWindow
+            } else {
+                crate::pipeline::TrackMode::Query
+            },
+            motion_source: if s("motion_source") == "previous" {
+                crate::pipeline::MotionSource::Previous
+            } else {
+                crate::pipeline::MotionSource::Oldest
+            },
+            confidence_threshold: f("confidence_threshold") as f32,
+            world_frame: s("world_frame"),
+            sync_slop_ns: (f("sync_slop") * 1e9) as i64,
+            queue_size: i("queue_size").max(1),
+            subscribe_compressed: b("subscribe_compressed"),
+            output_reliable: s("output_qos.reliability") == "reliable",
+            output_depth: i("output_qos.depth").max(1),
+            publish: Publish {
+                tf: b("publish_tf"),
+                points: b("publish_points"),
+                motion: b("publish_motion"),
+                tracks: b("publish_tracks"),
+                track_array: b("publish_track_array"),
+                depth: b("publish_depth"),
+                window: b("publish_window"),
+            },
+            ipc_enable: b("ipc.enable"),
+        }
+    }
+
+    /// The engine settings these parameters select.
+    pub fn engine(&self) -> crate::pipeline::EngineConfig {
+        crate::pipeline::EngineConfig {
+            window: self.window_size,
+            stride: self.stride,
+            conf_threshold: self.confidence_threshold,
+            motion_source: self.motion_source,
+            track_mode: self.track_mode,
+            world_frame: self.world_frame.clone(),
+            ..Default::default()
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn yaml_typing() {
+        let y = |s: &str| from_yaml(&serde_yaml::from_str(s).unwrap()).unwrap();
+        assert_eq!(y("8"), P::Integer(8));
+        assert_eq!(y("1.5"), P::Double(1.5));
+        assert_eq!(y("true"), P::Boolean(true));
+        assert_eq!(y("map"), P::String("map".into()));
+        assert_eq!(y("'8'"), P::String("8".into()));
+        assert_eq!(y("[1, 2]"), P::IntegerArray(vec![1, 2]));
+        assert_eq!(y("[1, 2.5]"), P::DoubleArray(vec![1.0, 2.5]));
+        assert_eq!(y("[a, b]"), P::StringArray(vec!["a".into(), "b".into()]));
+        assert!(from_yaml(&serde_yaml::from_str("[1, a]").unwrap()).is_err());
+    }
+
+    #[test]
+    fn validation_names_the_reason() {
+        assert_eq!(validate("window_size", &P::Integer(4)), Ok(P::Integer(4)));
+        let e = validate("window_size", &P::Integer(1)).unwrap_err();
+        assert!(e.contains("window_size") && e.contains("1 is outside"), "{e}");
+        let e = validate("window_size", &P::String("8".into())).unwrap_err();
+        assert!(e.contains("expected integer"), "{e}");
+        assert_eq!(
+            validate("confidence_threshold", &P::Integer(2)),
+            Ok(P::Double(2.0))
+        );
+        let e = validate("confidence_threshold", &P::Double(f64::NAN)).unwrap_err();
+        assert!(e.contains("NaN"), "{e}");
+        assert!(validate("track_mode", &P::String("sideways".into()))
+            .unwrap_err()
+            .contains("sideways"));
+        assert!(validate("nope", &P::Integer(1)).unwrap_err().contains("nope"));
+        assert!(validate("world_frame", &P::String("/map".into())).is_err());
+        assert!(validate("device", &P::String("cuda:1".into())).is_ok());
+        assert!(validate("device", &P::String("tpu".into())).is_err());
+        assert!(validate("model.input_width", &P::Integer(70)).is_ok());
+        assert!(validate("model.input_width", &P::Integer(71)).is_err());
+    }
+
+    #[test]
+    fn params_file_keys_and_nesting() {
+        let text = r#"
+/**:
+  ros__parameters:
+    window_size: 4
+    model:
+      config: tiny
+/cam0/recon:
+  ros__parameters:
+    stride: 2
+other:
+  ros__parameters:
+    stride: 9
+/cam0/*:
+  ros__parameters:
+    output_qos: {depth: 3}
+"#;
+        let p = params_from_str(text, "/cam0/recon").unwrap();
+        let names: Vec<&str> = p.iter().map(|(n, _)| n.as_str()).collect();
+        assert_eq!(names, ["window_size", "model.config", "stride", "output_qos.depth"]);
+        let p = params_from_str(text, "/other").unwrap();
+        let names: Vec<&str> = p.iter().map(|(n, _)| n.as_str()).collect();
+        assert_eq!(names, ["window_size", "model.config", "stride"]);
+        assert!(key_matches("/**/recon", "/a/b/recon"));
+        assert!(key_matches("recon", "/recon"));
+        assert!(!key_matches("/*", "/a/recon"));
+        assert!(params_from_str("a: 1", "/a").is_err());
+        assert!(params_from_str("[1]", "/a").is_err());
+        assert!(params_from_str("/a: {foo: 1}", "/a").is_err());
+    }
+
+    #[test]
+    fn apply_order_files_then_p() {
+        let dir = tempfile::tempdir().unwrap();
+        let f = dir.path().join("p.yaml");
+        std::fs::write(&f, "/**:\n  ros__parameters:\n    window_size: 4\n    stride: 2\n").unwrap();
+        let ros = RosArgs {
+            params_files: vec![f.clone()],
+            params: vec![("stride".into(), Value::Number(3.into()))],
+            ..Default::default()
+        };
+        let v = initial_values(&ros, "/dept3r").unwrap();
+        let s = Settings::from_values(&v);
+        assert_eq!((s.window_size, s.stride), (4, 3));
+        assert_eq!(s.world_frame, "dept3r_world");
+        assert!(s.model_weights.is_none() && s.publish.points && !s.output_reliable);
+        std::fs::write(&f, "/**:\n  ros__parameters:\n    window_size: 1\n").unwrap();
+        let e = initial_values(&ros, "/dept3r").unwrap_err().to_string();
+        assert!(e.contains("p.yaml") && e.contains("window_size"), "{e}");
+        let ros = RosArgs {
+            params: vec![("bogus".into(), Value::Number(3.into()))],
+            ..Default::default()
+        };
+        let e = initial_values(&ros, "/dept3r").unwrap_err().to_string();
+        assert!(e.contains("bogus"), "{e}");
+    }
+}
