@@ -338,14 +338,19 @@ pub fn run(
         opts = opts.declare_parameter(name, v.clone());
     }
     let validator_live = live.clone();
+    // ros2-client runs the validator on the declared values at node creation too; start-up
+    // parameters are refused only after that.
+    let started = Arc::new(AtomicBool::new(false));
+    let started_v = started.clone();
+    let started_a = started.clone();
     let opts = opts
-        .parameter_validator(Box::new(|name, value| {
+        .parameter_validator(Box::new(move |name, value| {
             if name == "use_sim_time" {
                 return Err("use_sim_time is not supported by this node".into());
             }
             let decls = params::declarations();
             if let Some(d) = decls.iter().find(|d| d.name == name) {
-                if d.change == Change::Startup {
+                if d.change == Change::Startup && started_v.load(Ordering::SeqCst) {
                     return Err(format!(
                         "parameter {name} is fixed at start-up; restart the node to change it"
                     ));
@@ -357,7 +362,9 @@ pub fn run(
             let v = params::validate(name, value)?;
             lock(&validator_live.values).insert(name.to_string(), v);
             validator_live.generation.fetch_add(1, Ordering::SeqCst);
-            tracing::info!("parameter {name} set to {value:?}");
+            if started_a.load(Ordering::SeqCst) {
+                tracing::info!("parameter {name} set to {value:?}");
+            }
             Ok(())
         }));
     let node_name = NodeName::new(&launch.id.namespace, &launch.id.name)
@@ -365,6 +372,7 @@ pub fn run(
     let mut node = context
         .new_node(node_name, opts)
         .map_err(|e| anyhow!("cannot create node {}: {e:?}", launch.id.fully_qualified()))?;
+    started.store(true, Ordering::SeqCst);
 
     macro_rules! publisher {
         ($ty:ty, $topic:expr, $qos:expr) => {{

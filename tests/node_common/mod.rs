@@ -1,0 +1,174 @@
+//! Shared by the node tests: run a test body inside a private network namespace, and small
+//! DDS helpers. DDS traffic never leaves that namespace: the outer test re-executes this test
+//! binary under `unshare -n` with only `lo` up, and the inner test refuses to run unless it
+//! sees exactly that.
+#![allow(dead_code)]
+
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// Runs the `#[ignore]`d test `inner` of this test binary inside a fresh network namespace
+/// (`unshare -n`, loopback only, multicast on lo routed locally), failing if it fails or
+/// outlives `limit`.
+pub fn in_netns(inner: &str, limit: Duration) {
+    let exe = std::env::current_exe().expect("current test binary");
+    let script = "ip link set lo up && ip link set lo multicast on && \
+                  ip route add 224.0.0.0/4 dev lo && \
+                  exec \"$0\" --exact \"$1\" --ignored --nocapture --test-threads=1";
+    let mut child = Command::new("unshare")
+        .args(["-n", "sh", "-c", script])
+        .arg(&exe)
+        .arg(inner)
+        .env("DEPT3R_TEST_NETNS", "1")
+        .stdin(Stdio::null())
+        .spawn()
+        .expect("unshare (util-linux) must be installed and the tests run as root");
+    let deadline = Instant::now() + limit;
+    loop {
+        if let Some(status) = child.try_wait().expect("wait for the namespaced test") {
+            assert!(status.success(), "{inner} failed inside the namespace: {status}");
+            return;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("{inner} ran past {limit:?} inside the namespace");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// Panics unless this process is in a namespace whose only interface is `lo`.
+pub fn assert_private_netns() {
+    assert_eq!(
+        std::env::var("DEPT3R_TEST_NETNS").as_deref(),
+        Ok("1"),
+        "this test talks DDS and must be started through in_netns"
+    );
+    let dev = std::fs::read_to_string("/proc/self/net/dev").expect("/proc/self/net/dev");
+    let ifaces: Vec<&str> = dev
+        .lines()
+        .skip(2)
+        .filter_map(|l| l.split(':').next())
+        .map(str::trim)
+        .collect();
+    assert_eq!(ifaces, ["lo"], "not a private loopback-only namespace");
+}
+
+/// A solid-colour rgb8 image with a gradient, `w`x`h`, stamped `sec`.
+pub fn image(w: u32, h: u32, sec: i32, frame: &str) -> dept3r::msgs::sensor::Image {
+    let mut data = Vec::with_capacity((w * h * 3) as usize);
+    for y in 0..h {
+        for x in 0..w {
+            data.extend_from_slice(&[(x * 255 / w.max(1)) as u8, (y * 255 / h.max(1)) as u8, 90]);
+        }
+    }
+    dept3r::msgs::sensor::Image {
+        header: header(sec, frame),
+        height: h,
+        width: w,
+        encoding: "rgb8".into(),
+        is_bigendian: 0,
+        step: w * 3,
+        data,
+    }
+}
+
+pub fn header(sec: i32, frame: &str) -> dept3r::msgs::Header {
+    dept3r::msgs::Header {
+        stamp: dept3r::msgs::Time { sec, nanosec: 500 },
+        frame_id: frame.into(),
+    }
+}
+
+/// Pinhole CameraInfo for `w`x`h` with focal length `f`, stamped `sec`.
+pub fn camera_info(w: u32, h: u32, f: f64, sec: i32, frame: &str) -> dept3r::msgs::sensor::CameraInfo {
+    let (cx, cy) = ((w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0);
+    dept3r::msgs::sensor::CameraInfo {
+        header: header(sec, frame),
+        width: w,
+        height: h,
+        distortion_model: "plumb_bob".into(),
+        d: vec![0.0; 5],
+        k: [f, 0.0, cx, 0.0, f, cy, 0.0, 0.0, 1.0],
+        r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+        p: [f, 0.0, cx, 0.0, 0.0, f, cy, 0.0, 0.0, 0.0, 1.0, 0.0],
+        ..Default::default()
+    }
+}
+
+/// A peer participant with a node for publishing and subscribing in tests.
+pub struct Peer {
+    pub node: ros2_client::Node,
+    _context: ros2_client::Context,
+}
+
+impl Peer {
+    pub fn new(domain: u16, name: &str) -> Self {
+        let context = dept3r::ros::dds::DdsEnv::localhost(domain)
+            .context()
+            .expect("test context");
+        let node = context
+            .new_node(
+                ros2_client::NodeName::new("/", name).unwrap(),
+                ros2_client::NodeOptions::new().enable_rosout(false),
+            )
+            .expect("test node");
+        Peer {
+            node,
+            _context: context,
+        }
+    }
+
+    pub fn publisher<M: dept3r::msgs::RosMessage>(
+        &mut self,
+        topic: &str,
+    ) -> ros2_client::Publisher<M> {
+        let qos = dept3r::ros::node::reliable_qos(10);
+        let t = self
+            .node
+            .create_topic(
+                &dept3r::ros::names::to_client_name(topic).unwrap(),
+                dept3r::ros::node::type_name::<M>(),
+                &qos,
+            )
+            .unwrap();
+        self.node.create_publisher(&t, Some(qos)).unwrap()
+    }
+
+    /// A best-effort subscription (matches both kinds of writer).
+    pub fn subscription<M: dept3r::msgs::RosMessage + 'static>(
+        &mut self,
+        topic: &str,
+    ) -> ros2_client::Subscription<M> {
+        let qos = dept3r::ros::node::sensor_qos();
+        let t = self
+            .node
+            .create_topic(
+                &dept3r::ros::names::to_client_name(topic).unwrap(),
+                dept3r::ros::node::type_name::<M>(),
+                &qos,
+            )
+            .unwrap();
+        self.node.create_subscription(&t, Some(qos)).unwrap()
+    }
+}
+
+/// Takes everything waiting on `sub` into `into`.
+pub fn drain<M: 'static + serde::de::DeserializeOwned>(
+    sub: &ros2_client::Subscription<M>,
+    into: &mut Vec<M>,
+) {
+    while let Ok(Some((m, _))) = sub.take() {
+        into.push(m);
+    }
+}
+
+/// Diagnostics value by key.
+pub fn diag_value(d: &dept3r::msgs::diagnostic::DiagnosticArray, key: &str) -> Option<String> {
+    d.status
+        .iter()
+        .flat_map(|s| s.values.iter())
+        .find(|v| v.key == key)
+        .map(|v| v.value.clone())
+}

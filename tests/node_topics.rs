@@ -1,0 +1,164 @@
+//! Issue 5 test (a): the node in-process with the deterministic test model; a second
+//! participant streams synthetic Image + CameraInfo and checks every output topic's type,
+//! frame_id, stamp (equal to an input stamp) and size. Runs in a private network namespace.
+
+#[path = "node_common/mod.rs"]
+mod common;
+
+use common::*;
+use dept3r::msgs::dept3r::{TrackArray, WindowState};
+use dept3r::msgs::diagnostic::DiagnosticArray;
+use dept3r::msgs::sensor::{CameraInfo, Image, PointCloud2};
+use dept3r::msgs::tf2::TFMessage;
+use dept3r::msgs::visualization::MarkerArray;
+use dept3r::pipeline::test_model::PlaneModel;
+use dept3r::ros::{args, dds::DdsEnv, node};
+use std::collections::BTreeSet;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+#[test]
+fn outputs_match_inputs_in_a_private_namespace() {
+    in_netns("inner_outputs_match_inputs", Duration::from_secs(90));
+}
+
+#[test]
+#[ignore = "run inside a private network namespace by outputs_match_inputs_in_a_private_namespace"]
+fn inner_outputs_match_inputs() {
+    assert_private_netns();
+    let domain = 11;
+    let argv: Vec<String> = ["--ros-args", "-p", "window_size:=3", "-p", "world_frame:=test_world"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    let (_, ros) = args::split(&argv).unwrap();
+    let launch = node::Launch::new(ros).unwrap();
+    let shutdown = Arc::new(AtomicBool::new(false));
+    let runner = {
+        let shutdown = shutdown.clone();
+        std::thread::spawn(move || {
+            node::run(
+                &launch,
+                &DdsEnv::localhost(domain),
+                Box::new(PlaneModel::new(28)),
+                shutdown,
+            )
+        })
+    };
+
+    let mut peer = Peer::new(domain, "tester");
+    let img_pub = peer.publisher::<Image>("/image");
+    let info_pub = peer.publisher::<CameraInfo>("/camera_info");
+    let points = peer.subscription::<PointCloud2>("/dept3r/points");
+    let motion = peer.subscription::<PointCloud2>("/dept3r/motion");
+    let depth = peer.subscription::<Image>("/dept3r/depth");
+    let tracks = peer.subscription::<MarkerArray>("/dept3r/tracks");
+    let track_array = peer.subscription::<TrackArray>("/dept3r/track_array");
+    let window = peer.subscription::<WindowState>("/dept3r/window");
+    let tf = peer.subscription::<TFMessage>("/tf");
+    let diag = peer.subscription::<DiagnosticArray>("/diagnostics");
+    // The relative-name bug of ros2-client would put outputs on rt//...; nothing may arrive
+    // on the un-prefixed name either.
+    let stray = peer.subscription::<PointCloud2>("/points");
+
+    let (mut p, mut m, mut d, mut t, mut ta, mut w, mut f, mut g, mut s) =
+        (vec![], vec![], vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
+    let mut sent = BTreeSet::new();
+    let start = Instant::now();
+    let mut sec = 1000;
+    while start.elapsed() < Duration::from_secs(40) && !runner.is_finished() {
+        info_pub.publish(camera_info(64, 48, 40.0, sec, "cam_optical")).unwrap();
+        img_pub.publish(image(64, 48, sec, "cam_optical")).unwrap();
+        sent.insert((sec, 500u32));
+        sec += 1;
+        std::thread::sleep(Duration::from_millis(50));
+        drain(&points, &mut p);
+        drain(&motion, &mut m);
+        drain(&depth, &mut d);
+        drain(&tracks, &mut t);
+        drain(&track_array, &mut ta);
+        drain(&window, &mut w);
+        drain(&tf, &mut f);
+        drain(&diag, &mut g);
+        drain(&stray, &mut s);
+        let all = [p.len(), m.len(), d.len(), t.len(), ta.len(), w.len(), f.len(), g.len()];
+        if all.iter().all(|n| *n >= 2) {
+            break;
+        }
+    }
+    shutdown.store(true, Ordering::SeqCst);
+    let summary = runner.join().unwrap().unwrap();
+    for (name, n) in [
+        ("points", p.len()),
+        ("motion", m.len()),
+        ("depth", d.len()),
+        ("tracks", t.len()),
+        ("track_array", ta.len()),
+        ("window", w.len()),
+        ("tf", f.len()),
+        ("diagnostics", g.len()),
+    ] {
+        assert!(n >= 2, "{name}: {n} messages; stats {:?}", summary.stats);
+    }
+    assert!(s.is_empty(), "outputs leaked onto /points");
+    let in_stamps = |h: &dept3r::msgs::Header| sent.contains(&(h.stamp.sec, h.stamp.nanosec));
+
+    // 64x48 at model width 28: 28x21, cropped to a multiple of 14 rows = 28x14.
+    for c in &p {
+        assert_eq!(c.header.frame_id, "cam_optical");
+        assert!(in_stamps(&c.header), "points stamp {:?}", c.header.stamp);
+        assert_eq!((c.width, c.height), (28, 14));
+        assert_eq!(c.data.len(), (c.row_step * c.height) as usize);
+        let names: Vec<&str> = c.fields.iter().map(|f| f.name.as_str()).collect();
+        assert!(names.starts_with(&["x", "y", "z"]), "{names:?}");
+    }
+    for c in &m {
+        assert_eq!(c.header.frame_id, "cam_optical");
+        assert!(in_stamps(&c.header));
+        assert_eq!((c.width, c.height), (28, 14));
+        assert!(c.fields.iter().any(|f| f.name == "dx"), "motion fields {:?}", c.fields);
+    }
+    for i in &d {
+        assert_eq!(i.header.frame_id, "cam_optical");
+        assert!(in_stamps(&i.header));
+        assert_eq!((i.width, i.height, i.encoding.as_str()), (28, 14, "32FC1"));
+        assert_eq!(i.data.len(), 28 * 14 * 4);
+    }
+    for a in &t {
+        assert!(!a.markers.is_empty());
+        for mk in &a.markers {
+            assert_eq!(mk.header.frame_id, "cam_optical");
+            assert!(in_stamps(&mk.header));
+        }
+    }
+    for a in &ta {
+        assert_eq!(a.header.frame_id, "cam_optical");
+        assert!(in_stamps(&a.header));
+        assert!(!a.tracks.is_empty());
+    }
+    for s in &w {
+        assert_eq!(s.header.frame_id, "test_world");
+        assert!(in_stamps(&s.header));
+        assert_eq!(s.stamps.len(), 3, "window of 3");
+        assert_eq!(s.stamps.last(), Some(&s.header.stamp));
+        assert_eq!((s.input_width, s.input_height), (28, 14));
+    }
+    for m in &f {
+        assert_eq!(m.transforms.len(), 1);
+        let tr = &m.transforms[0];
+        assert_eq!(tr.header.frame_id, "test_world");
+        assert_eq!(tr.child_frame_id, "cam_optical");
+        assert!(in_stamps(&tr.header));
+    }
+    // The same stamp on every output of one window.
+    let last = w.last().unwrap().header.stamp;
+    assert!(p.iter().any(|c| c.header.stamp == last) || p.last().unwrap().header.stamp > last);
+    let dg = g.last().unwrap();
+    assert_eq!(dg.status[0].hardware_id, "/dept3r");
+    let windows: u64 = diag_value(dg, "windows published").unwrap().parse().unwrap();
+    assert!(windows >= 1, "{dg:?}");
+    assert!(diag_value(dg, "inference latency p50 (ms)").is_some_and(|v| v != "n/a"));
+    assert!(summary.stats.windows >= 2);
+    assert_eq!(summary.stats.bad_input.len(), 0, "{:?}", summary.stats.bad_input);
+}
