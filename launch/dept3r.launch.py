@@ -1,0 +1,31 @@
+"""ros2 launch dept3r dept3r.launch.py image:=/camera/image_raw camera_info:=/camera/camera_info"""
+
+import os
+
+from ament_index_python.packages import get_package_share_directory
+from launch import LaunchDescription
+from launch.actions import DeclareLaunchArgument
+from launch.substitutions import LaunchConfiguration
+from launch_ros.actions import Node
+
+
+def generate_launch_description():
+    share = get_package_share_directory("dept3r")
+    return LaunchDescription([
+        DeclareLaunchArgument("image", default_value="/camera/image_raw"),
+        DeclareLaunchArgument("camera_info", default_value="/camera/camera_info"),
+        DeclareLaunchArgument("namespace", default_value=""),
+        DeclareLaunchArgument("params", default_value=os.path.join(share, "launch", "dept3r.yaml")),
+        Node(
+            package="dept3r",
+            executable="dept3r_node",
+            name="dept3r",
+            namespace=LaunchConfiguration("namespace"),
+            parameters=[LaunchConfiguration("params")],
+            remappings=[
+                ("image", LaunchConfiguration("image")),
+                ("camera_info", LaunchConfiguration("camera_info")),
+            ],
+            output="screen",
+        ),
+    ])

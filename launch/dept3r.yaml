@@ -1,0 +1,31 @@
+# Parameters of dept3r_node (ros2 param describe /dept3r <name> for each). Used by
+# dept3r.launch.xml / dept3r.launch.py; pass to a plain run with
+#   ros2 run dept3r dept3r_node --ros-args --params-file dept3r.yaml
+/**:
+  ros__parameters:
+    model:
+      weights: ""          # safetensors file; "" = the bundled default model
+      config: ""           # tiny, vggt-1b, ... or a config JSON; "" = inferred from the weights
+      input_width: 0       # model input width (multiple of 14); 0 = the model's own (518)
+    device: cpu            # cpu, cuda, cuda:N (cuda needs a build with --features cuda)
+    window_size: 8         # frames per window; changes apply from the next window
+    stride: 1              # run the model every `stride` frames
+    track_mode: query      # query | over_window
+    motion_source: oldest  # oldest | previous
+    confidence_threshold: 1.5
+    world_frame: dept3r_world
+    sync_slop: 0.02        # s, image/camera_info nearest-stamp match
+    queue_size: 2          # paired frames waiting for inference; oldest dropped when full
+    subscribe_compressed: false
+    output_qos:
+      reliability: best_effort   # best_effort | reliable (for RViz's default reliable displays)
+      depth: 2
+    publish_tf: true
+    publish_points: true
+    publish_motion: true
+    publish_tracks: true
+    publish_track_array: true
+    publish_depth: true
+    publish_window: true
+    ipc:
+      enable: false        # iceoryx2 outputs: declared, not wired into the node yet
