@@ -63,11 +63,15 @@ fn inner_cyclone_dds_peer() {
         out.status,
         String::from_utf8_lossy(&out.stderr)
     );
-    let report: serde_json::Value = serde_json::from_str(stdout.trim().lines().last().unwrap_or(""))
-        .unwrap_or_else(|e| panic!("bad report {stdout:?}: {e}"));
+    let report: serde_json::Value =
+        serde_json::from_str(stdout.trim().lines().last().unwrap_or(""))
+            .unwrap_or_else(|e| panic!("bad report {stdout:?}: {e}"));
     for k in ["points", "depth", "tracks", "tf", "diagnostics"] {
         let n = report["counts"][k].as_u64().unwrap_or(0);
-        assert!(n >= 2, "{k}: {n} messages via Cyclone; report {report}\nnode log:\n{node_log}");
+        assert!(
+            n >= 2,
+            "{k}: {n} messages via Cyclone; report {report}\nnode log:\n{node_log}"
+        );
     }
     assert_eq!(report["errors"], serde_json::json!([]), "{report}");
     assert!(status.success(), "node exit {status}\n{node_log}");

@@ -130,8 +130,12 @@ fn inner_remaps_and_params_file() {
     let start = Instant::now();
     let mut sec = 2000;
     while start.elapsed() < Duration::from_secs(60) {
-        info_pub.publish(camera_info(140, 112, 100.0, sec, "cam0_optical")).unwrap();
-        img_pub.publish(image(140, 112, sec, "cam0_optical")).unwrap();
+        info_pub
+            .publish(camera_info(140, 112, 100.0, sec, "cam0_optical"))
+            .unwrap();
+        img_pub
+            .publish(image(140, 112, sec, "cam0_optical"))
+            .unwrap();
         sec += 1;
         std::thread::sleep(Duration::from_millis(100));
         drain(&cloud, &mut c);
@@ -147,10 +151,19 @@ fn inner_remaps_and_params_file() {
         fail_with_log(
             &mut child,
             &log,
-            &format!("outputs missing: cloud {} depth {} tf {} diag {}", c.len(), d.len(), t.len(), g.len()),
+            &format!(
+                "outputs missing: cloud {} depth {} tf {} diag {}",
+                c.len(),
+                d.len(),
+                t.len(),
+                g.len()
+            ),
         );
     }
-    assert!(dp.is_empty(), "points were published on the default name too");
+    assert!(
+        dp.is_empty(),
+        "points were published on the default name too"
+    );
     // 140x112 at width 70 is 70x56 (56 = 4 x 14).
     assert_eq!((c[0].width, c[0].height), (70, 56));
     assert_eq!(c[0].header.frame_id, "cam0_optical");
@@ -160,7 +173,10 @@ fn inner_remaps_and_params_file() {
     assert_eq!(g.last().unwrap().status[0].hardware_id, "/cam0/recon");
     let text = stop(child, &log);
     assert!(text.contains("node /cam0/recon"), "{text}");
-    assert!(text.contains("stopped:"), "no clean-shutdown summary:\n{text}");
+    assert!(
+        text.contains("stopped:"),
+        "no clean-shutdown summary:\n{text}"
+    );
 }
 
 #[test]
@@ -214,7 +230,9 @@ fn inner_bad_input() {
         pace();
     }
     let good = |sec: i32, w: u32, h: u32| {
-        info_pub.publish(camera_info(w, h, 100.0, sec, "cam")).unwrap();
+        info_pub
+            .publish(camera_info(w, h, 100.0, sec, "cam"))
+            .unwrap();
         img_pub.publish(image(w, h, sec, "cam")).unwrap();
     };
     for _ in 0..4 {
@@ -225,7 +243,9 @@ fn inner_bad_input() {
     for _ in 0..2 {
         let mut i = image(140, 112, sec, "cam");
         i.step = 100; // shorter than a row
-        info_pub.publish(camera_info(140, 112, 100.0, sec, "cam")).unwrap();
+        info_pub
+            .publish(camera_info(140, 112, 100.0, sec, "cam"))
+            .unwrap();
         img_pub.publish(i).unwrap();
         sec += 1;
         pace();
@@ -274,7 +294,10 @@ fn inner_bad_input() {
         fail_with_log(
             &mut child,
             &log,
-            &format!("no output at the new size or incomplete diagnostics: {:?}", g.last()),
+            &format!(
+                "no output at the new size or incomplete diagnostics: {:?}",
+                g.last()
+            ),
         );
     };
     let v = |k: &str| diag_value(&d, k).unwrap_or_else(|| panic!("diagnostics lack {k:?}: {d:?}"));
@@ -296,7 +319,14 @@ fn inner_bad_input() {
         "bad input: camera_info without intrinsics",
         "no camera_info received",
     ] {
-        assert_eq!(text.matches(cause).count(), 1, "{cause:?} not logged exactly once:\n{text}");
+        assert_eq!(
+            text.matches(cause).count(),
+            1,
+            "{cause:?} not logged exactly once:\n{text}"
+        );
     }
-    assert!(text.contains("empty image x2"), "shutdown summary lacks the counts:\n{text}");
+    assert!(
+        text.contains("empty image x2"),
+        "shutdown summary lacks the counts:\n{text}"
+    );
 }

@@ -28,10 +28,16 @@ fn outputs_match_inputs_in_a_private_namespace() {
 fn inner_outputs_match_inputs() {
     assert_private_netns();
     let domain = 11;
-    let argv: Vec<String> = ["--ros-args", "-p", "window_size:=3", "-p", "world_frame:=test_world"]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
+    let argv: Vec<String> = [
+        "--ros-args",
+        "-p",
+        "window_size:=3",
+        "-p",
+        "world_frame:=test_world",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
     let (_, ros) = args::split(&argv).unwrap();
     let launch = node::Launch::new(ros).unwrap();
     let shutdown = Arc::new(AtomicBool::new(false));
@@ -62,13 +68,24 @@ fn inner_outputs_match_inputs() {
     // on the un-prefixed name either.
     let stray = peer.subscription::<PointCloud2>("/points");
 
-    let (mut p, mut m, mut d, mut t, mut ta, mut w, mut f, mut g, mut s) =
-        (vec![], vec![], vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
+    let (mut p, mut m, mut d, mut t, mut ta, mut w, mut f, mut g, mut s) = (
+        vec![],
+        vec![],
+        vec![],
+        vec![],
+        vec![],
+        vec![],
+        vec![],
+        vec![],
+        vec![],
+    );
     let mut sent = BTreeSet::new();
     let start = Instant::now();
     let mut sec = 1000;
     while start.elapsed() < Duration::from_secs(40) && !runner.is_finished() {
-        info_pub.publish(camera_info(64, 48, 40.0, sec, "cam_optical")).unwrap();
+        info_pub
+            .publish(camera_info(64, 48, 40.0, sec, "cam_optical"))
+            .unwrap();
         img_pub.publish(image(64, 48, sec, "cam_optical")).unwrap();
         sent.insert((sec, 500u32));
         sec += 1;
@@ -82,7 +99,16 @@ fn inner_outputs_match_inputs() {
         drain(&tf, &mut f);
         drain(&diag, &mut g);
         drain(&stray, &mut s);
-        let all = [p.len(), m.len(), d.len(), t.len(), ta.len(), w.len(), f.len(), g.len()];
+        let all = [
+            p.len(),
+            m.len(),
+            d.len(),
+            t.len(),
+            ta.len(),
+            w.len(),
+            f.len(),
+            g.len(),
+        ];
         if all.iter().all(|n| *n >= 2) {
             break;
         }
@@ -117,7 +143,11 @@ fn inner_outputs_match_inputs() {
         assert_eq!(c.header.frame_id, "cam_optical");
         assert!(in_stamps(&c.header));
         assert_eq!((c.width, c.height), (28, 14));
-        assert!(c.fields.iter().any(|f| f.name == "dx"), "motion fields {:?}", c.fields);
+        assert!(
+            c.fields.iter().any(|f| f.name == "dx"),
+            "motion fields {:?}",
+            c.fields
+        );
     }
     for i in &d {
         assert_eq!(i.header.frame_id, "cam_optical");
@@ -156,9 +186,17 @@ fn inner_outputs_match_inputs() {
     assert!(p.iter().any(|c| c.header.stamp == last) || p.last().unwrap().header.stamp > last);
     let dg = g.last().unwrap();
     assert_eq!(dg.status[0].hardware_id, "/dept3r");
-    let windows: u64 = diag_value(dg, "windows published").unwrap().parse().unwrap();
+    let windows: u64 = diag_value(dg, "windows published")
+        .unwrap()
+        .parse()
+        .unwrap();
     assert!(windows >= 1, "{dg:?}");
     assert!(diag_value(dg, "inference latency p50 (ms)").is_some_and(|v| v != "n/a"));
     assert!(summary.stats.windows >= 2);
-    assert_eq!(summary.stats.bad_input.len(), 0, "{:?}", summary.stats.bad_input);
+    assert_eq!(
+        summary.stats.bad_input.len(),
+        0,
+        "{:?}",
+        summary.stats.bad_input
+    );
 }

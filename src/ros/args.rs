@@ -125,9 +125,7 @@ impl RosArgs {
             .ok_or_else(|| anyhow!("remap rule {rule:?} is not of the form from:=to"))?;
         // `node:from` targets one node; a `~` or `/` start means no node prefix.
         let (node, from) = match lhs.split_once(':') {
-            Some((n, f)) if !n.is_empty() && !n.starts_with(['/', '~']) => {
-                (Some(n.to_string()), f)
-            }
+            Some((n, f)) if !n.is_empty() && !n.starts_with(['/', '~']) => (Some(n.to_string()), f),
             _ => (None, lhs),
         };
         if from.is_empty() || to.is_empty() {

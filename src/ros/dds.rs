@@ -191,7 +191,11 @@ mod tests {
     #[test]
     fn unsupported_variables_warn() {
         let e = env(&[("ROS_STATIC_PEERS", "192.168.0.2")]).unwrap();
-        assert!(e.warnings[0].contains("ROS_STATIC_PEERS"), "{:?}", e.warnings);
+        assert!(
+            e.warnings[0].contains("ROS_STATIC_PEERS"),
+            "{:?}",
+            e.warnings
+        );
         assert_eq!(e.range, Range::Subnet);
     }
 }

@@ -135,7 +135,10 @@ mod tests {
         let cam = NodeId::new("/cam0/", "recon").unwrap();
         assert_eq!(cam.namespace, "/cam0");
         assert_eq!(cam.expand("image").unwrap(), "/cam0/image");
-        assert_eq!(cam.expand("image/compressed").unwrap(), "/cam0/image/compressed");
+        assert_eq!(
+            cam.expand("image/compressed").unwrap(),
+            "/cam0/image/compressed"
+        );
         assert_eq!(cam.expand("~/points").unwrap(), "/cam0/recon/points");
         assert_eq!(cam.expand("~").unwrap(), "/cam0/recon");
         for bad in ["", "a//b", "1x", "a/", "~x", "{sub}/x", "a b"] {
@@ -161,10 +164,17 @@ mod tests {
         assert_eq!(n.resolve("image", &rules).unwrap(), "/camera/image_raw");
         assert_eq!(n.resolve("~/points", &rules).unwrap(), "/cam0/cloud");
         assert_eq!(n.resolve("~/depth", &rules).unwrap(), "/d");
-        assert_eq!(n.resolve("camera_info", &rules).unwrap(), "/cam0/camera_info");
+        assert_eq!(
+            n.resolve("camera_info", &rules).unwrap(),
+            "/cam0/camera_info"
+        );
         assert_eq!(n.resolve("/tf", &rules).unwrap(), "/tf");
         let bad = vec![r("image", "a//b")];
-        assert!(n.resolve("image", &bad).unwrap_err().to_string().contains("a//b"));
+        assert!(n
+            .resolve("image", &bad)
+            .unwrap_err()
+            .to_string()
+            .contains("a//b"));
     }
 
     #[test]

@@ -226,6 +226,9 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|p| p.into_inner())
 }
 
+/// One image taken from DDS: its header and decode result, or a CDR error.
+type Taken = Result<(Header, Result<RgbFrame, DecodeError>), String>;
+
 /// One paired frame for the worker.
 struct Work {
     header: Header,
@@ -541,7 +544,7 @@ pub fn run(
                     lock(&stats).bad("undecodable camera_info", &format!("{e:?}"));
                 }
             }
-            let mut got: Option<Result<(Header, Result<RgbFrame, DecodeError>), String>> = None;
+            let mut got: Option<Taken> = None;
             let t0 = Instant::now();
             match image_sub.take() {
                 Ok(Some((img, _))) => got = Some(Ok((img.header.clone(), decode_image(&img)))),
@@ -660,14 +663,35 @@ pub fn diagnostics_message(fqn: &str, st: &Stats, rates: (f64, f64), _seq: u64) 
         kv("images received", st.images.to_string()),
         kv("camera_infos received", st.camera_infos.to_string()),
         kv("windows published", st.windows.to_string()),
-        kv("inference latency p50 (ms)", ms(st.inference_ms.percentile(0.5))),
-        kv("inference latency p95 (ms)", ms(st.inference_ms.percentile(0.95))),
-        kv("end-to-end latency p50 (ms)", ms(st.end_to_end_ms.percentile(0.5))),
-        kv("end-to-end latency p95 (ms)", ms(st.end_to_end_ms.percentile(0.95))),
-        kv("node overhead per window p50 (ms)", ms(st.overhead_ms.percentile(0.5))),
-        kv("node overhead per window p95 (ms)", ms(st.overhead_ms.percentile(0.95))),
+        kv(
+            "inference latency p50 (ms)",
+            ms(st.inference_ms.percentile(0.5)),
+        ),
+        kv(
+            "inference latency p95 (ms)",
+            ms(st.inference_ms.percentile(0.95)),
+        ),
+        kv(
+            "end-to-end latency p50 (ms)",
+            ms(st.end_to_end_ms.percentile(0.5)),
+        ),
+        kv(
+            "end-to-end latency p95 (ms)",
+            ms(st.end_to_end_ms.percentile(0.95)),
+        ),
+        kv(
+            "node overhead per window p50 (ms)",
+            ms(st.overhead_ms.percentile(0.5)),
+        ),
+        kv(
+            "node overhead per window p95 (ms)",
+            ms(st.overhead_ms.percentile(0.95)),
+        ),
         kv("queue drops", st.queue_dropped.to_string()),
-        kv("window fill", format!("{}/{}", st.window_fill, st.window_size)),
+        kv(
+            "window fill",
+            format!("{}/{}", st.window_fill, st.window_size),
+        ),
         kv("window resets", st.resets.to_string()),
         kv("images without camera_info", st.no_camera_info.to_string()),
         kv(
@@ -921,7 +945,12 @@ mod tests {
         let s = &d.status[0];
         assert_eq!(s.level, DiagnosticStatus::WARN);
         assert_eq!(s.message, "camera_info missing");
-        let get = |k: &str| s.values.iter().find(|v| v.key == k).map(|v| v.value.clone());
+        let get = |k: &str| {
+            s.values
+                .iter()
+                .find(|v| v.key == k)
+                .map(|v| v.value.clone())
+        };
         assert_eq!(get("bad input: empty image").as_deref(), Some("2"));
         assert_eq!(get("input rate (Hz)").as_deref(), Some("30.00"));
         assert_eq!(get("inference latency p95 (ms)").as_deref(), Some("3.00"));

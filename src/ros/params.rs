@@ -65,7 +65,8 @@ fn frame_id(v: &ParameterValue) -> Result<(), String> {
         ParameterValue::String(s)
             if !s.is_empty()
                 && !s.starts_with('/')
-                && s.chars().all(|c| c.is_ascii_alphanumeric() || "_/".contains(c)) =>
+                && s.chars()
+                    .all(|c| c.is_ascii_alphanumeric() || "_/".contains(c)) =>
         {
             Ok(())
         }
@@ -81,7 +82,8 @@ fn device(v: &ParameterValue) -> Result<(), String> {
         ParameterValue::String(s)
             if s == "cpu"
                 || s == "cuda"
-                || s.strip_prefix("cuda:").is_some_and(|n| n.parse::<usize>().is_ok()) =>
+                || s.strip_prefix("cuda:")
+                    .is_some_and(|n| n.parse::<usize>().is_ok()) =>
         {
             Ok(())
         }
@@ -273,7 +275,10 @@ pub fn from_yaml(v: &Value) -> anyhow::Result<ParameterValue> {
         Value::Bool(b) => P::Boolean(*b),
         Value::Number(n) => match n.as_i64() {
             Some(i) => P::Integer(i),
-            None => P::Double(n.as_f64().ok_or_else(|| anyhow!("number {n} out of range"))?),
+            None => P::Double(
+                n.as_f64()
+                    .ok_or_else(|| anyhow!("number {n} out of range"))?,
+            ),
         },
         Value::String(s) => P::String(s.clone()),
         Value::Sequence(items) => {
@@ -377,7 +382,10 @@ pub fn params_from_str(text: &str, fqn: &str) -> anyhow::Result<Vec<(String, Val
 
 /// The parameter values at start-up: defaults, then params files, then `-p`. Unknown names and
 /// invalid values are errors naming the parameter and its source.
-pub fn initial_values(ros: &RosArgs, fqn: &str) -> anyhow::Result<BTreeMap<String, ParameterValue>> {
+pub fn initial_values(
+    ros: &RosArgs,
+    fqn: &str,
+) -> anyhow::Result<BTreeMap<String, ParameterValue>> {
     let mut values: BTreeMap<String, ParameterValue> = declarations()
         .into_iter()
         .map(|d| (d.name.to_string(), d.default))
@@ -446,7 +454,12 @@ impl Settings {
             values
                 .get(n)
                 .cloned()
-                .or_else(|| decls.iter().find(|d| d.name == n).map(|d| d.default.clone()))
+                .or_else(|| {
+                    decls
+                        .iter()
+                        .find(|d| d.name == n)
+                        .map(|d| d.default.clone())
+                })
                 .unwrap_or(P::NotSet)
         };
         let s = |n: &str| match get(n) {
@@ -537,7 +550,10 @@ mod tests {
     fn validation_names_the_reason() {
         assert_eq!(validate("window_size", &P::Integer(4)), Ok(P::Integer(4)));
         let e = validate("window_size", &P::Integer(1)).unwrap_err();
-        assert!(e.contains("window_size") && e.contains("1 is outside"), "{e}");
+        assert!(
+            e.contains("window_size") && e.contains("1 is outside"),
+            "{e}"
+        );
         let e = validate("window_size", &P::String("8".into())).unwrap_err();
         assert!(e.contains("expected integer"), "{e}");
         assert_eq!(
@@ -549,7 +565,9 @@ mod tests {
         assert!(validate("track_mode", &P::String("sideways".into()))
             .unwrap_err()
             .contains("sideways"));
-        assert!(validate("nope", &P::Integer(1)).unwrap_err().contains("nope"));
+        assert!(validate("nope", &P::Integer(1))
+            .unwrap_err()
+            .contains("nope"));
         assert!(validate("world_frame", &P::String("/map".into())).is_err());
         assert!(validate("device", &P::String("cuda:1".into())).is_ok());
         assert!(validate("device", &P::String("tpu".into())).is_err());
@@ -577,7 +595,10 @@ other:
 "#;
         let p = params_from_str(text, "/cam0/recon").unwrap();
         let names: Vec<&str> = p.iter().map(|(n, _)| n.as_str()).collect();
-        assert_eq!(names, ["window_size", "model.config", "stride", "output_qos.depth"]);
+        assert_eq!(
+            names,
+            ["window_size", "model.config", "stride", "output_qos.depth"]
+        );
         let p = params_from_str(text, "/other").unwrap();
         let names: Vec<&str> = p.iter().map(|(n, _)| n.as_str()).collect();
         assert_eq!(names, ["window_size", "model.config", "stride"]);
@@ -593,7 +614,11 @@ other:
     fn apply_order_files_then_p() {
         let dir = tempfile::tempdir().unwrap();
         let f = dir.path().join("p.yaml");
-        std::fs::write(&f, "/**:\n  ros__parameters:\n    window_size: 4\n    stride: 2\n").unwrap();
+        std::fs::write(
+            &f,
+            "/**:\n  ros__parameters:\n    window_size: 4\n    stride: 2\n",
+        )
+        .unwrap();
         let ros = RosArgs {
             params_files: vec![f.clone()],
             params: vec![("stride".into(), Value::Number(3.into()))],

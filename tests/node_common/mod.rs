@@ -26,7 +26,10 @@ pub fn in_netns(inner: &str, limit: Duration) {
     let deadline = Instant::now() + limit;
     loop {
         if let Some(status) = child.try_wait().expect("wait for the namespaced test") {
-            assert!(status.success(), "{inner} failed inside the namespace: {status}");
+            assert!(
+                status.success(),
+                "{inner} failed inside the namespace: {status}"
+            );
             return;
         }
         if Instant::now() > deadline {
@@ -82,7 +85,13 @@ pub fn header(sec: i32, frame: &str) -> dept3r::msgs::Header {
 }
 
 /// Pinhole CameraInfo for `w`x`h` with focal length `f`, stamped `sec`.
-pub fn camera_info(w: u32, h: u32, f: f64, sec: i32, frame: &str) -> dept3r::msgs::sensor::CameraInfo {
+pub fn camera_info(
+    w: u32,
+    h: u32,
+    f: f64,
+    sec: i32,
+    frame: &str,
+) -> dept3r::msgs::sensor::CameraInfo {
     let (cx, cy) = ((w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0);
     dept3r::msgs::sensor::CameraInfo {
         header: header(sec, frame),
