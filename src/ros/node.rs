@@ -193,6 +193,10 @@ pub struct Stats {
     pub end_to_end_ms: Recent,
     /// Per-window node cost: everything but the model forward.
     pub overhead_ms: Recent,
+    /// Per-image reader cost: CDR take and image decode.
+    pub decode_ms: Recent,
+    /// Per-frame preprocessing (measured on frames that only entered the window).
+    pub preprocess_ms: Recent,
     pub window_fill: usize,
     pub window_size: usize,
     pub last_camera_info: Option<Instant>,
@@ -569,6 +573,7 @@ pub fn run(
                     Ok((header, Ok(rgb))) => {
                         let stamp = header.stamp.to_nanos();
                         let cost = t0.elapsed();
+                        lock(&stats).decode_ms.push(cost.as_secs_f64() * 1e3);
                         for p in sync.push_image(stamp, (header, rgb, cost)) {
                             handle(p);
                         }
@@ -687,6 +692,11 @@ pub fn diagnostics_message(fqn: &str, st: &Stats, rates: (f64, f64), _seq: u64) 
             "node overhead per window p95 (ms)",
             ms(st.overhead_ms.percentile(0.95)),
         ),
+        kv("image decode p50 (ms)", ms(st.decode_ms.percentile(0.5))),
+        kv(
+            "frame preprocessing p50 (ms)",
+            ms(st.preprocess_ms.percentile(0.5)),
+        ),
         kv("queue drops", st.queue_dropped.to_string()),
         kv(
             "window fill",
@@ -788,7 +798,11 @@ fn worker(
             let resets = engine.resets() - resets_before;
             match step {
                 Ok(Step::Rejected(r)) => lock(&stats).bad(r.reason, &r.detail),
-                Ok(Step::Buffered) => carried += w.decode + t0.elapsed(),
+                Ok(Step::Buffered) => {
+                    let pre = t0.elapsed();
+                    carried += w.decode + pre;
+                    lock(&stats).preprocess_ms.push(pre.as_secs_f64() * 1e3);
+                }
                 Ok(Step::Ran(o)) => {
                     let forward = o.latency;
                     let stamp = o.stamp;
