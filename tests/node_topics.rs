@@ -200,3 +200,127 @@ fn inner_outputs_match_inputs() {
         summary.stats.bad_input
     );
 }
+
+#[test]
+fn parameter_services_in_a_private_namespace() {
+    in_netns("inner_parameter_services", Duration::from_secs(90));
+}
+
+/// What `ros2 param set` does: call `<node>/set_parameters` (rcl_interfaces, the Fast DDS
+/// request/reply mapping). An invalid value is refused with the reason, a start-up parameter is
+/// refused, and a valid window size applies from the next window.
+#[test]
+#[ignore = "run inside a private network namespace by parameter_services_in_a_private_namespace"]
+fn inner_parameter_services() {
+    use ros2_client::rcl_interfaces::{SetParametersRequest, SetParametersResponse};
+    use ros2_client::{Name, Parameter, ParameterValue, ServiceMapping, ServiceTypeName};
+    assert_private_netns();
+    let domain = 12;
+    let argv: Vec<String> = ["--ros-args", "-p", "window_size:=3"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    let (_, ros) = args::split(&argv).unwrap();
+    let launch = node::Launch::new(ros).unwrap();
+    let shutdown = Arc::new(AtomicBool::new(false));
+    let runner = {
+        let shutdown = shutdown.clone();
+        std::thread::spawn(move || {
+            node::run(
+                &launch,
+                &DdsEnv::localhost(domain),
+                Box::new(PlaneModel::new(28)),
+                shutdown,
+            )
+        })
+    };
+    let mut peer = Peer::new(domain, "param_tester");
+    let img_pub = peer.publisher::<Image>("/image");
+    let info_pub = peer.publisher::<CameraInfo>("/camera_info");
+    let window = peer.subscription::<WindowState>("/dept3r/window");
+    let qos = ros2_client::QosProfile::publisher_default()
+        .history(ros2_client::qos::History::KeepLast { depth: 10 });
+    let client = peer
+        .node
+        .create_client::<SetParametersRequest, SetParametersResponse>(
+            ServiceMapping::Enhanced,
+            &Name::new("/dept3r", "set_parameters").unwrap(),
+            &ServiceTypeName::new("rcl_interfaces", "SetParameters"),
+            qos.clone(),
+            qos,
+        )
+        .unwrap();
+    // Retries until the service is matched; returns (successful, reason).
+    let set = |name: &str, value: ParameterValue| -> (bool, String) {
+        let deadline = Instant::now() + Duration::from_secs(20);
+        while Instant::now() < deadline {
+            let req = SetParametersRequest {
+                parameter: vec![Parameter {
+                    name: name.into(),
+                    value: value.clone(),
+                }
+                .into()],
+            };
+            let Ok(id) = client.send_request(req) else {
+                std::thread::sleep(Duration::from_millis(100));
+                continue;
+            };
+            let wait = Instant::now() + Duration::from_millis(700);
+            while Instant::now() < wait {
+                if let Ok(Some((rid, resp))) = client.receive_response() {
+                    if rid == id {
+                        let r = &resp.results[0];
+                        return (r.successful, r.reason.clone());
+                    }
+                }
+                std::thread::sleep(Duration::from_millis(20));
+            }
+        }
+        panic!("no answer from /dept3r/set_parameters");
+    };
+    let (ok, reason) = set("window_size", ParameterValue::Integer(1));
+    assert!(
+        !ok && reason.contains("window_size") && reason.contains("outside"),
+        "{reason}"
+    );
+    let (ok, reason) = set("window_size", ParameterValue::String("big".into()));
+    // ros2-client refuses a type change itself, naming the parameter and both types.
+    assert!(
+        !ok && reason.contains("window_size") && reason.contains("String"),
+        "{reason}"
+    );
+    let (ok, reason) = set("model.weights", ParameterValue::String("/x".into()));
+    assert!(!ok && reason.contains("start-up"), "{reason}");
+
+    // Stream until windows of 3 arrive, switch to 4, and expect windows of 4 afterwards.
+    let mut got: Vec<WindowState> = vec![];
+    let mut sec = 100;
+    let mut switched = false;
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_secs(40) && !runner.is_finished() {
+        info_pub
+            .publish(camera_info(64, 48, 40.0, sec, "cam"))
+            .unwrap();
+        img_pub.publish(image(64, 48, sec, "cam")).unwrap();
+        sec += 1;
+        std::thread::sleep(Duration::from_millis(50));
+        drain(&window, &mut got);
+        if !switched && got.iter().any(|w| w.stamps.len() == 3) {
+            let (ok, reason) = set("window_size", ParameterValue::Integer(4));
+            assert!(ok, "window_size 4 refused: {reason}");
+            switched = true;
+            got.clear();
+        }
+        if switched && got.iter().any(|w| w.stamps.len() == 4) {
+            break;
+        }
+    }
+    shutdown.store(true, Ordering::SeqCst);
+    runner.join().unwrap().unwrap();
+    assert!(switched, "no window of 3 before the change");
+    let sizes: Vec<usize> = got.iter().map(|w| w.stamps.len()).collect();
+    assert!(sizes.contains(&4), "window size did not change: {sizes:?}");
+    // Once 4 is reached, no window is of the old size again.
+    let first4 = sizes.iter().position(|s| *s == 4).unwrap();
+    assert!(sizes[first4..].iter().all(|s| *s == 4), "{sizes:?}");
+}
