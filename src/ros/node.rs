@@ -439,7 +439,24 @@ pub fn run(
         let (stats, queue, live, s) = (stats.clone(), queue.clone(), live.clone(), s.clone());
         std::thread::Builder::new()
             .name("dept3r-worker".into())
-            .spawn(move || worker(model, s, outputs, queue, stats, live))?
+            .spawn(move || {
+                // A bug in the pipeline must not take the node down silently: report it.
+                let st = stats.clone();
+                let q = queue.clone();
+                let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                    worker(model, s, outputs, queue, stats, live)
+                }));
+                if let Err(p) = r {
+                    let msg = p
+                        .downcast_ref::<String>()
+                        .cloned()
+                        .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
+                        .unwrap_or_else(|| "panic".into());
+                    tracing::error!("worker stopped: {msg}");
+                    lock(&st).worker_error = Some(msg);
+                    while q.pop().is_some() {}
+                }
+            })?
     };
 
     tracing::info!(
