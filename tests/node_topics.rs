@@ -13,6 +13,7 @@ use dept3r::msgs::tf2::TFMessage;
 use dept3r::msgs::visualization::MarkerArray;
 use dept3r::pipeline::test_model::PlaneModel;
 use dept3r::ros::{args, dds::DdsEnv, node};
+use image::ImageEncoder;
 use std::collections::BTreeSet;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -323,4 +324,87 @@ fn inner_parameter_services() {
     // Once 4 is reached, no window is of the old size again.
     let first4 = sizes.iter().position(|s| *s == 4).unwrap();
     assert!(sizes[first4..].iter().all(|s| *s == 4), "{sizes:?}");
+}
+
+#[test]
+fn compressed_input_in_a_private_namespace() {
+    in_netns("inner_compressed_input", Duration::from_secs(90));
+}
+
+/// With `subscribe_compressed`, PNG frames on `<image>/compressed` (here remapped image
+/// `/cam/image_raw`, so `/cam/image_raw/compressed`) are decoded and processed like raw ones.
+#[test]
+#[ignore = "run inside a private network namespace by compressed_input_in_a_private_namespace"]
+fn inner_compressed_input() {
+    use dept3r::msgs::sensor::CompressedImage;
+    assert_private_netns();
+    let domain = 13;
+    let argv: Vec<String> = [
+        "--ros-args",
+        "-r",
+        "image:=/cam/image_raw",
+        "-p",
+        "subscribe_compressed:=true",
+        "-p",
+        "window_size:=2",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    let (_, ros) = args::split(&argv).unwrap();
+    let launch = node::Launch::new(ros).unwrap();
+    assert_eq!(launch.topics.image_compressed, "/cam/image_raw/compressed");
+    let shutdown = Arc::new(AtomicBool::new(false));
+    let runner = {
+        let shutdown = shutdown.clone();
+        std::thread::spawn(move || {
+            node::run(
+                &launch,
+                &DdsEnv::localhost(domain),
+                Box::new(PlaneModel::new(28)),
+                shutdown,
+            )
+        })
+    };
+    let mut peer = Peer::new(domain, "png_tester");
+    let png_pub = peer.publisher::<CompressedImage>("/cam/image_raw/compressed");
+    let info_pub = peer.publisher::<CameraInfo>("/camera_info");
+    let points = peer.subscription::<PointCloud2>("/dept3r/points");
+    let raw = image(64, 48, 0, "cam");
+    let mut png = Vec::new();
+    image::codecs::png::PngEncoder::new(&mut png)
+        .write_image(&raw.data, 64, 48, image::ExtendedColorType::Rgb8)
+        .unwrap();
+    let mut got = vec![];
+    let mut sec = 500;
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_secs(30) && got.len() < 2 && !runner.is_finished() {
+        info_pub
+            .publish(camera_info(64, 48, 40.0, sec, "png_cam"))
+            .unwrap();
+        png_pub
+            .publish(CompressedImage {
+                header: header(sec, "png_cam"),
+                format: "rgb8; png compressed rgb8".into(),
+                data: png.clone(),
+            })
+            .unwrap();
+        sec += 1;
+        std::thread::sleep(Duration::from_millis(50));
+        drain(&points, &mut got);
+    }
+    shutdown.store(true, Ordering::SeqCst);
+    let summary = runner.join().unwrap().unwrap();
+    assert!(
+        got.len() >= 2,
+        "no points from compressed input: {:?}",
+        summary.stats
+    );
+    assert_eq!(got[0].header.frame_id, "png_cam");
+    assert_eq!((got[0].width, got[0].height), (28, 14));
+    assert!(
+        summary.stats.bad_input.is_empty(),
+        "{:?}",
+        summary.stats.bad_input
+    );
 }
