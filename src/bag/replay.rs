@@ -42,6 +42,15 @@ pub struct ReplayOptions {
     pub namespace: String,
     pub engine: EngineConfig,
     pub sync: SyncConfig,
+    /// Also publish every output over iceoryx2 shared memory (`crate::ipc`), written in place.
+    pub ipc: Option<IpcTarget>,
+}
+
+/// Where a replay publishes its zero-copy outputs: services `<prefix>/<node>/<output>`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct IpcTarget {
+    pub prefix: String,
+    pub node: String,
 }
 
 impl Default for ReplayOptions {
@@ -57,6 +66,7 @@ impl Default for ReplayOptions {
             namespace: "/dept3r".into(),
             engine: EngineConfig::default(),
             sync: SyncConfig::default(),
+            ipc: None,
         }
     }
 }
@@ -83,6 +93,8 @@ pub struct ReplaySummary {
     pub resets: u64,
     pub latencies: Vec<Duration>,
     pub messages_written: u64,
+    /// Output sets published over iceoryx2 (with `ReplayOptions::ipc`).
+    pub ipc_published: u64,
     /// Set when the input was cut short; the outputs cover the part before the cut.
     pub truncated: Option<String>,
 }
@@ -146,6 +158,13 @@ impl fmt::Display for ReplaySummary {
             "  windows: {} ({} resets), {} messages written",
             self.windows, self.resets, self.messages_written
         )?;
+        if self.ipc_published > 0 {
+            writeln!(
+                f,
+                "  iceoryx2: {} output sets published",
+                self.ipc_published
+            )?;
+        }
         match (self.mean_latency(), self.p95_latency()) {
             (Some(m), Some(p)) => writeln!(
                 f,
@@ -219,6 +238,7 @@ struct Run<'a, 'm> {
     writer: &'a mut BagWriter,
     topics: &'a Topics,
     summary: &'a mut ReplaySummary,
+    ipc: Option<crate::ipc::OutputPublisher>,
 }
 
 impl Run<'_, '_> {
@@ -240,6 +260,10 @@ impl Run<'_, '_> {
                     self.summary.windows += 1;
                     self.summary.latencies.push(o.latency);
                     self.topics.write(self.writer, &o, log_time)?;
+                    if let Some(p) = &mut self.ipc {
+                        p.publish(&o)?;
+                        self.summary.ipc_published += 1;
+                    }
                 }
             },
         }
@@ -311,6 +335,10 @@ pub fn replay(
         writer: &mut writer,
         topics: &topics,
         summary: &mut summary,
+        ipc: match &opts.ipc {
+            Some(t) => Some(crate::ipc::OutputPublisher::new(&t.prefix, &t.node)?),
+            None => None,
+        },
     };
     let mut sync: CameraInfoSync<Pending> = CameraInfoSync::new(opts.sync);
     let mut topics_seen: BTreeSet<(String, String)> = BTreeSet::new();

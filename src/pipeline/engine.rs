@@ -7,7 +7,7 @@
 //! model's, up to an unknown factor (WindowState says so).
 
 use super::image::RgbFrame;
-use super::output::{self, Rigid};
+use super::output::{self, DenseSource, Rigid};
 use super::preprocess::{preprocess, Preprocessed};
 use super::window::SlidingWindow;
 use super::{WindowInput, WindowModel, WindowPrediction};
@@ -17,6 +17,7 @@ use crate::msgs::sensor::{CameraInfo, Image, PointCloud2};
 use crate::msgs::tf2::TFMessage;
 use crate::msgs::visualization::MarkerArray;
 use crate::msgs::{Header, Time};
+use std::sync::Arc;
 use std::time::Instant;
 
 /// Which frame's points the motion field shows moving to the query time.
@@ -93,6 +94,9 @@ pub struct Outputs {
     pub state: WindowState,
     /// Wall time of the forward pass(es).
     pub latency: std::time::Duration,
+    /// The prediction and settings the dense outputs were made from, so a transport with its
+    /// own memory (the iceoryx2 publisher, `crate::ipc`) can write them in place.
+    pub dense: Arc<DenseSource>,
 }
 
 /// Why a frame did not enter the window. `reason` is a short stable key for counting.
@@ -287,7 +291,7 @@ impl<'m> Engine<'m> {
         let latency = start.elapsed();
         let reset = std::mem::replace(&mut self.reset_pending, false);
         let out = assemble(
-            &self.cfg, frames, &pred, &per_query, latency, self.runs, reset,
+            &self.cfg, frames, pred, &per_query, latency, self.runs, reset,
         );
         self.runs += 1;
         Ok(out)
@@ -309,7 +313,7 @@ fn to_point(p: [f32; 3]) -> Point {
 fn assemble(
     cfg: &EngineConfig,
     frames: &std::collections::VecDeque<Frame>,
-    pred: &WindowPrediction,
+    pred: WindowPrediction,
     per_query: &[WindowPrediction],
     latency: std::time::Duration,
     window_index: u64,
@@ -339,12 +343,12 @@ fn assemble(
     );
 
     // Motion field of the source frame.
+    let src = match cfg.motion_source {
+        MotionSource::Oldest => 0,
+        MotionSource::Previous => q.saturating_sub(1),
+    };
     let motion = match (&pred.motion, &pred.motion_conf) {
         (Some(m), Some(mc)) => {
-            let src = match cfg.motion_source {
-                MotionSource::Oldest => 0,
-                MotionSource::Previous => q.saturating_sub(1),
-            };
             let pts: Vec<[f32; 3]> = (0..hw)
                 .map(|i| cam_from_world.apply(vec3(&pred.world_points, src * hw + i)))
                 .collect();
@@ -415,7 +419,7 @@ fn assemble(
                 add(t, p);
             }
             if q > 0 {
-                add(q, pred);
+                add(q, &pred);
             }
             let (u, v) = anchor.pre.to_input_pixel(x as f64, y as f64);
             slots.push(Some(positions.clone()));
@@ -468,6 +472,16 @@ fn assemble(
         tf,
         state,
         latency,
+        dense: Arc::new(DenseSource {
+            query_rgb: query.pre.rgb.clone(),
+            cam_from_world,
+            height: h,
+            width: w,
+            query: q,
+            motion_source: src,
+            conf_threshold: thr,
+            prediction: pred,
+        }),
     }
 }
 

@@ -10,7 +10,9 @@ use crate::msgs::sensor::{Image, PointCloud2, PointField};
 use crate::msgs::tf2::TFMessage;
 use crate::msgs::visualization::{Marker, MarkerArray};
 use crate::msgs::{ColorRGBA, Header};
+use crate::pipeline::WindowPrediction;
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion};
+use std::mem::MaybeUninit;
 
 /// A rigid transform `x' = R x + t`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -79,6 +81,171 @@ pub fn pack_rgb(rgb: [u8; 3]) -> f32 {
     f32::from_bits(((rgb[0] as u32) << 16) | ((rgb[1] as u32) << 8) | rgb[2] as u32)
 }
 
+/// Fields of one point of the organized cloud, in order (all f32).
+pub const POINT_FIELDS: [&str; 5] = ["x", "y", "z", "rgb", "confidence"];
+/// Fields of one point of the motion field, in order (all f32).
+pub const MOTION_FIELDS: [&str; 7] = ["x", "y", "z", "dx", "dy", "dz", "confidence"];
+
+/// One point of the organized cloud: `x y z rgb confidence`, NaN coordinates where the
+/// confidence is under the threshold or the point is not finite. The single definition of the
+/// layout, shared by the PointCloud2 path and the in-place writers of [`DenseSource`].
+#[inline]
+pub fn point_record(p: [f32; 3], rgb: [u8; 3], conf: f32, threshold: f32) -> [f32; 5] {
+    let ok = conf >= threshold && p.iter().all(|v| v.is_finite());
+    let xyz = if ok { p } else { [f32::NAN; 3] };
+    [xyz[0], xyz[1], xyz[2], pack_rgb(rgb), conf]
+}
+
+/// One point of the motion field: `x y z dx dy dz confidence`, all NaN but the confidence where
+/// the confidence is under the threshold or a value is not finite.
+#[inline]
+pub fn motion_record(p: [f32; 3], d: [f32; 3], conf: f32, threshold: f32) -> [f32; 7] {
+    let ok = conf >= threshold && p.iter().chain(d.iter()).all(|v| v.is_finite());
+    let (p, d) = if ok {
+        (p, d)
+    } else {
+        ([f32::NAN; 3], [f32::NAN; 3])
+    };
+    [p[0], p[1], p[2], d[0], d[1], d[2], conf]
+}
+
+/// One depth pixel: the depth, NaN where the confidence is under the threshold.
+#[inline]
+pub fn depth_value(depth: f32, conf: f32, threshold: f32) -> f32 {
+    if conf >= threshold {
+        depth
+    } else {
+        f32::NAN
+    }
+}
+
+/// A destination buffer of the wrong length for the layout being written.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("{what}: destination holds {got} floats, the layout needs {want}")]
+pub struct LengthMismatch {
+    pub what: &'static str,
+    pub got: usize,
+    pub want: usize,
+}
+
+/// Writes `n` records of `N` floats into `out` (exactly `n * N` long) without reading it, so it
+/// can be uninitialised foreign memory such as a loaned shared-memory sample.
+fn write_records<const N: usize>(
+    what: &'static str,
+    out: &mut [MaybeUninit<f32>],
+    n: usize,
+    record: impl Fn(usize) -> [f32; N],
+) -> Result<(), LengthMismatch> {
+    if out.len() != n * N {
+        return Err(LengthMismatch {
+            what,
+            got: out.len(),
+            want: n * N,
+        });
+    }
+    for (i, dst) in out.chunks_exact_mut(N).enumerate() {
+        for (d, v) in dst.iter_mut().zip(record(i)) {
+            d.write(v);
+        }
+    }
+    Ok(())
+}
+
+/// What the dense outputs of one run are made from, kept beside the assembled messages so that
+/// a transport with its own memory (iceoryx2 loans) can have the same layouts written straight
+/// into it, with no intermediate buffer. The values written are bit-identical to the data of
+/// the corresponding PointCloud2 / Image messages, which come from the same record functions.
+#[derive(Debug, Clone)]
+pub struct DenseSource {
+    /// The model's prediction for the window.
+    pub prediction: WindowPrediction,
+    /// `[H, W, 3]` RGB8 of the query frame at the model input size.
+    pub query_rgb: Vec<u8>,
+    /// Window frame 0 ("world") to the query camera: published geometry is in the query camera.
+    pub cam_from_world: Rigid,
+    pub height: usize,
+    pub width: usize,
+    /// Query frame index in the window.
+    pub query: usize,
+    /// Source frame index of the motion field.
+    pub motion_source: usize,
+    pub conf_threshold: f32,
+}
+
+impl DenseSource {
+    fn hw(&self) -> usize {
+        self.height * self.width
+    }
+
+    fn world_point(&self, frame: usize, i: usize) -> [f32; 3] {
+        let k = 3 * (frame * self.hw() + i);
+        let w = &self.prediction.world_points;
+        [w[k], w[k + 1], w[k + 2]]
+    }
+
+    /// Floats of the organized cloud (`H·W·5`).
+    pub fn points_len(&self) -> usize {
+        self.hw() * POINT_FIELDS.len()
+    }
+
+    /// Floats of the motion field (`H·W·7`), `None` without a motion head.
+    pub fn motion_len(&self) -> Option<usize> {
+        self.has_motion().then(|| self.hw() * MOTION_FIELDS.len())
+    }
+
+    /// Floats of the depth image (`H·W`).
+    pub fn depth_len(&self) -> usize {
+        self.hw()
+    }
+
+    pub fn has_motion(&self) -> bool {
+        self.prediction.motion.is_some() && self.prediction.motion_conf.is_some()
+    }
+
+    /// Writes the query frame's organized cloud (the layout of [`organized_cloud`]) into `out`.
+    pub fn write_points(&self, out: &mut [MaybeUninit<f32>]) -> Result<(), LengthMismatch> {
+        let (q, hw, thr) = (self.query, self.hw(), self.conf_threshold);
+        let conf = &self.prediction.world_points_conf[q * hw..(q + 1) * hw];
+        let rgb = &self.query_rgb;
+        write_records("points", out, hw, |i| {
+            point_record(
+                self.cam_from_world.apply(self.world_point(q, i)),
+                [rgb[3 * i], rgb[3 * i + 1], rgb[3 * i + 2]],
+                conf[i],
+                thr,
+            )
+        })
+    }
+
+    /// Writes the motion field of the source frame (the layout of [`motion_cloud`]) into `out`.
+    /// Returns `Ok(false)` and writes nothing when the model has no motion head.
+    pub fn write_motion(&self, out: &mut [MaybeUninit<f32>]) -> Result<bool, LengthMismatch> {
+        let (Some(m), Some(mc)) = (&self.prediction.motion, &self.prediction.motion_conf) else {
+            return Ok(false);
+        };
+        let (src, hw, thr) = (self.motion_source, self.hw(), self.conf_threshold);
+        let pc = &self.prediction.world_points_conf;
+        write_records("motion", out, hw, |i| {
+            let k = 3 * (src * hw + i);
+            motion_record(
+                self.cam_from_world.apply(self.world_point(src, i)),
+                self.cam_from_world.rotate([m[k], m[k + 1], m[k + 2]]),
+                mc[src * hw + i].min(pc[src * hw + i]),
+                thr,
+            )
+        })?;
+        Ok(true)
+    }
+
+    /// Writes the query frame's depth (the layout of [`depth_image`]) into `out`.
+    pub fn write_depth(&self, out: &mut [MaybeUninit<f32>]) -> Result<(), LengthMismatch> {
+        let (q, hw, thr) = (self.query, self.hw(), self.conf_threshold);
+        let d = &self.prediction.depth[q * hw..(q + 1) * hw];
+        let c = &self.prediction.depth_conf[q * hw..(q + 1) * hw];
+        write_records("depth", out, hw, |i| [depth_value(d[i], c[i], thr)])
+    }
+}
+
 fn cloud(
     header: Header,
     height: usize,
@@ -119,21 +286,17 @@ pub fn organized_cloud(
     let n = height * width;
     let mut data = Vec::with_capacity(n * 20);
     for i in 0..n {
-        let p = points[i];
-        let ok = conf[i] >= threshold && p.iter().all(|v| v.is_finite());
-        let xyz = if ok { p } else { [f32::NAN; 3] };
-        let color = pack_rgb([rgb[3 * i], rgb[3 * i + 1], rgb[3 * i + 2]]);
-        for v in [xyz[0], xyz[1], xyz[2], color, conf[i]] {
+        let rec = point_record(
+            points[i],
+            [rgb[3 * i], rgb[3 * i + 1], rgb[3 * i + 2]],
+            conf[i],
+            threshold,
+        );
+        for v in rec {
             data.extend_from_slice(&v.to_le_bytes());
         }
     }
-    cloud(
-        header,
-        height,
-        width,
-        &["x", "y", "z", "rgb", "confidence"],
-        data,
-    )
+    cloud(header, height, width, &POINT_FIELDS, data)
 }
 
 /// Organized motion field `x y z dx dy dz confidence` (point_step 28): each source-frame point
@@ -150,24 +313,11 @@ pub fn motion_cloud(
     let n = height * width;
     let mut data = Vec::with_capacity(n * 28);
     for i in 0..n {
-        let (p, d) = (points[i], motion[i]);
-        let ok = conf[i] >= threshold && p.iter().chain(d.iter()).all(|v| v.is_finite());
-        let (p, d) = if ok {
-            (p, d)
-        } else {
-            ([f32::NAN; 3], [f32::NAN; 3])
-        };
-        for v in [p[0], p[1], p[2], d[0], d[1], d[2], conf[i]] {
+        for v in motion_record(points[i], motion[i], conf[i], threshold) {
             data.extend_from_slice(&v.to_le_bytes());
         }
     }
-    cloud(
-        header,
-        height,
-        width,
-        &["x", "y", "z", "dx", "dy", "dz", "confidence"],
-        data,
-    )
+    cloud(header, height, width, &MOTION_FIELDS, data)
 }
 
 /// Depth as a `32FC1` image (little endian), NaN where the confidence is under the threshold.
@@ -181,12 +331,7 @@ pub fn depth_image(
 ) -> Image {
     let mut data = Vec::with_capacity(height * width * 4);
     for i in 0..height * width {
-        let d = if conf[i] >= threshold {
-            depth[i]
-        } else {
-            f32::NAN
-        };
-        data.extend_from_slice(&d.to_le_bytes());
+        data.extend_from_slice(&depth_value(depth[i], conf[i], threshold).to_le_bytes());
     }
     Image {
         header,

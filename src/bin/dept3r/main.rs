@@ -4,6 +4,7 @@
 mod bench;
 mod eval;
 mod infer;
+mod listen;
 mod replay;
 mod synth;
 
@@ -32,6 +33,8 @@ enum Command {
     Synth(synth::Args),
     /// Evaluate a model: 3D tracking and reconstruction tables (APD, EPE) with baselines.
     Eval(eval::Args),
+    /// Subscribe to a zero-copy output (iceoryx2) and print one line per sample.
+    Listen(listen::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -49,5 +52,6 @@ fn main() -> anyhow::Result<()> {
         Command::Replay(args) => replay::run(args),
         Command::Synth(a) => synth::run(a),
         Command::Eval(a) => eval::run(a),
+        Command::Listen(a) => listen::run(a),
     }
 }

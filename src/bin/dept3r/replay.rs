@@ -2,6 +2,7 @@
 //! outputs to a new bag. Argument parsing only; the work is `dept3r::bag::replay`.
 
 use anyhow::Context;
+use dept3r::bag::replay::IpcTarget;
 use dept3r::bag::{replay, ReplayOptions, DEFAULT_RECORD_LENGTH_LIMIT};
 use dept3r::pipeline::model::NetworkModel;
 use dept3r::pipeline::{EngineConfig, MotionSource, SyncConfig, TrackMode, WindowModel};
@@ -69,6 +70,13 @@ pub struct Args {
     /// Largest input MCAP record in MiB (protects against corrupt length fields).
     #[arg(long, default_value_t = DEFAULT_RECORD_LENGTH_LIMIT >> 20)]
     pub record_limit_mib: usize,
+    /// Also publish the outputs zero-copy over iceoryx2 as `<ipc-prefix>/NODE/{points,motion,
+    /// depth,tracks}` (see `dept3r listen`).
+    #[arg(long, value_name = "NODE", num_args = 0..=1, default_missing_value = "dept3r")]
+    pub ipc: Option<String>,
+    /// First component of the iceoryx2 service names.
+    #[arg(long, default_value = dept3r::ipc::DEFAULT_PREFIX)]
+    pub ipc_prefix: String,
 }
 
 /// Loads the DePT3R/VGGT model behind the pipeline's `WindowModel` trait.
@@ -110,6 +118,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             slop_ns: (args.slop_ms.max(0.0) * 1e6) as i64,
             ..SyncConfig::default()
         },
+        ipc: args.ipc.map(|node| IpcTarget {
+            prefix: args.ipc_prefix,
+            node,
+        }),
     };
     let summary = replay(&args.input, &args.out, model.as_mut(), &opts)
         .with_context(|| format!("replay of {} failed", args.input.display()))?;
