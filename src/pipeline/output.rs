@@ -463,6 +463,109 @@ mod tests {
         assert_eq!(f32_at(&c, 1, 4), 0.5);
     }
 
+    fn dense_source() -> DenseSource {
+        use crate::pipeline::test_model::PlaneModel;
+        use crate::pipeline::{WindowInput, WindowModel};
+        let (h, w) = (3, 4);
+        let k = [[5.0, 0.0, 1.5], [0.0, 5.0, 1.0], [0.0, 0.0, 1.0]];
+        let input = WindowInput {
+            images: vec![0.5; 2 * 3 * h * w],
+            frames: 2,
+            height: h,
+            width: w,
+            intrinsics: vec![k; 2],
+            query: 1,
+        };
+        let mut prediction = PlaneModel::new(14).predict(&input).unwrap();
+        prediction.world_points[3 * 7] = f32::INFINITY; // a non-finite point of frame 0
+        DenseSource {
+            prediction,
+            query_rgb: (0..(h * w * 3) as u8).collect(),
+            // 90° about z plus a shift, so the in-place writers must transform like the cloud.
+            cam_from_world: Rigid::from_3x4(&[
+                [0.0, -1.0, 0.0, 0.5],
+                [1.0, 0.0, 0.0, 0.0],
+                [0.0, 0.0, 1.0, 0.25],
+            ]),
+            height: h,
+            width: w,
+            query: 1,
+            motion_source: 0,
+            conf_threshold: 1.5,
+        }
+    }
+
+    fn written(len: usize, f: impl FnOnce(&mut [MaybeUninit<f32>])) -> Vec<u8> {
+        let mut buf = vec![MaybeUninit::<f32>::uninit(); len];
+        f(&mut buf);
+        buf.iter()
+            .flat_map(|v| unsafe { v.assume_init() }.to_le_bytes())
+            .collect()
+    }
+
+    #[test]
+    fn in_place_writers_match_the_message_data_bit_for_bit() {
+        let d = dense_source();
+        let (h, w, hw) = (d.height, d.width, d.height * d.width);
+        let p = &d.prediction;
+        let pts = |f: usize| -> Vec<[f32; 3]> {
+            (0..hw)
+                .map(|i| {
+                    let k = 3 * (f * hw + i);
+                    d.cam_from_world.apply([
+                        p.world_points[k],
+                        p.world_points[k + 1],
+                        p.world_points[k + 2],
+                    ])
+                })
+                .collect()
+        };
+        let cloud = organized_cloud(
+            Header::default(),
+            h,
+            w,
+            &pts(1),
+            &d.query_rgb,
+            &p.world_points_conf[hw..],
+            1.5,
+        );
+        assert_eq!(written(d.points_len(), |b| d.write_points(b).unwrap()), cloud.data);
+        let m = p.motion.as_ref().unwrap();
+        let mc = p.motion_conf.as_ref().unwrap();
+        let disp: Vec<[f32; 3]> = (0..hw)
+            .map(|i| d.cam_from_world.rotate([m[3 * i], m[3 * i + 1], m[3 * i + 2]]))
+            .collect();
+        let conf: Vec<f32> = (0..hw).map(|i| mc[i].min(p.world_points_conf[i])).collect();
+        let motion = motion_cloud(Header::default(), h, w, &pts(0), &disp, &conf, 1.5);
+        let got = written(d.motion_len().unwrap(), |b| assert!(d.write_motion(b).unwrap()));
+        assert_eq!(got, motion.data);
+        // The infinite point of frame 0 is masked in the motion field.
+        assert!(f32_at(&motion, 7, 0).is_nan() && f32_at(&motion, 7, 6) == 3.0);
+        let depth = depth_image(
+            Header::default(),
+            h,
+            w,
+            &p.depth[hw..],
+            &p.depth_conf[hw..],
+            1.5,
+        );
+        assert_eq!(written(d.depth_len(), |b| d.write_depth(b).unwrap()), depth.data);
+        // Row 0 is low confidence: NaN holes in both paths.
+        assert!(f32::from_le_bytes(depth.data[0..4].try_into().unwrap()).is_nan());
+    }
+
+    #[test]
+    fn in_place_writers_reject_a_wrong_length() {
+        let mut d = dense_source();
+        let mut buf = vec![MaybeUninit::<f32>::uninit(); d.points_len() - 1];
+        let e = d.write_points(&mut buf).unwrap_err();
+        assert_eq!((e.got, e.want), (59, 60));
+        assert!(e.to_string().contains("points"), "{e}");
+        d.prediction.motion = None;
+        assert_eq!(d.motion_len(), None);
+        assert!(!d.write_motion(&mut buf).unwrap());
+    }
+
     #[test]
     fn motion_cloud_has_seven_fields() {
         let c = motion_cloud(
