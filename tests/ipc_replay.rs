@@ -1,0 +1,82 @@
+//! `replay` with `ipc` set publishes every output set over iceoryx2 while writing the bag: a
+//! `dept3r listen` sibling receives clouds bit-identical to the PointCloud2 messages in the bag.
+
+#[path = "python/pyrun.rs"]
+mod pyrun;
+#[path = "support/ipc.rs"]
+mod support;
+
+use dept3r::bag::replay::IpcTarget;
+use dept3r::bag::{replay, BagReader, ReplayOptions, DEFAULT_RECORD_LENGTH_LIMIT};
+use dept3r::ipc;
+use dept3r::msgs::from_cdr;
+use dept3r::msgs::sensor::PointCloud2;
+use dept3r::pipeline::test_model::PlaneModel;
+use dept3r::pipeline::EngineConfig;
+use std::time::Duration;
+use support::*;
+
+#[test]
+fn replay_publishes_the_bag_outputs_zero_copy() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("in.mcap");
+    pyrun::run_python(
+        "make_bag.py",
+        &["mcap".as_ref(), input.as_os_str(), "--frames".as_ref(), "5".as_ref()],
+    );
+    let prefix = unique_prefix("replay");
+    let frames = 5;
+    let windows = frames - 2; // window 3, stride 1
+    let mut points = listen(&prefix, "bagnode", "points", windows as u64);
+    let mut depth = listen(&prefix, "bagnode", "depth", windows as u64);
+    points.wait_stderr("listening on", Duration::from_secs(20));
+    depth.wait_stderr("listening on", Duration::from_secs(20));
+
+    let out = dir.path().join("out.mcap");
+    let opts = ReplayOptions {
+        progress: false,
+        engine: EngineConfig {
+            window: 3,
+            ..EngineConfig::default()
+        },
+        ipc: Some(IpcTarget {
+            prefix: prefix.clone(),
+            node: "bagnode".into(),
+        }),
+        ..ReplayOptions::default()
+    };
+    let s = replay(&input, &out, &mut PlaneModel::new(28), &opts).unwrap();
+    assert_eq!(s.windows, windows as u64, "{s}");
+    assert_eq!(s.ipc_published, s.windows, "{s}");
+    assert!(s.to_string().contains("iceoryx2: 3 output sets published"), "{s}");
+
+    // The clouds in the output bag, in order.
+    let mut r = BagReader::open(&out, DEFAULT_RECORD_LENGTH_LIMIT).unwrap();
+    let mut clouds = Vec::new();
+    while let Some(m) = r.next_message().unwrap() {
+        if m.channel.topic == "/dept3r/points" {
+            clouds.push(from_cdr::<PointCloud2>(&m.data).unwrap());
+        }
+    }
+    assert_eq!(clouds.len(), windows);
+    for (k, c) in clouds.iter().enumerate() {
+        let line = points
+            .line(Duration::from_secs(20))
+            .unwrap_or_else(|| panic!("no sample {k}: {}", points.stderr_text()));
+        assert_eq!(field(&line, "seq"), k.to_string());
+        assert_eq!(
+            field(&line, "digest"),
+            format!("{:016x}", ipc::bytes_digest(&c.data)),
+            "{line}"
+        );
+        assert_eq!(
+            field(&line, "size"),
+            format!("{}x{}x5", c.width, c.height)
+        );
+        assert_eq!(field(&line, "frame_id"), c.header.frame_id);
+        let d = depth.line(Duration::from_secs(20)).expect("depth sample");
+        assert_eq!(field(&d, "floats"), (c.width * c.height).to_string());
+    }
+    assert!(points.wait_exit(Duration::from_secs(20)).success());
+    assert!(depth.wait_exit(Duration::from_secs(20)).success());
+}
