@@ -134,7 +134,10 @@ fn main() -> anyhow::Result<()> {
             if i >= WARMUP {
                 pub_cpu += cpu_ns() - c0;
             }
-            anyhow::ensure!(Instant::now() < deadline, "benchmark ran over its time bound");
+            anyhow::ensure!(
+                Instant::now() < deadline,
+                "benchmark ran over its time bound"
+            );
             std::thread::sleep(period.saturating_sub(t.elapsed()));
         }
         let mut out = String::new();

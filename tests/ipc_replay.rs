@@ -22,7 +22,12 @@ fn replay_publishes_the_bag_outputs_zero_copy() {
     let input = dir.path().join("in.mcap");
     pyrun::run_python(
         "make_bag.py",
-        &["mcap".as_ref(), input.as_os_str(), "--frames".as_ref(), "5".as_ref()],
+        &[
+            "mcap".as_ref(),
+            input.as_os_str(),
+            "--frames".as_ref(),
+            "5".as_ref(),
+        ],
     );
     let prefix = unique_prefix("replay");
     let frames = 5;
@@ -48,7 +53,10 @@ fn replay_publishes_the_bag_outputs_zero_copy() {
     let s = replay(&input, &out, &mut PlaneModel::new(28), &opts).unwrap();
     assert_eq!(s.windows, windows as u64, "{s}");
     assert_eq!(s.ipc_published, s.windows, "{s}");
-    assert!(s.to_string().contains("iceoryx2: 3 output sets published"), "{s}");
+    assert!(
+        s.to_string().contains("iceoryx2: 3 output sets published"),
+        "{s}"
+    );
 
     // The clouds in the output bag, in order.
     let mut r = BagReader::open(&out, DEFAULT_RECORD_LENGTH_LIMIT).unwrap();
@@ -69,10 +77,7 @@ fn replay_publishes_the_bag_outputs_zero_copy() {
             format!("{:016x}", ipc::bytes_digest(&c.data)),
             "{line}"
         );
-        assert_eq!(
-            field(&line, "size"),
-            format!("{}x{}x5", c.width, c.height)
-        );
+        assert_eq!(field(&line, "size"), format!("{}x{}x5", c.width, c.height));
         assert_eq!(field(&line, "frame_id"), c.header.frame_id);
         let d = depth.line(Duration::from_secs(20)).expect("depth sample");
         assert_eq!(field(&d, "floats"), (c.width * c.height).to_string());

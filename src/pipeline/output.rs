@@ -529,15 +529,23 @@ mod tests {
             &p.world_points_conf[hw..],
             1.5,
         );
-        assert_eq!(written(d.points_len(), |b| d.write_points(b).unwrap()), cloud.data);
+        assert_eq!(
+            written(d.points_len(), |b| d.write_points(b).unwrap()),
+            cloud.data
+        );
         let m = p.motion.as_ref().unwrap();
         let mc = p.motion_conf.as_ref().unwrap();
         let disp: Vec<[f32; 3]> = (0..hw)
-            .map(|i| d.cam_from_world.rotate([m[3 * i], m[3 * i + 1], m[3 * i + 2]]))
+            .map(|i| {
+                d.cam_from_world
+                    .rotate([m[3 * i], m[3 * i + 1], m[3 * i + 2]])
+            })
             .collect();
         let conf: Vec<f32> = (0..hw).map(|i| mc[i].min(p.world_points_conf[i])).collect();
         let motion = motion_cloud(Header::default(), h, w, &pts(0), &disp, &conf, 1.5);
-        let got = written(d.motion_len().unwrap(), |b| assert!(d.write_motion(b).unwrap()));
+        let got = written(d.motion_len().unwrap(), |b| {
+            assert!(d.write_motion(b).unwrap())
+        });
         assert_eq!(got, motion.data);
         // The infinite point of frame 0 is masked in the motion field.
         assert!(f32_at(&motion, 7, 0).is_nan() && f32_at(&motion, 7, 6) == 3.0);
@@ -549,7 +557,10 @@ mod tests {
             &p.depth_conf[hw..],
             1.5,
         );
-        assert_eq!(written(d.depth_len(), |b| d.write_depth(b).unwrap()), depth.data);
+        assert_eq!(
+            written(d.depth_len(), |b| d.write_depth(b).unwrap()),
+            depth.data
+        );
         // Row 0 is low confidence: NaN holes in both paths.
         assert!(f32::from_le_bytes(depth.data[0..4].try_into().unwrap()).is_nan());
     }
