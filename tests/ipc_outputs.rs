@@ -60,18 +60,20 @@ fn rust_sibling_gets_exactly_what_the_pipeline_produced() {
     for (_, l) in &listeners {
         l.wait_stderr("listening on", T);
     }
+    // In lockstep (publish, then every sibling prints), so a slow sibling loses nothing to the
+    // latest-wins QoS.
+    let mut lines: Vec<Vec<String>> = vec![Vec::new(); listeners.len()];
     for o in &outs {
         let r = publisher.publish(o).unwrap();
         assert_eq!((r.points, r.motion, r.depth, r.tracks), (1, Some(1), 1, 1));
-        std::thread::sleep(Duration::from_millis(30));
-    }
-    for (output, mut l) in listeners {
-        let lines: Vec<String> = (0..3)
-            .map(|_| {
+        for ((output, l), got) in listeners.iter().zip(&mut lines) {
+            got.push(
                 l.line(T)
-                    .unwrap_or_else(|| panic!("{output}: no line\n{}", l.stderr_text()))
-            })
-            .collect();
+                    .unwrap_or_else(|| panic!("{output}: no line\n{}", l.stderr_text())),
+            );
+        }
+    }
+    for ((output, mut l), lines) in listeners.into_iter().zip(lines) {
         assert!(l.wait_exit(T).success(), "{output}: {}", l.stderr_text());
         for (k, (line, o)) in lines.iter().zip(&outs).enumerate() {
             let (name, digest, nan) = expected(o).into_iter().find(|e| e.0 == output).unwrap();
@@ -128,11 +130,8 @@ fn python_sibling_reads_points_as_numpy() {
         }
         assert!(Instant::now() < end, "python consumer not ready");
     }
-    for o in &outs {
-        publisher.publish(o).unwrap();
-        std::thread::sleep(Duration::from_millis(30));
-    }
     for (k, o) in outs.iter().enumerate() {
+        publisher.publish(o).unwrap();
         let line = py
             .line(T)
             .unwrap_or_else(|| panic!("no sample from python: {}", py.stderr_text()));

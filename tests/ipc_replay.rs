@@ -32,8 +32,8 @@ fn replay_publishes_the_bag_outputs_zero_copy() {
     let prefix = unique_prefix("replay");
     let frames = 5;
     let windows = frames - 2; // window 3, stride 1
-    let mut points = listen(&prefix, "bagnode", "points", windows as u64);
-    let mut depth = listen(&prefix, "bagnode", "depth", windows as u64);
+    let points = listen(&prefix, "bagnode", "points", windows as u64);
+    let depth = listen(&prefix, "bagnode", "depth", windows as u64);
     points.wait_stderr("listening on", Duration::from_secs(20));
     depth.wait_stderr("listening on", Duration::from_secs(20));
 
@@ -47,6 +47,8 @@ fn replay_publishes_the_bag_outputs_zero_copy() {
         ipc: Some(IpcTarget {
             prefix: prefix.clone(),
             node: "bagnode".into(),
+            // Under load a consumer may look only after the (fast) replay is over.
+            linger: Duration::from_secs(3),
         }),
         ..ReplayOptions::default()
     };
@@ -67,21 +69,30 @@ fn replay_publishes_the_bag_outputs_zero_copy() {
         }
     }
     assert_eq!(clouds.len(), windows);
-    for (k, c) in clouds.iter().enumerate() {
-        let line = points
-            .line(Duration::from_secs(20))
-            .unwrap_or_else(|| panic!("no sample {k}: {}", points.stderr_text()));
-        assert_eq!(field(&line, "seq"), k.to_string());
-        assert_eq!(
-            field(&line, "digest"),
-            format!("{:016x}", ipc::bytes_digest(&c.data)),
-            "{line}"
-        );
-        assert_eq!(field(&line, "size"), format!("{}x{}x5", c.width, c.height));
-        assert_eq!(field(&line, "frame_id"), c.header.frame_id);
-        let d = depth.line(Duration::from_secs(20)).expect("depth sample");
-        assert_eq!(field(&d, "floats"), (c.width * c.height).to_string());
+    // Latest-wins QoS (buffer 2, safe overflow): a consumer slower than the replay's burst may
+    // lose older samples, never the last one. Every sample it gets is the bag's cloud of the
+    // same sequence number.
+    for (l, what) in [(&points, "points"), (&depth, "depth")] {
+        let mut seqs = Vec::new();
+        while seqs.last() != Some(&(windows - 1)) {
+            let line = l
+                .line(Duration::from_secs(20))
+                .unwrap_or_else(|| panic!("{what}: no last sample: {}", l.stderr_text()));
+            let k: usize = field(&line, "seq").parse().unwrap();
+            let c = &clouds[k];
+            if what == "points" {
+                assert_eq!(
+                    field(&line, "digest"),
+                    format!("{:016x}", ipc::bytes_digest(&c.data)),
+                    "{line}"
+                );
+                assert_eq!(field(&line, "size"), format!("{}x{}x5", c.width, c.height));
+                assert_eq!(field(&line, "frame_id"), c.header.frame_id);
+            } else {
+                assert_eq!(field(&line, "size"), format!("{}x{}x1", c.width, c.height));
+            }
+            seqs.push(k);
+        }
+        assert!(seqs.windows(2).all(|w| w[1] > w[0]), "{what}: {seqs:?}");
     }
-    assert!(points.wait_exit(Duration::from_secs(20)).success());
-    assert!(depth.wait_exit(Duration::from_secs(20)).success());
 }

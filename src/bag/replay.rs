@@ -51,6 +51,10 @@ pub struct ReplayOptions {
 pub struct IpcTarget {
     pub prefix: String,
     pub node: String,
+    /// How long the publisher stays up after the last output. iceoryx2 subscribers pick up a
+    /// publisher's connection when they next look, so samples of a publisher that is already
+    /// gone can be missed; a short linger lets running consumers collect the last ones.
+    pub linger: Duration,
 }
 
 impl Default for ReplayOptions {
@@ -481,6 +485,9 @@ pub fn replay(
         run.handle(p)?;
     }
     run.summary.resets = run.engine.resets();
+    if let (Some(_), Some(t)) = (&run.ipc, &opts.ipc) {
+        std::thread::sleep(t.linger);
+    }
     drop(run);
     bar.finish_and_clear();
     summary.truncated = reader.truncated().map(str::to_string);

@@ -77,6 +77,10 @@ pub struct Args {
     /// First component of the iceoryx2 service names.
     #[arg(long, default_value = dept3r::ipc::DEFAULT_PREFIX)]
     pub ipc_prefix: String,
+    /// Keep the iceoryx2 publisher up this many milliseconds after the last output, so running
+    /// consumers collect the last samples.
+    #[arg(long, default_value_t = 1000)]
+    pub ipc_linger_ms: u64,
 }
 
 /// Loads the DePT3R/VGGT model behind the pipeline's `WindowModel` trait.
@@ -121,6 +125,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ipc: args.ipc.map(|node| IpcTarget {
             prefix: args.ipc_prefix,
             node,
+            linger: std::time::Duration::from_millis(args.ipc_linger_ms),
         }),
     };
     let summary = replay(&args.input, &args.out, model.as_mut(), &opts)
