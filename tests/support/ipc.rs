@@ -180,11 +180,20 @@ impl Proc {
 }
 
 impl Drop for Proc {
+    /// SIGTERM (`dept3r listen` then leaves cleanly), SIGKILL after 2 s, then a sweep of the
+    /// resources of dead nodes so no test leaves shared memory behind.
     fn drop(&mut self) {
         if let Ok(None) = self.child.try_wait() {
+            // SAFETY: signalling our own child by its pid.
+            unsafe { libc::kill(self.child.id() as libc::pid_t, libc::SIGTERM) };
+            let end = Instant::now() + Duration::from_secs(2);
+            while matches!(self.child.try_wait(), Ok(None)) && Instant::now() < end {
+                std::thread::sleep(Duration::from_millis(20));
+            }
             let _ = self.child.kill();
             let _ = self.child.wait();
         }
+        let _ = dept3r::ipc::cleanup_stale_resources();
     }
 }
 
