@@ -25,7 +25,7 @@ const SIZES: [usize; 6] = [
     256 << 10,
     1 << 20,
     4 << 20,
-    5_686_048, // the motion field of a 518x392 VGGT input: 518*392*7 floats
+    5_685_568, // the motion field of a 518x392 VGGT input: 518*392*7 floats of 4 bytes
     16 << 20,
 ];
 
