@@ -13,3 +13,4 @@ pub mod model;
 pub mod msgs;
 pub mod pipeline;
 pub mod synth;
+pub mod train;

@@ -78,7 +78,7 @@ pub struct ModelConfig {
 }
 
 /// Names accepted by [`ModelConfig::preset`].
-pub const PRESETS: &[&str] = &["vggt-1b", "dept3r-1b", "tiny"];
+pub const PRESETS: &[&str] = &["vggt-1b", "dept3r-1b", "tiny", "dept3r-tiny"];
 
 impl ModelConfig {
     /// VGGT-1B as released (`facebook/VGGT-1B`).
@@ -161,11 +161,48 @@ impl ModelConfig {
         }
     }
 
+    /// The bundled demo model's size (trained on synthetic scenes on 2 CPU cores): E = 128,
+    /// 3 ViT blocks, 4 alternating-attention levels, DPT features 32, all DePT3R additions.
+    pub fn dept3r_tiny() -> Self {
+        Self {
+            img_size: 224,
+            patch_size: 14,
+            embed_dim: 128,
+            num_register_tokens: 4,
+            patch_embed: VitConfig {
+                depth: 3,
+                num_heads: 4,
+                mlp_ratio: 4.0,
+            },
+            aggregator: AggregatorConfig {
+                depth: 4,
+                num_heads: 4,
+                mlp_ratio: 4.0,
+                rope_freq: 100.0,
+            },
+            camera_head: CameraHeadConfig {
+                trunk_depth: 2,
+                num_heads: 4,
+                mlp_ratio: 4.0,
+                iterations: 4,
+            },
+            dpt: DptConfig {
+                features: 32,
+                out_channels: [32, 64, 96, 128],
+                intermediate_layer_idx: [0, 1, 2, 3],
+            },
+            motion_head: true,
+            intrinsic_embed: true,
+            query_embed: true,
+        }
+    }
+
     pub fn preset(name: &str) -> Option<Self> {
         match name {
             "vggt-1b" | "vggt_1b" | "VGGT-1B" => Some(Self::vggt_1b()),
             "dept3r-1b" | "dept3r_1b" => Some(Self::dept3r_1b()),
             "tiny" | "tiny_a" => Some(Self::tiny()),
+            "dept3r-tiny" | "dept3r_tiny" => Some(Self::dept3r_tiny()),
             _ => None,
         }
     }

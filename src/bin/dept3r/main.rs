@@ -6,6 +6,7 @@ mod eval;
 mod infer;
 mod replay;
 mod synth;
+mod train;
 
 use clap::{Parser, Subcommand};
 
@@ -32,6 +33,8 @@ enum Command {
     Synth(synth::Args),
     /// Evaluate a model: 3D tracking and reconstruction tables (APD, EPE) with baselines.
     Eval(eval::Args),
+    /// Train on synthetic scenes (the paper's two phases and losses).
+    Train(train::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -49,5 +52,6 @@ fn main() -> anyhow::Result<()> {
         Command::Replay(args) => replay::run(args),
         Command::Synth(a) => synth::run(a),
         Command::Eval(a) => eval::run(a),
+        Command::Train(a) => train::run(a),
     }
 }

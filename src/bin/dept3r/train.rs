@@ -1,0 +1,233 @@
+//! `dept3r train`: the paper's two-phase training on synthetic scenes.
+
+use std::io::IsTerminal;
+use std::path::PathBuf;
+
+use anyhow::Context;
+use dept3r::model::ModelConfig;
+use dept3r::train::{
+    plot::plot_losses, EvalRecord, LossRecord, LossWeights, Phases, Progress, SampleConfig, Start,
+    TrainOptions, Trainer,
+};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Model config: a preset (dept3r-tiny, tiny, dept3r-1b, ...) or a JSON file. Optional
+    /// with --resume (the checkpoint carries it).
+    #[arg(long)]
+    pub config: Option<String>,
+    /// 1, 2 or both.
+    #[arg(long, default_value = "both")]
+    pub phase: Phases,
+    /// Total training steps (one sequence per step), over all phases of the run.
+    #[arg(long)]
+    pub steps: usize,
+    /// Training data: synth[:seed] (procedural scenes; seeds below 1,000,000, the evaluation's
+    /// held-out seeds start there).
+    #[arg(long, default_value = "synth")]
+    pub data: String,
+    /// Final weights (safetensors, config in the metadata; what --weights loads).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Start from a VGGT or DePT3R checkpoint (a VGGT one: motion head from the point head).
+    #[arg(long, conflicts_with = "resume")]
+    pub init: Option<PathBuf>,
+    /// Continue a run from its training checkpoint (OUT with the extension .ckpt.safetensors).
+    #[arg(long)]
+    pub resume: Option<PathBuf>,
+    /// With --phase both: fraction of the steps in phase 1.
+    #[arg(long, default_value_t = 0.5)]
+    pub phase1_fraction: f64,
+    /// Phase-1 base learning rate (the intrinsic embedding gets --fast-factor times it).
+    #[arg(long, default_value_t = 3e-4)]
+    pub lr1: f64,
+    /// Phase-2 base learning rate (motion head and query embedding get --fast-factor times it).
+    #[arg(long, default_value_t = 1e-4)]
+    pub lr2: f64,
+    #[arg(long, default_value_t = 10.0)]
+    pub fast_factor: f64,
+    #[arg(long, default_value_t = 50)]
+    pub warmup: usize,
+    /// Motion loss weight (camera 5, depth 1, point 1 as in VGGT).
+    #[arg(long, default_value_t = 1.0)]
+    pub motion_weight: f64,
+    /// Frames per training clip: MIN-MAX (the paper: 2-10).
+    #[arg(long, default_value = "2-10")]
+    pub frames: String,
+    /// Largest frame stride (the paper: 1 to 4).
+    #[arg(long, default_value_t = 4)]
+    pub max_stride: usize,
+    /// Training render size WxH (before the augmentation's crop).
+    #[arg(long, default_value = "224x168", value_parser = crate::synth::parse_size)]
+    pub size: (usize, usize),
+    /// Evaluate on held-out synthetic sequences every N steps (0: at the end only).
+    #[arg(long, default_value_t = 0)]
+    pub eval_every: usize,
+    #[arg(long, default_value_t = 4)]
+    pub eval_sequences: usize,
+    /// Frames of the periodic evaluation's sequences (the final `dept3r eval` uses 8).
+    #[arg(long, default_value_t = 8)]
+    pub eval_frames: usize,
+    /// Write the resumable checkpoint every N steps (and at the end).
+    #[arg(long, default_value_t = 100)]
+    pub checkpoint_every: usize,
+    /// Weight-initialisation seed of a from-scratch run.
+    #[arg(long, default_value_t = 0)]
+    pub init_seed: u64,
+}
+
+struct Bar {
+    bar: ProgressBar,
+    last_log: std::time::Instant,
+}
+
+impl Progress for Bar {
+    fn step(&mut self, r: &LossRecord, total: usize) {
+        self.bar.set_length(total as u64);
+        self.bar.set_position(r.step as u64 + 1);
+        let msg = format!(
+            "phase {} loss {:.4} (camera {:.4} depth {:.4} point {:.4} motion {:.4}) lr {:.2e}",
+            r.phase, r.total, r.camera, r.depth, r.point, r.motion, r.lr
+        );
+        self.bar.set_message(msg.clone());
+        if self.bar.is_hidden() && self.last_log.elapsed().as_secs() >= 30 {
+            tracing::info!("step {}/{}: {msg}", r.step + 1, total);
+            self.last_log = std::time::Instant::now();
+        }
+    }
+
+    fn eval(&mut self, e: &EvalRecord) {
+        let f = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.1}"));
+        let line = format!(
+            "eval at step {}: tracking APD {} (static {}), reconstruction APD {} EPE {}",
+            e.step,
+            f(e.tracking_apd),
+            f(e.tracking_static_apd),
+            f(e.reconstruction_apd),
+            e.reconstruction_epe
+                .map_or("-".into(), |v| format!("{v:.3}"))
+        );
+        if self.bar.is_hidden() {
+            tracing::info!("{line}");
+        } else {
+            self.bar.println(line);
+        }
+    }
+}
+
+fn parse_data(spec: &str) -> anyhow::Result<u64> {
+    match spec.split_once(':') {
+        None if spec == "synth" => Ok(0),
+        Some(("synth", seed)) => seed
+            .parse()
+            .with_context(|| format!("--data {spec:?}: the seed must be an integer")),
+        _ => anyhow::bail!("--data must be synth or synth:SEED, got {spec:?}"),
+    }
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let data_seed = parse_data(&args.data)?;
+    let (min_frames, max_frames) = match args.frames.split_once('-') {
+        Some((a, b)) => (a.parse::<usize>()?, b.parse::<usize>()?),
+        None => {
+            let n = args.frames.parse::<usize>()?;
+            (n, n)
+        }
+    };
+    anyhow::ensure!(
+        (1..=max_frames).contains(&min_frames),
+        "--frames MIN-MAX needs 1 <= MIN <= MAX"
+    );
+    anyhow::ensure!(args.steps >= 1, "--steps must be at least 1");
+    let device = candle_core::Device::Cpu;
+    let ckpt_path = args.out.with_extension("ckpt.safetensors");
+    let (config, start) = match (&args.resume, &args.init) {
+        (Some(r), _) => {
+            let c = dept3r::model::Checkpoint::open(r)?
+                .stored_config()?
+                .context("the resume checkpoint carries no config")?;
+            (c, Start::Resume(r.clone()))
+        }
+        (None, init) => {
+            let c = ModelConfig::from_name_or_path(
+                args.config
+                    .as_deref()
+                    .context("--config is required unless --resume is given")?,
+            )?;
+            let s = match init {
+                Some(p) => Start::Init(p.clone()),
+                None => Start::Scratch,
+            };
+            (c, s)
+        }
+    };
+    let opts = TrainOptions {
+        phases: args.phase,
+        steps: args.steps,
+        phase1_fraction: args.phase1_fraction,
+        lr1: args.lr1,
+        lr2: args.lr2,
+        fast_factor: args.fast_factor,
+        warmup: args.warmup,
+        weights: LossWeights {
+            motion: args.motion_weight,
+            ..Default::default()
+        },
+        data_seed,
+        init_seed: args.init_seed,
+        sample: SampleConfig {
+            width: args.size.0,
+            height: args.size.1,
+            min_frames,
+            max_frames,
+            max_stride: args.max_stride,
+            ..Default::default()
+        },
+        eval_every: args.eval_every,
+        eval_sequences: args.eval_sequences,
+        eval_frames: args.eval_frames,
+        checkpoint_every: args.checkpoint_every,
+        ..Default::default()
+    };
+    let mut trainer = Trainer::new(opts, &config, start, &device)?;
+    let bar = ProgressBar::new(trainer.opts.steps as u64);
+    if !std::io::stderr().is_terminal() {
+        bar.set_draw_target(ProgressDrawTarget::hidden());
+    }
+    bar.set_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} steps {elapsed}/{duration} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_position(trainer.history.step as u64);
+    tracing::info!(
+        "training {} steps ({} in phase 1) from step {}; checkpoint {}",
+        trainer.opts.steps,
+        trainer.opts.phase1_steps(),
+        trainer.history.step,
+        ckpt_path.display()
+    );
+    let mut progress = Bar {
+        bar: bar.clone(),
+        last_log: std::time::Instant::now(),
+    };
+    let result = trainer.run(Some(&ckpt_path), &mut progress);
+    bar.finish_and_clear();
+    let png = args.out.with_extension("loss.png");
+    if let Err(e) = plot_losses(&trainer.history.losses, &png, 800, 500) {
+        tracing::warn!("loss plot not written: {e:#}");
+    }
+    result?;
+    trainer.save_weights(&args.out)?;
+    let h = &trainer.history;
+    let n = h.losses.len().max(1) as f64;
+    tracing::info!(
+        "wrote {} ({} steps, {:.0} s training, {:.3} sequences/s), loss plot {}",
+        args.out.display(),
+        h.step,
+        h.seconds,
+        n / h.seconds.max(1e-9),
+        png.display()
+    );
+    Ok(())
+}

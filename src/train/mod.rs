@@ -1,0 +1,17 @@
+//! Training (paper Sec. 3.4 and implementation details): the losses, the ground-truth
+//! normalisation and augmentation of synthetic training clips, Adam with parameter groups and a
+//! warm-up + cosine schedule, the two phases, resumable checkpoints, periodic held-out
+//! evaluation and a PNG plot of the loss curves. `dept3r train` is the front end.
+
+pub mod data;
+pub mod losses;
+pub mod optim;
+pub mod plot;
+pub mod trainer;
+
+pub use data::{sample, Sample, SampleConfig};
+pub use optim::{Adam, ParamGroup, Schedule};
+pub use trainer::{
+    batch_loss, Batch, EvalRecord, History, LossRecord, LossWeights, NoProgress, Phases, Progress,
+    Start, TrainOptions, Trainable, Trainer,
+};

@@ -1,0 +1,794 @@
+//! The training loop: the paper's two phases, parameter groups, checkpoints that resume
+//! exactly, periodic evaluation on held-out synthetic sequences and the loss history.
+//!
+//! Phase 1: camera, depth and point losses (with the confidence term); the intrinsic embedding
+//! learns at 10x the base rate; the query embedding and the motion head are frozen (the query
+//! embedding stays at its zero initialisation, so the query frame is not marked).
+//! Phase 2: the motion head (initialised from the point head when the phase starts a model that
+//! never trained one) and the query embedding join at 10x; the motion loss is on; no confidence
+//! terms (the paper: "for stability and speed").
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{bail, Context};
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{VarBuilder, VarMap};
+use rand::Rng;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use super::data::{sample, Sample, SampleConfig};
+use super::losses::{camera_loss, dense_loss, DenseTerms, CONF_ALPHA};
+use super::optim::{Adam, ParamGroup, Schedule};
+use crate::eval::{evaluate_sequence, EvalReport, EvalSequence};
+use crate::model::{loading::Checkpoint, save_checkpoint, Dept3r, ForwardOptions, ModelConfig};
+
+/// Which phases a run does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum Phases {
+    One,
+    Two,
+    Both,
+}
+
+impl std::str::FromStr for Phases {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "1" => Ok(Phases::One),
+            "2" => Ok(Phases::Two),
+            "both" => Ok(Phases::Both),
+            o => Err(format!("--phase must be 1, 2 or both, got {o:?}")),
+        }
+    }
+}
+
+/// Loss weights (lambda_c, lambda_d, lambda_p, lambda_m).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct LossWeights {
+    pub camera: f64,
+    pub depth: f64,
+    pub point: f64,
+    pub motion: f64,
+}
+
+impl Default for LossWeights {
+    /// VGGT's released weights (camera 5, depth 1, point 1), motion 1.
+    fn default() -> Self {
+        Self {
+            camera: 5.0,
+            depth: 1.0,
+            point: 1.0,
+            motion: 1.0,
+        }
+    }
+}
+
+/// Everything that defines a run (stored in its checkpoints).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TrainOptions {
+    pub phases: Phases,
+    /// Total steps over all phases of the run.
+    pub steps: usize,
+    /// With `Both`: the fraction of the steps spent in phase 1.
+    pub phase1_fraction: f64,
+    /// Base learning rate of phase 1 ("the rest"; the intrinsic embedding gets 10x).
+    pub lr1: f64,
+    /// Base learning rate of phase 2 (motion head and query embedding get 10x).
+    pub lr2: f64,
+    /// Multiplier of the fast group in both phases (the paper: 10).
+    pub fast_factor: f64,
+    /// Warm-up steps at the start of each phase.
+    pub warmup: usize,
+    /// Final learning rate as a fraction of the peak.
+    pub final_lr_fraction: f64,
+    pub clip_norm: f64,
+    pub weights: LossWeights,
+    /// Data seed (scene seeds and augmentation are functions of it and the step).
+    pub data_seed: u64,
+    /// Weight-initialisation seed (from-scratch runs).
+    pub init_seed: u64,
+    pub sample: SampleConfig,
+    /// Evaluate every this many steps (0: only at the end).
+    pub eval_every: usize,
+    /// Held-out sequences per evaluation.
+    pub eval_sequences: usize,
+    /// Frames of the held-out sequences.
+    pub eval_frames: usize,
+    /// Write the resumable checkpoint every this many steps (0: only at the end).
+    pub checkpoint_every: usize,
+}
+
+impl Default for TrainOptions {
+    fn default() -> Self {
+        Self {
+            phases: Phases::Both,
+            steps: 1000,
+            phase1_fraction: 0.5,
+            lr1: 3e-4,
+            lr2: 1e-4,
+            fast_factor: 10.0,
+            warmup: 50,
+            final_lr_fraction: 0.05,
+            clip_norm: 1.0,
+            weights: LossWeights::default(),
+            data_seed: 0,
+            init_seed: 0,
+            sample: SampleConfig::default(),
+            eval_every: 0,
+            eval_sequences: 4,
+            eval_frames: 8,
+            checkpoint_every: 100,
+        }
+    }
+}
+
+impl TrainOptions {
+    /// Steps of phase 1 in this run.
+    pub fn phase1_steps(&self) -> usize {
+        match self.phases {
+            Phases::One => self.steps,
+            Phases::Two => 0,
+            Phases::Both => ((self.steps as f64) * self.phase1_fraction).round() as usize,
+        }
+    }
+
+    /// Phase (1 or 2) of step `step`.
+    pub fn phase_of(&self, step: usize) -> u8 {
+        if step < self.phase1_steps() {
+            1
+        } else {
+            2
+        }
+    }
+
+    /// The schedule of the phase holding `step`, and the step index inside that phase.
+    pub fn schedule(&self, step: usize) -> (Schedule, usize) {
+        let p1 = self.phase1_steps();
+        let (peak, start, len) = if step < p1 {
+            (self.lr1, 0, p1)
+        } else {
+            (self.lr2, p1, self.steps - p1)
+        };
+        (
+            Schedule {
+                peak,
+                warmup: self.warmup.min(len / 4),
+                total: len,
+                final_fraction: self.final_lr_fraction,
+            },
+            step - start,
+        )
+    }
+}
+
+/// One step's losses (plain numbers).
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct LossRecord {
+    pub step: usize,
+    pub phase: u8,
+    pub total: f64,
+    pub camera: f64,
+    pub depth: f64,
+    pub point: f64,
+    pub motion: f64,
+    pub lr: f64,
+    pub grad_norm: f64,
+}
+
+/// One periodic evaluation (means over the held-out sequences).
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EvalRecord {
+    pub step: usize,
+    pub tracking_apd: Option<f64>,
+    pub tracking_static_apd: Option<f64>,
+    pub reconstruction_apd: Option<f64>,
+    pub reconstruction_epe: Option<f64>,
+}
+
+/// What a run has done so far (the resumable state besides weights and optimiser).
+#[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
+pub struct History {
+    /// Next step to run.
+    pub step: usize,
+    pub losses: Vec<LossRecord>,
+    pub evals: Vec<EvalRecord>,
+    /// Whether the motion head has been initialised (from the point head or a checkpoint).
+    pub motion_initialised: bool,
+    /// Adam's update count in the current phase.
+    pub adam_t: usize,
+    /// Seconds spent training so far (over all resumed segments).
+    pub seconds: f64,
+}
+
+/// Metadata keys of a training checkpoint.
+pub const META_OPTIONS: &str = "dept3r_train_options";
+pub const META_HISTORY: &str = "dept3r_train_history";
+
+/// A model with trainable variables.
+pub struct Trainable {
+    pub config: ModelConfig,
+    pub varmap: VarMap,
+    pub model: Dept3r,
+    /// The same variables without the motion head (phase 1 does not run it: a third less
+    /// head work per step).
+    pub model_no_motion: Dept3r,
+    device: Device,
+}
+
+impl Trainable {
+    /// Builds the network with every parameter a variable, initialised from scratch: weights
+    /// normal with std 1/sqrt(fan_in), biases 0, norms 1, layer scales 0.1, tokens and position
+    /// embeddings normal(0.02), the query and intrinsic embeddings 0.
+    pub fn from_scratch(config: &ModelConfig, seed: u64, device: &Device) -> anyhow::Result<Self> {
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
+        let model = Dept3r::new(vb, config)?;
+        let reduced = ModelConfig {
+            motion_head: false,
+            ..config.clone()
+        };
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
+        let model_no_motion = Dept3r::new(vb, &reduced)?;
+        let t = Self {
+            config: config.clone(),
+            varmap,
+            model,
+            model_no_motion,
+            device: device.clone(),
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        for (name, var) in t.sorted_vars() {
+            let shape = var.as_tensor().dims().to_vec();
+            let n: usize = shape.iter().product();
+            let leaf = name.rsplit('.').next().unwrap_or("");
+            let values: Vec<f32> = if is_zero_init(&name) || leaf == "bias" {
+                vec![0.0; n]
+            } else if leaf == "gamma" {
+                vec![0.1; n]
+            } else if shape.len() == 1 && leaf == "weight" {
+                vec![1.0; n]
+            } else if matches!(
+                leaf,
+                "pos_embed"
+                    | "camera_token"
+                    | "register_token"
+                    | "register_tokens"
+                    | "cls_token"
+                    | "mask_token"
+            ) || name.ends_with("empty_pose_tokens")
+            {
+                normal(&mut rng, n, 0.02)
+            } else {
+                let fan_in: usize = shape.iter().skip(1).product::<usize>().max(1);
+                normal(&mut rng, n, 1.0 / (fan_in as f64).sqrt())
+            };
+            var.set(&Tensor::from_vec(values, shape.as_slice(), device)?)?;
+        }
+        Ok(t)
+    }
+
+    /// Builds the network and sets every variable from a VGGT or DePT3R checkpoint, strictly by
+    /// name. For a VGGT checkpoint (no DePT3R additions) the motion head is copied from the
+    /// point head and the embeddings are zero (the paper's initialisation); returns whether the
+    /// checkpoint had a motion head.
+    pub fn from_checkpoint(
+        path: &Path,
+        config: &ModelConfig,
+        device: &Device,
+    ) -> anyhow::Result<(Self, bool)> {
+        let ckpt = Checkpoint::open(path)?;
+        let mut t = Self::from_scratch(config, 0, device)?;
+        let has_motion = ckpt.shapes().keys().any(|n| n.starts_with("motion_head."));
+        let mut used = std::collections::HashSet::new();
+        for (name, var) in t.sorted_vars() {
+            let src = if ckpt.shapes().contains_key(&name) {
+                Some(name.clone())
+            } else if let Some(rest) = name.strip_prefix("motion_head.") {
+                Some(format!("point_head.{rest}"))
+            } else if is_zero_init(&name) {
+                None
+            } else {
+                bail!(
+                    "{}: no tensor {name} (the config does not match this checkpoint)",
+                    path.display()
+                );
+            };
+            let Some(src) = src else { continue };
+            let value = ckpt
+                .tensor(&src, device)
+                .with_context(|| format!("{}: tensor {src}", path.display()))?
+                .to_dtype(DType::F32)?;
+            if value.dims() != var.as_tensor().dims() {
+                bail!(
+                    "{}: {src} has shape {:?}, the model's {name} needs {:?}",
+                    path.display(),
+                    value.dims(),
+                    var.as_tensor().dims()
+                );
+            }
+            var.set(&value)?;
+            used.insert(src);
+        }
+        let unused: Vec<&String> = ckpt
+            .shapes()
+            .keys()
+            .filter(|n| !used.contains(*n) && !n.starts_with("adam."))
+            .collect();
+        if !unused.is_empty() {
+            bail!(
+                "{}: {} tensor(s) the model does not use, e.g. {} (wrong --config?)",
+                path.display(),
+                unused.len(),
+                unused[0]
+            );
+        }
+        t.config = config.clone();
+        Ok((t, has_motion))
+    }
+
+    /// The variables sorted by name.
+    pub fn sorted_vars(&self) -> Vec<(String, Var)> {
+        let data = self.varmap.data().lock().expect("varmap lock");
+        let mut v: Vec<(String, Var)> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    }
+
+    /// A copy of the weights as plain tensors (checkpoint order).
+    pub fn weights(&self) -> anyhow::Result<Vec<(String, Tensor)>> {
+        self.sorted_vars()
+            .into_iter()
+            .map(|(n, v)| Ok((n, v.as_tensor().detach().copy()?)))
+            .collect()
+    }
+
+    /// An inference model (fast fused kernels) holding a copy of the current weights.
+    pub fn snapshot(&self) -> anyhow::Result<Dept3r> {
+        let map: HashMap<String, Tensor> = self.weights()?.into_iter().collect();
+        let vb = VarBuilder::from_tensors(map, DType::F32, &self.device);
+        Dept3r::new(vb, &self.config)
+    }
+
+    /// Copies the point head into the motion head (the paper's motion-head initialisation).
+    pub fn copy_point_head_to_motion_head(&self) -> anyhow::Result<()> {
+        let vars: HashMap<String, Var> = self.sorted_vars().into_iter().collect();
+        let mut copied = 0;
+        for (name, var) in &vars {
+            if let Some(rest) = name.strip_prefix("motion_head.") {
+                let src = vars
+                    .get(&format!("point_head.{rest}"))
+                    .with_context(|| format!("no point_head.{rest} for {name}"))?;
+                var.set(&src.as_tensor().detach().copy()?)?;
+                copied += 1;
+            }
+        }
+        if copied == 0 {
+            bail!("the model has no motion head");
+        }
+        Ok(())
+    }
+
+    /// The optimiser groups of a phase: (fast, rest) with the fast group at `fast` times the
+    /// base rate. Frozen parameters are in no group.
+    pub fn groups(&self, phase: u8, fast: f64) -> Vec<ParamGroup> {
+        let mut fast_g = Vec::new();
+        let mut rest = Vec::new();
+        for (name, var) in self.sorted_vars() {
+            let is_motion = name.starts_with("motion_head.");
+            let is_query = name == "aggregator.query_embed";
+            let is_intr = name.starts_with("aggregator.intrinsic_embed.");
+            match phase {
+                1 => {
+                    if is_motion || is_query {
+                        continue;
+                    } else if is_intr {
+                        fast_g.push((name, var));
+                    } else {
+                        rest.push((name, var));
+                    }
+                }
+                _ => {
+                    if is_motion || is_query {
+                        fast_g.push((name, var));
+                    } else {
+                        rest.push((name, var));
+                    }
+                }
+            }
+        }
+        let fast_name = if phase == 1 {
+            "intrinsic embedding"
+        } else {
+            "motion head + query embedding"
+        };
+        vec![
+            ParamGroup {
+                name: fast_name.into(),
+                lr_scale: fast,
+                params: fast_g,
+            },
+            ParamGroup {
+                name: "rest".into(),
+                lr_scale: 1.0,
+                params: rest,
+            },
+        ]
+    }
+}
+
+fn is_zero_init(name: &str) -> bool {
+    name == "aggregator.query_embed" || name.starts_with("aggregator.intrinsic_embed.")
+}
+
+/// `n` draws of N(0, std^2) (Box-Muller).
+fn normal(rng: &mut ChaCha8Rng, n: usize, std: f64) -> Vec<f32> {
+    (0..n)
+        .map(|_| {
+            let u1: f64 = rng.gen_range(f64::EPSILON..1.0);
+            let u2: f64 = rng.gen();
+            (std * (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
+        })
+        .collect()
+}
+
+/// The sample as batched tensors (B = 1).
+pub struct Batch {
+    pub images: Tensor,
+    pub intrinsics: Tensor,
+    pub pose_enc: Tensor,
+    pub depth: Tensor,
+    pub points: Tensor,
+    pub valid: Tensor,
+    pub motion: Tensor,
+    pub motion_valid: Tensor,
+    pub query: usize,
+}
+
+impl Batch {
+    pub fn new(s: &Sample, dev: &Device) -> anyhow::Result<Self> {
+        let (n, h, w) = (s.frames, s.height, s.width);
+        let k: Vec<f32> = s
+            .intrinsics
+            .iter()
+            .flat_map(|m| {
+                let mut v = Vec::with_capacity(9);
+                for r in 0..3 {
+                    for c in 0..3 {
+                        v.push(m[(r, c)] as f32);
+                    }
+                }
+                v
+            })
+            .collect();
+        Ok(Self {
+            images: Tensor::from_slice(&s.images, (1, n, 3, h, w), dev)?,
+            intrinsics: Tensor::from_vec(k, (1, n, 3, 3), dev)?,
+            pose_enc: Tensor::from_slice(&s.pose_enc, (1, n, 9), dev)?,
+            depth: Tensor::from_slice(&s.depth, (1, n, h, w, 1), dev)?,
+            points: Tensor::from_slice(&s.points, (1, n, h, w, 3), dev)?,
+            valid: Tensor::from_slice(&s.valid, (1, n, h, w), dev)?,
+            motion: Tensor::from_slice(&s.motion, (1, n, h, w, 3), dev)?,
+            motion_valid: Tensor::from_slice(&s.motion_valid, (1, n, h, w), dev)?,
+            query: s.query,
+        })
+    }
+}
+
+/// The weighted loss of one batch in a phase, and its parts as numbers.
+pub fn batch_loss(
+    model: &Dept3r,
+    batch: &Batch,
+    phase: u8,
+    w: &LossWeights,
+) -> anyhow::Result<(Tensor, LossRecord)> {
+    let out = model.forward_with(
+        &batch.images,
+        Some(&batch.intrinsics),
+        &ForwardOptions {
+            query: batch.query,
+            ..Default::default()
+        },
+    )?;
+    let conf = phase == 1;
+    let terms = DenseTerms {
+        conf,
+        grad: true,
+        alpha: CONF_ALPHA,
+    };
+    let cam = camera_loss(&out.pose_enc_list, &batch.pose_enc)?;
+    let depth = dense_loss(
+        &out.depth,
+        &out.depth_conf,
+        &batch.depth,
+        &batch.valid,
+        terms,
+    )?
+    .total;
+    let point = dense_loss(
+        &out.world_points,
+        &out.world_points_conf,
+        &batch.points,
+        &batch.valid,
+        terms,
+    )?
+    .total;
+    let mut total = ((&cam * w.camera)? + (&depth * w.depth)? + (&point * w.point)?)?;
+    let mut motion_v = 0.0;
+    if phase == 2 {
+        let (Some(m), Some(mc)) = (&out.motion, &out.motion_conf) else {
+            bail!("phase 2 needs a model with a motion head (config motion_head: true)");
+        };
+        let mterms = DenseTerms {
+            conf: false,
+            grad: false,
+            alpha: CONF_ALPHA,
+        };
+        let ml = dense_loss(m, mc, &batch.motion, &batch.motion_valid, mterms)?.total;
+        motion_v = ml.to_scalar::<f32>()? as f64;
+        total = (total + (ml * w.motion)?)?;
+    }
+    let rec = LossRecord {
+        phase,
+        total: total.to_scalar::<f32>()? as f64,
+        camera: cam.to_scalar::<f32>()? as f64,
+        depth: depth.to_scalar::<f32>()? as f64,
+        point: point.to_scalar::<f32>()? as f64,
+        motion: motion_v,
+        ..Default::default()
+    };
+    Ok((total, rec))
+}
+
+/// Renders the held-out sequences used by the periodic evaluation.
+pub fn eval_sequences(count: usize, frames: usize) -> anyhow::Result<Vec<EvalSequence>> {
+    let base = crate::synth::SynthConfig {
+        frames,
+        ..Default::default()
+    };
+    (0..count)
+        .map(|i| crate::eval::synth::load(crate::eval::synth::HELD_OUT_SEED, i, &base))
+        .collect()
+}
+
+/// Scores a model on sequences (the tables of `dept3r eval`).
+pub fn evaluate(model: &Dept3r, seqs: &[EvalSequence]) -> anyhow::Result<EvalReport> {
+    let reports = seqs
+        .iter()
+        .map(|s| evaluate_sequence(model, s))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    Ok(EvalReport::from_sequences(reports))
+}
+
+fn eval_record(step: usize, r: &EvalReport) -> EvalRecord {
+    EvalRecord {
+        step,
+        tracking_apd: r.tracking_model.map(|x| x.apd),
+        tracking_static_apd: r.tracking_static.map(|x| x.apd),
+        reconstruction_apd: r.reconstruction_model.map(|x| x.apd),
+        reconstruction_epe: r.reconstruction_model.map(|x| x.epe),
+    }
+}
+
+/// Where a run starts.
+pub enum Start {
+    Scratch,
+    /// `--init`: a VGGT or DePT3R checkpoint.
+    Init(PathBuf),
+    /// `--resume`: a training checkpoint of this code.
+    Resume(PathBuf),
+}
+
+/// Progress reporting hooks (the CLI's progress bar; tests pass a no-op).
+pub trait Progress {
+    fn step(&mut self, _rec: &LossRecord, _total_steps: usize) {}
+    fn eval(&mut self, _rec: &EvalRecord) {}
+}
+
+pub struct NoProgress;
+impl Progress for NoProgress {}
+
+/// A run in progress.
+pub struct Trainer {
+    pub opts: TrainOptions,
+    pub net: Trainable,
+    pub adam: Adam,
+    pub history: History,
+    phase: u8,
+    eval_seqs: Option<Arc<Vec<EvalSequence>>>,
+}
+
+impl Trainer {
+    pub fn new(
+        opts: TrainOptions,
+        config: &ModelConfig,
+        start: Start,
+        device: &Device,
+    ) -> anyhow::Result<Self> {
+        let mut history = History::default();
+        let mut adam_state: Option<HashMap<String, Tensor>> = None;
+        let mut opts = opts;
+        let net = match start {
+            Start::Scratch => Trainable::from_scratch(config, opts.init_seed, device)?,
+            Start::Init(p) => {
+                let (net, has_motion) = Trainable::from_checkpoint(&p, config, device)?;
+                // A VGGT checkpoint's motion head is already the copied point head.
+                history.motion_initialised = config.motion_head;
+                if !has_motion && config.motion_head {
+                    tracing::info!(
+                        "{}: VGGT checkpoint: motion head initialised from the point head, embeddings zero",
+                        p.display()
+                    );
+                }
+                net
+            }
+            Start::Resume(p) => {
+                let ckpt = Checkpoint::open(&p)?;
+                let stored: TrainOptions =
+                    serde_json::from_str(ckpt.metadata().get(META_OPTIONS).with_context(
+                        || format!("{} is not a training checkpoint", p.display()),
+                    )?)?;
+                history = serde_json::from_str(
+                    ckpt.metadata()
+                        .get(META_HISTORY)
+                        .context("training checkpoint without history")?,
+                )?;
+                let cfg = ckpt
+                    .stored_config()?
+                    .context("training checkpoint without model config")?;
+                // The run's definition comes from the checkpoint; only the step count may grow.
+                let steps = opts.steps.max(stored.steps);
+                opts = TrainOptions { steps, ..stored };
+                let (net, _) = Trainable::from_checkpoint(&p, &cfg, device)?;
+                let mut st = HashMap::new();
+                for name in ckpt.shapes().keys().filter(|n| n.starts_with("adam.")) {
+                    st.insert(name.clone(), ckpt.tensor(name, device)?);
+                }
+                adam_state = Some(st);
+                net
+            }
+        };
+        let phase = opts.phase_of(history.step.min(opts.steps.saturating_sub(1)));
+        let mut adam = Adam::new(net.groups(phase, opts.fast_factor), opts.clip_norm)?;
+        if let Some(st) = adam_state {
+            adam.load_state(&st, history.adam_t)?;
+        }
+        Ok(Self {
+            opts,
+            net,
+            adam,
+            history,
+            phase,
+            eval_seqs: None,
+        })
+    }
+
+    fn eval_now(&mut self, step: usize) -> anyhow::Result<EvalRecord> {
+        if self.eval_seqs.is_none() {
+            self.eval_seqs = Some(Arc::new(eval_sequences(
+                self.opts.eval_sequences,
+                self.opts.eval_frames,
+            )?));
+        }
+        let seqs = self.eval_seqs.clone().expect("rendered");
+        let model = self.net.snapshot()?;
+        let rep = evaluate(&model, &seqs)?;
+        let rec = eval_record(step, &rep);
+        self.history.evals.push(rec);
+        Ok(rec)
+    }
+
+    /// Runs the training steps left, writing `checkpoint` periodically and at the end.
+    pub fn run(
+        &mut self,
+        checkpoint: Option<&Path>,
+        progress: &mut dyn Progress,
+    ) -> anyhow::Result<()> {
+        let dev = self.net.model.device().clone();
+        while self.history.step < self.opts.steps {
+            let step = self.history.step;
+            let t0 = std::time::Instant::now();
+            let phase = self.opts.phase_of(step);
+            if phase != self.phase {
+                // A new phase: new groups (and fresh Adam moments), motion head initialised.
+                self.phase = phase;
+                if phase == 2 && !self.history.motion_initialised && self.net.config.motion_head {
+                    self.net.copy_point_head_to_motion_head()?;
+                    tracing::info!(
+                        "phase 2 at step {step}: motion head initialised from the point head"
+                    );
+                }
+                self.adam = Adam::new(
+                    self.net.groups(phase, self.opts.fast_factor),
+                    self.opts.clip_norm,
+                )?;
+                self.history.adam_t = 0;
+            }
+            if phase == 2 && !self.history.motion_initialised {
+                if !self.net.config.motion_head {
+                    bail!("phase 2 needs a config with motion_head: true");
+                }
+                self.history.motion_initialised = true;
+            }
+            let s = sample(
+                self.opts.data_seed,
+                step as u64,
+                &self.opts.sample,
+                phase == 2,
+                phase == 2,
+                self.net.config.patch_size,
+            )?;
+            let batch = Batch::new(&s, &dev)?;
+            let model = if phase == 1 {
+                &self.net.model_no_motion
+            } else {
+                &self.net.model
+            };
+            let (loss, mut rec) = batch_loss(model, &batch, phase, &self.opts.weights)
+                .with_context(|| format!("step {step}"))?;
+            if !rec.total.is_finite() {
+                bail!(
+                    "loss is {} at step {step} (phase {phase}, scene seed {}): camera {}, depth {}, point {}, motion {}",
+                    rec.total, s.scene_seed, rec.camera, rec.depth, rec.point, rec.motion
+                );
+            }
+            let grads = loss.backward()?;
+            let (sched, local) = self.opts.schedule(step);
+            let lr = sched.lr(local);
+            let info = self
+                .adam
+                .step(&grads, lr)
+                .with_context(|| format!("optimiser update at step {step}"))?;
+            rec.step = step;
+            rec.lr = lr;
+            rec.grad_norm = info.grad_norm;
+            self.history.losses.push(rec);
+            self.history.adam_t = self.adam.t;
+            self.history.step = step + 1;
+            self.history.seconds += t0.elapsed().as_secs_f64();
+            progress.step(&rec, self.opts.steps);
+            let done = self.history.step == self.opts.steps;
+            if (self.opts.eval_every > 0 && self.history.step % self.opts.eval_every == 0) || done {
+                let e = self.eval_now(self.history.step)?;
+                progress.eval(&e);
+            }
+            if let Some(path) = checkpoint {
+                if done
+                    || (self.opts.checkpoint_every > 0
+                        && self.history.step % self.opts.checkpoint_every == 0)
+                {
+                    self.save_checkpoint(path)?;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Writes the resumable checkpoint: weights, optimiser moments, options and history.
+    pub fn save_checkpoint(&self, path: &Path) -> anyhow::Result<()> {
+        let mut tensors = self.net.weights()?;
+        tensors.extend(self.adam.state_tensors());
+        let meta = vec![
+            (META_OPTIONS.to_string(), serde_json::to_string(&self.opts)?),
+            (
+                META_HISTORY.to_string(),
+                serde_json::to_string(&self.history)?,
+            ),
+        ];
+        save_checkpoint(path, &tensors, &self.net.config, &meta)
+    }
+
+    /// Writes the weights alone (what `--weights` loads; the config is in the metadata).
+    pub fn save_weights(&self, path: &Path) -> anyhow::Result<()> {
+        let meta = vec![(
+            "dept3r_trained".to_string(),
+            format!(
+                "steps {} phases {:?} data_seed {}",
+                self.history.step, self.opts.phases, self.opts.data_seed
+            ),
+        )];
+        save_checkpoint(path, &self.net.weights()?, &self.net.config, &meta)
+    }
+}

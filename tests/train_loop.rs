@@ -1,0 +1,160 @@
+//! The training loop on tiny shapes: exact resume, the VGGT initialisation, phases and groups.
+
+use std::path::PathBuf;
+
+use candle_core::{Device, Tensor};
+use dept3r::model::ModelConfig;
+use dept3r::train::{NoProgress, Phases, SampleConfig, Start, TrainOptions, Trainable, Trainer};
+
+fn fixture() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/vggt_tiny_a/weights.safetensors")
+}
+
+/// The fixture's size with the three DePT3R additions.
+fn tiny_dept3r() -> ModelConfig {
+    ModelConfig {
+        motion_head: true,
+        intrinsic_embed: true,
+        query_embed: true,
+        ..ModelConfig::tiny()
+    }
+}
+
+fn opts(steps: usize) -> TrainOptions {
+    TrainOptions {
+        phases: Phases::Both,
+        steps,
+        warmup: 1,
+        sample: SampleConfig {
+            width: 56,
+            height: 42,
+            min_frames: 2,
+            max_frames: 3,
+            ..Default::default()
+        },
+        eval_sequences: 0,
+        checkpoint_every: 0,
+        ..Default::default()
+    }
+}
+
+fn max_diff(a: &[(String, Tensor)], b: &[(String, Tensor)]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|((na, ta), (nb, tb))| {
+            assert_eq!(na, nb);
+            (ta - tb)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        })
+        .fold(0.0, f32::max)
+}
+
+#[test]
+fn resume_continues_exactly_across_the_phase_change() {
+    let dev = Device::Cpu;
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_dept3r();
+    // 4 steps in one go (2 in phase 1, 2 in phase 2) ...
+    let mut full = Trainer::new(opts(4), &cfg, Start::Scratch, &dev).unwrap();
+    full.run(None, &mut NoProgress).unwrap();
+    // ... and 3 steps, a checkpoint, then a resumed run to 4.
+    let ckpt = dir.path().join("run.ckpt.safetensors");
+    let mut first = Trainer::new(opts(4), &cfg, Start::Scratch, &dev).unwrap();
+    first.opts.steps = 3;
+    first.run(Some(&ckpt), &mut NoProgress).unwrap();
+    assert_eq!(first.history.step, 3);
+    let mut resumed = Trainer::new(opts(4), &cfg, Start::Resume(ckpt), &dev).unwrap();
+    assert_eq!(resumed.history.step, 3);
+    resumed.run(None, &mut NoProgress).unwrap();
+    let d = max_diff(
+        &full.net.weights().unwrap(),
+        &resumed.net.weights().unwrap(),
+    );
+    assert!(d < 1e-6, "resumed weights differ by {d}");
+    let la: Vec<f64> = full.history.losses.iter().map(|r| r.total).collect();
+    let lb: Vec<f64> = resumed.history.losses.iter().map(|r| r.total).collect();
+    assert_eq!(la.len(), 4);
+    for (a, b) in la.iter().zip(&lb) {
+        assert!((a - b).abs() < 1e-5 * a.abs().max(1.0), "{la:?} vs {lb:?}");
+    }
+    // Phase 1 has no motion loss, phase 2 has.
+    assert_eq!(full.history.losses[0].phase, 1);
+    assert_eq!(full.history.losses[0].motion, 0.0);
+    assert_eq!(full.history.losses[3].phase, 2);
+    assert!(full.history.losses[3].motion > 0.0);
+}
+
+#[test]
+fn vggt_init_copies_the_point_head_and_zeroes_the_embeddings() {
+    let dev = Device::Cpu;
+    let (net, had_motion) = Trainable::from_checkpoint(&fixture(), &tiny_dept3r(), &dev).unwrap();
+    assert!(!had_motion);
+    let w: std::collections::HashMap<String, Tensor> = net.weights().unwrap().into_iter().collect();
+    let mut copied = 0;
+    for (name, t) in &w {
+        if let Some(rest) = name.strip_prefix("motion_head.") {
+            let p = &w[&format!("point_head.{rest}")];
+            let d = (t - p).unwrap().abs().unwrap().sum_all().unwrap();
+            assert_eq!(d.to_scalar::<f32>().unwrap(), 0.0, "{name}");
+            copied += 1;
+        }
+    }
+    assert!(copied > 10);
+    for name in [
+        "aggregator.query_embed",
+        "aggregator.intrinsic_embed.weight",
+        "aggregator.intrinsic_embed.bias",
+    ] {
+        let s = w[name].abs().unwrap().sum_all().unwrap();
+        assert_eq!(s.to_scalar::<f32>().unwrap(), 0.0, "{name}");
+    }
+    // Phase groups: phase 1 trains the intrinsic embedding at 10x and freezes the motion head
+    // and the query embedding; phase 2 trains those two at 10x.
+    let g1 = net.groups(1, 10.0);
+    let in_group = |g: &[dept3r::train::ParamGroup], i: usize, n: &str| {
+        g[i].params.iter().any(|(p, _)| p == n)
+    };
+    assert!(in_group(&g1, 0, "aggregator.intrinsic_embed.weight"));
+    assert_eq!(g1[0].lr_scale, 10.0);
+    assert!(!g1
+        .iter()
+        .any(|g| g.params.iter().any(|(p, _)| p.starts_with("motion_head."))));
+    assert!(!g1
+        .iter()
+        .any(|g| g.params.iter().any(|(p, _)| p == "aggregator.query_embed")));
+    let g2 = net.groups(2, 10.0);
+    assert!(in_group(&g2, 0, "aggregator.query_embed"));
+    assert!(in_group(&g2, 0, "motion_head.scratch.output_conv1.weight"));
+    assert!(in_group(&g2, 1, "aggregator.intrinsic_embed.weight"));
+    // A wrong config is refused, naming a tensor.
+    let e = Trainable::from_checkpoint(&fixture(), &ModelConfig::dept3r_tiny(), &dev)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("shape") || e.contains("no tensor"), "{e}");
+}
+
+#[test]
+fn phase_two_from_vggt_fixture_trains() {
+    let dev = Device::Cpu;
+    let mut o = opts(2);
+    o.phases = Phases::Two;
+    let mut t = Trainer::new(o, &tiny_dept3r(), Start::Init(fixture()), &dev).unwrap();
+    let before = t.net.weights().unwrap();
+    t.run(None, &mut NoProgress).unwrap();
+    assert!(t
+        .history
+        .losses
+        .iter()
+        .all(|r| r.phase == 2 && r.total.is_finite()));
+    assert!(max_diff(&before, &t.net.weights().unwrap()) > 0.0);
+}
