@@ -14,6 +14,7 @@
 //! ```
 
 pub mod aggregator;
+pub mod bundled;
 pub mod camera_head;
 pub mod config;
 pub mod dense;
@@ -480,9 +481,13 @@ pub fn load_for_cli(
     let config = config.map(ModelConfig::from_name_or_path).transpose()?;
     match weights {
         Some(w) => Dept3r::load(w, config, &LoadOptions::default(), device),
-        None => bail!(
-            "no --weights given and this build bundles no default model yet; pass --weights \
-             (e.g. tests/fixtures/vggt_tiny_a/weights.safetensors with --config tiny)"
-        ),
+        None => {
+            if config.is_some() {
+                tracing::warn!(
+                    "--config is ignored without --weights: the bundled model carries its own"
+                );
+            }
+            bundled::load_bundled(device)
+        }
     }
 }

@@ -1,6 +1,5 @@
 //! `dept3r eval`: the paper's tables (3D tracking, reconstruction) with the static baseline.
 
-use anyhow::Context;
 use dept3r::eval::{
     evaluate_sequence, DataSpec, EvalReport, LoadOptions, OraclePredictor, Predictor,
 };
@@ -22,7 +21,7 @@ pub enum PredictorKind {
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Checkpoint (safetensors) for --predictor model.
+    /// Checkpoint (safetensors) for --predictor model; the bundled default model when absent.
     #[arg(long)]
     pub weights: Option<PathBuf>,
     /// Model config: a preset (vggt-1b, dept3r-1b, tiny) or a JSON file; optional for
@@ -60,9 +59,12 @@ pub struct Args {
     pub json: bool,
 }
 
-/// Loads the network as a [`Predictor`].
-fn load_predictor(weights: &Path, config: Option<&str>) -> anyhow::Result<Box<dyn Predictor>> {
-    let model = dept3r::model::load_for_cli(Some(weights), config, &candle_core::Device::Cpu)?;
+/// Loads the network as a [`Predictor`] (the bundled default model without `weights`).
+fn load_predictor(
+    weights: Option<&Path>,
+    config: Option<&str>,
+) -> anyhow::Result<Box<dyn Predictor>> {
+    let model = dept3r::model::load_for_cli(weights, config, &candle_core::Device::Cpu)?;
     Ok(Box::new(model))
 }
 
@@ -73,13 +75,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         tracing::warn!("the model expects image sizes that are multiples of 14 (its patch size)");
     }
     let model = match args.predictor {
-        PredictorKind::Model => {
-            let w = args
-                .weights
-                .as_deref()
-                .context("--weights is required with --predictor model")?;
-            Some(load_predictor(w, args.config.as_deref())?)
-        }
+        PredictorKind::Model => Some(load_predictor(
+            args.weights.as_deref(),
+            args.config.as_deref(),
+        )?),
         _ => None,
     };
     let opts = LoadOptions {

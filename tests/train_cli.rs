@@ -1,0 +1,91 @@
+//! `dept3r train` end to end on the tiny fixture, and the bundled default model.
+
+use std::process::Command;
+
+fn dept3r(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_dept3r"))
+        .args(args)
+        .env("RUST_BACKTRACE", "0")
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn train_writes_weights_checkpoint_and_plot_then_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("tiny_dept3r.json");
+    let mut c = dept3r::model::ModelConfig::tiny();
+    c.motion_head = true;
+    c.intrinsic_embed = true;
+    c.query_embed = true;
+    std::fs::write(&cfg, c.to_json()).unwrap();
+    let out = dir.path().join("m.safetensors");
+    let fixture = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/vggt_tiny_a/weights.safetensors"
+    );
+    let common = [
+        "--config",
+        cfg.to_str().unwrap(),
+        "--phase",
+        "both",
+        "--data",
+        "synth:3",
+        "--out",
+        out.to_str().unwrap(),
+        "--frames",
+        "2-2",
+        "--size",
+        "56x42",
+        "--eval-sequences",
+        "0",
+        "--warmup",
+        "1",
+    ];
+    let mut args = vec!["train", "--steps", "2", "--init", fixture];
+    args.extend(common);
+    let o = dept3r(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(out.exists());
+    assert!(dir.path().join("m.loss.png").exists());
+    let ckpt = dir.path().join("m.ckpt.safetensors");
+    assert!(ckpt.exists());
+    // The weights load as a model with a motion head.
+    let m = dept3r::model::load_for_cli(Some(&out), None, &candle_core::Device::Cpu).unwrap();
+    assert!(m.has_motion());
+    // Resume to 3 steps.
+    let mut args = vec!["train", "--steps", "3", "--resume", ckpt.to_str().unwrap()];
+    args.extend(common);
+    let o = dept3r(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = String::from_utf8_lossy(&o.stderr).to_string();
+    assert!(text.contains("from step 2"), "{text}");
+    // Bad arguments are named.
+    let o = dept3r(&[
+        "train",
+        "--steps",
+        "1",
+        "--out",
+        "x.safetensors",
+        "--data",
+        "imagenet",
+    ]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--data"));
+}
+
+#[test]
+fn bundled_default_model_loads_without_weights() {
+    let m = dept3r::model::load_for_cli(None, None, &candle_core::Device::Cpu).unwrap();
+    assert!(m.has_motion());
+    assert_eq!(m.config(), &dept3r::model::ModelConfig::dept3r_tiny());
+    let cfg = dept3r::model::bundled::bundled_config().unwrap();
+    assert!(cfg.motion_head && cfg.intrinsic_embed && cfg.query_embed);
+    // Strict: a truncated copy is refused.
+    let bytes = dept3r::model::bundled::BUNDLED_WEIGHTS;
+    assert!(dept3r::model::bundled::load_from_bytes(
+        &bytes[..bytes.len() / 2],
+        &candle_core::Device::Cpu
+    )
+    .is_err());
+}
