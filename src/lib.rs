@@ -15,3 +15,4 @@ pub mod msgs;
 pub mod pipeline;
 pub mod ros;
 pub mod synth;
+pub mod train;

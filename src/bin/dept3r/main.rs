@@ -7,6 +7,7 @@ mod infer;
 mod listen;
 mod replay;
 mod synth;
+mod train;
 
 use clap::{Parser, Subcommand};
 
@@ -35,6 +36,8 @@ enum Command {
     Eval(eval::Args),
     /// Subscribe to a zero-copy output (iceoryx2) and print one line per sample.
     Listen(listen::Args),
+    /// Train on synthetic scenes (the paper's two phases and losses).
+    Train(train::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -54,5 +57,6 @@ fn main() -> anyhow::Result<()> {
         Command::Synth(a) => synth::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Listen(a) => listen::run(a),
+        Command::Train(a) => train::run(a),
     }
 }
