@@ -327,10 +327,8 @@ pub fn run(
     for i in &launch.ros.ignored {
         tracing::warn!("--ros-args {i} is not supported and is ignored");
     }
-    if launch.settings.ipc_enable {
-        tracing::warn!("ipc.enable: iceoryx2 outputs are not wired into the node yet; ignored");
-    }
     let s = launch.settings.clone();
+    let ipc_node = s.ipc_enable.then(|| launch.id.fully_qualified());
     let t = &launch.topics;
     let context = env.context()?;
     let live = Arc::new(Live {
@@ -444,7 +442,7 @@ pub fn run(
                 let st = stats.clone();
                 let q = queue.clone();
                 let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                    worker(model, s, outputs, queue, stats, live)
+                    worker(model, s, outputs, queue, stats, live, ipc_node)
                 }));
                 if let Err(p) = r {
                     let msg = p
@@ -775,7 +773,26 @@ fn worker(
     queue: Arc<Queue>,
     stats: Shared<Stats>,
     live: Arc<Live>,
+    ipc_node: Option<String>,
 ) {
+    // iceoryx2 ports are not Send, so the publisher lives on this thread.
+    let mut ipc = ipc_node.and_then(|name| {
+        match crate::ipc::OutputPublisher::new(crate::ipc::DEFAULT_PREFIX, &name) {
+            Ok(p) => {
+                tracing::info!(
+                    "iceoryx2 outputs under {}/{}",
+                    crate::ipc::DEFAULT_PREFIX,
+                    name.trim_matches('/')
+                );
+                Some(p)
+            }
+            Err(e) => {
+                tracing::error!("ipc.enable: cannot create the iceoryx2 publisher: {e:#}");
+                lock(&stats).worker_error = Some(format!("iceoryx2: {e:#}"));
+                None
+            }
+        }
+    });
     let mut seen_gen = live.generation.load(Ordering::SeqCst);
     loop {
         let cfg = s.engine();
@@ -823,7 +840,14 @@ fn worker(
                 Ok(Step::Ran(o)) => {
                     let forward = o.latency;
                     let stamp = o.stamp;
-                    let errors = publish(&out, *o, s.publish);
+                    let mut ipc_errors = 0;
+                    if let Some(p) = ipc.as_mut() {
+                        if let Err(e) = p.publish(&o) {
+                            tracing::warn!("iceoryx2 publish failed: {e:#}");
+                            ipc_errors = 1;
+                        }
+                    }
+                    let errors = publish(&out, *o, s.publish) + ipc_errors;
                     let total = carried + w.decode + t0.elapsed();
                     carried = Duration::ZERO;
                     let e2e = (now_ns() - stamp.to_nanos()) as f64 / 1e6;

@@ -226,7 +226,7 @@ pub fn declarations() -> Vec<Decl> {
             name: "ipc.enable",
             default: P::Boolean(false),
             change: Change::Startup,
-            description: "iceoryx2 zero-copy outputs: declared, not wired in yet (coming)",
+            description: "also publish points, motion, depth and tracks over iceoryx2 shared memory (services dept3r/<node>/...)",
             check: any,
         },
     ]
