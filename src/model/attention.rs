@@ -150,21 +150,44 @@ fn exp_nonpositive(x: f32) -> f32 {
     f32::from_bits(bits) * p * keep
 }
 
+/// Lanes of the max and sum reductions: independent accumulators let the compiler use SIMD
+/// registers (a single running f32 sum is a serial dependency chain it may not reorder).
+const LANES: usize = 16;
+
 #[inline(always)]
 fn softmax_row(row: &mut [f32]) {
-    let mut max = f32::NEG_INFINITY;
-    for &v in row.iter() {
-        max = if v > max { v } else { max };
+    let mut lanes = [f32::NEG_INFINITY; LANES];
+    let mut chunks = row.chunks_exact(LANES);
+    for c in &mut chunks {
+        for (m, &v) in lanes.iter_mut().zip(c) {
+            *m = if v > *m { v } else { *m };
+        }
     }
-    let mut sum = 0f32;
+    let mut max = lanes.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    for &v in chunks.remainder() {
+        max = max.max(v);
+    }
     for v in row.iter_mut() {
         *v = exp_nonpositive(*v - max);
-        sum += *v;
     }
+    let mut sums = [0f32; LANES];
+    let mut chunks = row.chunks_exact(LANES);
+    for c in &mut chunks {
+        for (acc, &v) in sums.iter_mut().zip(c) {
+            *acc += v;
+        }
+    }
+    let sum: f32 = sums.iter().sum::<f32>() + chunks.remainder().iter().sum::<f32>();
     let inv = 1.0 / sum;
     for v in row.iter_mut() {
         *v *= inv;
     }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma,avx512f")]
+unsafe fn softmax_row_avx512(row: &mut [f32]) {
+    softmax_row(row)
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -177,6 +200,10 @@ unsafe fn softmax_row_avx2(row: &mut [f32]) {
 fn softmax_in_place(row: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     {
+        if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the feature was just detected.
+            return unsafe { softmax_row_avx512(row) };
+        }
         if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
             // SAFETY: the features were just detected.
             return unsafe { softmax_row_avx2(row) };
