@@ -41,8 +41,24 @@ fn to_candle_dtype(d: safetensors::Dtype) -> anyhow::Result<DType> {
 /// dtype, shape and byte range of one tensor inside the data section.
 type TensorEntry = (DType, Vec<usize>, (usize, usize));
 
+/// The bytes of a safetensors checkpoint: a memory-mapped file, or bytes embedded in the
+/// binary (the bundled model).
+enum Bytes {
+    Mapped(memmap2::Mmap),
+    Static(&'static [u8]),
+}
+
+impl Bytes {
+    fn as_slice(&self) -> &[u8] {
+        match self {
+            Bytes::Mapped(m) => m,
+            Bytes::Static(b) => b,
+        }
+    }
+}
+
 struct MmapSafetensors {
-    mmap: memmap2::Mmap,
+    mmap: Bytes,
     data_start: usize,
     infos: HashMap<String, TensorEntry>,
 }
@@ -98,12 +114,22 @@ impl Checkpoint {
         // copies the bytes out.
         let mmap = unsafe { memmap2::MmapOptions::new().map(&file) }
             .with_context(|| format!("cannot memory-map {}", path.display()))?;
-        let (header_len, meta) = safetensors::SafeTensors::read_metadata(&mmap).map_err(|e| {
-            anyhow::anyhow!(
-                "{} is not a valid safetensors file (truncated or corrupt?): {e}",
-                path.display()
-            )
-        })?;
+        Self::from_safetensors_bytes(path.to_path_buf(), Bytes::Mapped(mmap))
+    }
+
+    /// A checkpoint embedded in the binary; `label` names it in errors.
+    pub fn from_static(label: &str, bytes: &'static [u8]) -> anyhow::Result<Self> {
+        Self::from_safetensors_bytes(PathBuf::from(label), Bytes::Static(bytes))
+    }
+
+    fn from_safetensors_bytes(path: PathBuf, bytes: Bytes) -> anyhow::Result<Self> {
+        let (header_len, meta) = safetensors::SafeTensors::read_metadata(bytes.as_slice())
+            .map_err(|e| {
+                anyhow::anyhow!(
+                    "{} is not a valid safetensors file (truncated or corrupt?): {e}",
+                    path.display()
+                )
+            })?;
         let mut infos = HashMap::new();
         let mut shapes = BTreeMap::new();
         for (name, info) in meta.tensors() {
@@ -114,11 +140,11 @@ impl Checkpoint {
         }
         let metadata = meta.metadata().clone().unwrap_or_default();
         Ok(Self {
-            path: path.to_path_buf(),
+            path,
             shapes,
             metadata,
             source: Source::Safetensors(MmapSafetensors {
-                mmap,
+                mmap: bytes,
                 data_start: 8 + header_len,
                 infos,
             }),
@@ -187,8 +213,11 @@ impl Checkpoint {
                     .get(name)
                     .with_context(|| format!("tensor {name} not in {}", self.path.display()))?;
                 let (start, end) = (st.data_start + lo, st.data_start + hi);
-                let t = Tensor::from_raw_buffer(&st.mmap[start..end], *dtype, shape, dev)?;
-                release_pages(&st.mmap, start, end);
+                let t =
+                    Tensor::from_raw_buffer(&st.mmap.as_slice()[start..end], *dtype, shape, dev)?;
+                if let Bytes::Mapped(m) = &st.mmap {
+                    release_pages(m, start, end);
+                }
                 Ok(t)
             }
             Source::Pth(p) => p

@@ -155,7 +155,18 @@ impl Dept3r {
         opts: &LoadOptions,
         device: &Device,
     ) -> anyhow::Result<Self> {
-        let ckpt = Arc::new(Checkpoint::open(path)?);
+        Self::from_checkpoint(Arc::new(Checkpoint::open(path)?), config, opts, device)
+    }
+
+    /// [`Dept3r::load`] for an opened checkpoint (a file or bytes embedded in the binary).
+    pub fn from_checkpoint(
+        ckpt: Arc<Checkpoint>,
+        config: Option<ModelConfig>,
+        opts: &LoadOptions,
+        device: &Device,
+    ) -> anyhow::Result<Self> {
+        let path = ckpt.path().to_path_buf();
+        let path = path.as_path();
         let mut config = match config {
             Some(c) => c,
             None => match ckpt.stored_config()? {
