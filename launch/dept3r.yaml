@@ -28,4 +28,4 @@
     publish_depth: true
     publish_window: true
     ipc:
-      enable: false        # iceoryx2 outputs: declared, not wired into the node yet
+      enable: false        # also publish the dense outputs over iceoryx2 (dept3r/<node>/...)
