@@ -263,16 +263,7 @@ mod tests {
                     .unwrap()
             };
             let ours = blocked_attention(&q, &k, &v).unwrap();
-            let diff: f32 = (ours - naive)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar()
-                .unwrap();
+            let diff = crate::model::max_abs_diff(&ours, &naive);
             assert!(diff < 1e-5, "{b} {h} {n} {nk} {d}: {diff}");
         }
     }

@@ -192,16 +192,7 @@ mod tests {
             assert!(conv.use_fast_path(&x));
             let ours = conv.forward(&x).unwrap();
             let theirs = conv.fallback.forward(&x).unwrap();
-            let d: f32 = (ours - theirs)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar()
-                .unwrap();
+            let d = crate::model::max_abs_diff(&ours, &theirs);
             assert!(d < 1e-4, "{n} {cin} {cout} {h} {w}: {d}");
         }
     }

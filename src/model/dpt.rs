@@ -573,16 +573,7 @@ mod tests {
             .unwrap()
             .broadcast_add(&b.reshape((1, 3, 1, 1)).unwrap())
             .unwrap();
-        let d: f32 = (ours - theirs)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar()
-            .unwrap();
+        let d = crate::model::max_abs_diff(&ours, &theirs);
         assert!(d < 1e-5, "{d}");
     }
 

@@ -315,16 +315,7 @@ mod tests {
                 .unwrap()
                 .forward(&x)
                 .unwrap();
-            let d: f32 = (fast - dense)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar()
-                .unwrap();
+            let d = crate::model::max_abs_diff(&fast, &dense);
             assert!(d < 1e-5, "{h}x{w} -> {oh}x{ow}: {d}");
         }
     }
@@ -338,16 +329,7 @@ mod tests {
             .forward(&x)
             .unwrap();
         let theirs = x.upsample_bilinear2d(9, 12, true).unwrap();
-        let d: f32 = (ours - theirs)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar()
-            .unwrap();
+        let d = crate::model::max_abs_diff(&ours, &theirs);
         assert!(d < 1e-5, "{d}");
     }
 }
