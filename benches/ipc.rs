@@ -2,7 +2,8 @@
 //! holds the sample, and CPU time per sample on each side, for payloads of 64 KiB to 16 MiB, over
 //! iceoryx2 with the crate's own publisher and WaitSet subscriber (`dept3r::ipc`).
 //!
-//! Run: `cargo bench --bench ipc` (add `-- --count N` to change the samples per size).
+//! Run: `cargo bench --bench ipc` (add `-- --count N` / `--dds-count N` to change the samples
+//! per size, `--no-dds` to skip the DDS half).
 //!
 //! Method: the publisher (this process) writes every float of the payload into the loaned sample
 //! (as the pipeline does), stamps `publish_time_ns` (CLOCK_REALTIME) just before `send`, and
@@ -11,6 +12,9 @@
 //! `now - publish_time_ns`. CPU time is CLOCK_PROCESS_CPUTIME_ID over the measured samples (the
 //! publisher's includes writing the payload). The first samples of each size (segment growth,
 //! page faults) are not measured.
+//!
+//! Then the same payloads over DDS (`ipc_dds`), inside a private network namespace, and the
+//! ratio of the median latencies.
 
 use dept3r::ipc::publisher::ChannelPublisher;
 use dept3r::ipc::{self, DepthHeader, Event, OutputMeta, OutputSubscriber};
@@ -18,6 +22,9 @@ use std::io::{BufRead, BufReader};
 use std::ops::ControlFlow;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
+
+#[path = "ipc_dds/mod.rs"]
+mod dds;
 
 const WARMUP: usize = 10;
 const SIZES: [usize; 6] = [
@@ -37,6 +44,26 @@ fn cpu_ns() -> u64 {
     // SAFETY: a valid clock id and a valid out pointer.
     unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+fn us(ns: u64) -> String {
+    format!("{:.1} µs", ns as f64 / 1e3)
+}
+
+fn fmt_bytes(bytes: usize) -> String {
+    if bytes >= 1 << 20 {
+        format!("{:.1} MiB", bytes as f64 / (1 << 20) as f64)
+    } else {
+        format!("{} KiB", bytes >> 10)
+    }
+}
+
+fn arg_value(args: &[String], name: &str, default: usize) -> usize {
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1))
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(default)
 }
 
 fn percentile(v: &mut [u64], p: f64) -> u64 {
@@ -91,17 +118,16 @@ fn subscriber(service: &str, count: usize) -> anyhow::Result<()> {
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
-    if args.get(1).map(String::as_str) == Some("--sub") {
-        let count = args[3].parse()?;
-        return subscriber(&args[2], count);
+    match args.get(1).map(String::as_str) {
+        Some("--sub") => return subscriber(&args[2], args[3].parse()?),
+        Some("--dds-inner") => return dds::inner(args[2].parse()?),
+        Some("--dds-sub") => return dds::subscriber(args[2].parse()?),
+        _ => {}
     }
-    let count: usize = args
-        .iter()
-        .position(|a| a == "--count")
-        .and_then(|i| args.get(i + 1))
-        .and_then(|c| c.parse().ok())
-        .unwrap_or(100);
+    let count = arg_value(&args, "--count", 100);
+    let dds_count = arg_value(&args, "--dds-count", 30);
     let node = ipc::create_node("dept3r_bench_pub")?;
+    let mut iox_p50 = Vec::new();
     println!("iceoryx2 one-way latency, {count} samples per size at 50 Hz, sibling process");
     println!("| payload | p50 latency | p99 latency | max | publisher CPU/sample (incl. writing) | subscriber CPU/sample |");
     println!("|---|---|---|---|---|---|");
@@ -149,20 +175,34 @@ fn main() -> anyhow::Result<()> {
             .map(|x| x.parse().unwrap_or(0))
             .collect();
         anyhow::ensure!(v.len() == 5 && v[0] > 0, "subscriber reported {out:?}");
-        let us = |ns: u64| format!("{:.1} µs", ns as f64 / 1e3);
         println!(
             "| {} | {} | {} | {} | {} | {} |",
-            if bytes >= 1 << 20 {
-                format!("{:.1} MiB", bytes as f64 / (1 << 20) as f64)
-            } else {
-                format!("{} KiB", bytes >> 10)
-            },
+            fmt_bytes(bytes),
             us(v[1]),
             us(v[2]),
             us(v[3]),
             us(pub_cpu / count as u64),
             us(v[4])
         );
+        iox_p50.push((bytes, v[1]));
+    }
+    if args.iter().any(|a| a == "--no-dds") {
+        return Ok(());
+    }
+    println!();
+    let Some(dds_p50) = dds::run_in_netns(dds_count)? else {
+        return Ok(());
+    };
+    println!();
+    for ((bytes, iox), (_, dds)) in iox_p50.iter().zip(&dds_p50) {
+        match dds {
+            Some(d) => println!(
+                "{}: DDS p50 / iceoryx2 p50 = {:.0}x",
+                fmt_bytes(*bytes),
+                *d as f64 / (*iox).max(1) as f64
+            ),
+            None => println!("{}: nothing arrived over DDS", fmt_bytes(*bytes)),
+        }
     }
     Ok(())
 }

@@ -7,10 +7,145 @@
 //! a single GEMM `[Cout, Cin] x [Cin, H*(W+2)]` accumulated in place. Same maths, full GEMM
 //! speed, and only the padded copy as extra memory.
 //!
-//! The fast path has no backward pass; training (variable weights) and non-CPU devices use
-//! candle's conv2d.
+//! The backward pass uses the same trick: the input gradient is this convolution of the output
+//! gradient with the flipped, transposed kernel, and the kernel gradient is, per tap, one GEMM
+//! `[Cout, H*(W+2)] x [H*(W+2), Cin]` of the output gradient (zero in the spare columns) with
+//! the shifted padded input. candle's own conv2d backward (conv_transpose2d and a
+//! whole-image-kernel conv) ran on scalar dot products and took about half of a training step.
+//! Non-CPU devices and other dtypes use candle's conv2d.
 
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Module, Result, Shape, Tensor};
+
+/// The padded planes of one image: `cin` planes of `(h+2) x (w+2)` plus two spare elements, so
+/// that every tap's run of `h * (w+2)` elements stays in bounds.
+fn pad_planes(img: &[f32], cin: usize, h: usize, wd: usize, padded: &mut [f32]) {
+    let pw = wd + 2;
+    let plane = (h + 2) * pw + 2;
+    for ci in 0..cin {
+        let dst = &mut padded[ci * plane..(ci + 1) * plane];
+        for y in 0..h {
+            let row = &img[(ci * h + y) * wd..(ci * h + y + 1) * wd];
+            dst[(y + 1) * pw + 1..(y + 1) * pw + 1 + wd].copy_from_slice(row);
+        }
+    }
+}
+
+fn f32_contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+    let v = match s {
+        CpuStorage::F32(v) => v,
+        _ => candle_core::bail!("conv3x3: {what} must be f32"),
+    };
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&v[a..b]),
+        None => candle_core::bail!("conv3x3: {what} must be contiguous"),
+    }
+}
+
+/// `[Cout, Cin, 3, 3]` -> `[Cin, Cout, 3, 3]` with the taps reversed: the kernel whose "same"
+/// convolution of the output gradient is the input gradient.
+fn flipped_transposed(w: &Tensor) -> Result<Tensor> {
+    let (cout, cin, _, _) = w.dims4()?;
+    let rev: Vec<u32> = (0..9u32).rev().collect();
+    let rev = Tensor::new(rev.as_slice(), w.device())?;
+    w.detach()
+        .transpose(0, 1)?
+        .contiguous()?
+        .reshape((cin, cout, 9))?
+        .index_select(&rev, 2)?
+        .reshape((cin, cout, 3, 3))
+}
+
+/// The kernel gradient: inputs x `[N, Cin, H, W]` and the output gradient `[N, Cout, H, W]`.
+struct Conv3x3KernelGrad;
+
+impl CustomOp2 for Conv3x3KernelGrad {
+    fn name(&self) -> &'static str {
+        "conv3x3-same-kernel-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        gs: &CpuStorage,
+        gl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_contiguous(xs, xl, "input")?;
+        let g = f32_contiguous(gs, gl, "output gradient")?;
+        let (n, cin, h, wd) = xl.shape().dims4()?;
+        let (gn, cout, gh, gw) = gl.shape().dims4()?;
+        if (gn, gh, gw) != (n, h, wd) {
+            candle_core::bail!(
+                "conv3x3 backward: gradient {:?} does not fit input {:?}",
+                gl.shape(),
+                xl.shape()
+            );
+        }
+        let pw = wd + 2;
+        let plane = (h + 2) * pw + 2;
+        let wide = h * pw;
+        let mut padded = vec![0f32; cin * plane];
+        // The output gradient on the wide grid; the spare columns stay zero so the
+        // throw-away outputs of the forward pass contribute nothing.
+        let mut gwide = vec![0f32; cout * wide];
+        let mut taps = vec![0f32; 9 * cout * cin]; // [9][Cout][Cin]
+        let par = gemm::Parallelism::Rayon(candle_core::utils::get_num_threads());
+        for b in 0..n {
+            pad_planes(
+                &x[b * cin * h * wd..(b + 1) * cin * h * wd],
+                cin,
+                h,
+                wd,
+                &mut padded,
+            );
+            let gb = &g[b * cout * h * wd..(b + 1) * cout * h * wd];
+            for co in 0..cout {
+                for y in 0..h {
+                    gwide[co * wide + y * pw..co * wide + y * pw + wd]
+                        .copy_from_slice(&gb[(co * h + y) * wd..(co * h + y + 1) * wd]);
+                }
+            }
+            for t in 0..9 {
+                let offset = (t / 3) * pw + t % 3;
+                // SAFETY: dst is the [Cout, Cin] block of tap t inside `taps`; lhs is gwide,
+                // cout x wide row-major; rhs element (j, ci) is padded[ci * plane + offset + j]
+                // with offset + j < (h+2) * pw + 2 = plane. All are live Vecs of these sizes.
+                unsafe {
+                    gemm::gemm(
+                        cout,
+                        cin,
+                        wide,
+                        taps.as_mut_ptr().add(t * cout * cin),
+                        1,
+                        cin as isize,
+                        b > 0,
+                        gwide.as_ptr(),
+                        1,
+                        wide as isize,
+                        padded.as_ptr().add(offset),
+                        plane as isize,
+                        1,
+                        1.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        par,
+                    );
+                }
+            }
+        }
+        let mut out = vec![0f32; cout * cin * 9];
+        for co in 0..cout {
+            for ci in 0..cin {
+                for t in 0..9 {
+                    out[(co * cin + ci) * 9 + t] = taps[(t * cout + co) * cin + ci];
+                }
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from((cout, cin, 3, 3))))
+    }
+}
 use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
 
 struct Conv3x3Same;
@@ -27,14 +162,8 @@ impl CustomOp2 for Conv3x3Same {
         ws: &CpuStorage,
         wl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (x, w) = match (xs, ws) {
-            (CpuStorage::F32(x), CpuStorage::F32(w)) => (x, w),
-            _ => candle_core::bail!("conv3x3: f32 only"),
-        };
-        let (x, w) = match (xl.contiguous_offsets(), wl.contiguous_offsets()) {
-            (Some((a, b)), Some((c, d))) => (&x[a..b], &w[c..d]),
-            _ => candle_core::bail!("conv3x3: inputs must be contiguous"),
-        };
+        let x = f32_contiguous(xs, xl, "input")?;
+        let w = f32_contiguous(ws, wl, "kernel")?;
         let (n, cin, h, wd) = xl.shape().dims4()?;
         let (cout, cin_w, kh, kw) = wl.shape().dims4()?;
         if cin_w != cin || kh != 3 || kw != 3 {
@@ -62,14 +191,13 @@ impl CustomOp2 for Conv3x3Same {
         let mut acc = vec![0f32; cout * wide];
         let par = gemm::Parallelism::Rayon(candle_core::utils::get_num_threads());
         for b in 0..n {
-            let img = &x[b * cin * h * wd..(b + 1) * cin * h * wd];
-            for ci in 0..cin {
-                let dst = &mut padded[ci * plane..(ci + 1) * plane];
-                for y in 0..h {
-                    let row = &img[(ci * h + y) * wd..(ci * h + y + 1) * wd];
-                    dst[(y + 1) * pw + 1..(y + 1) * pw + 1 + wd].copy_from_slice(row);
-                }
-            }
+            pad_planes(
+                &x[b * cin * h * wd..(b + 1) * cin * h * wd],
+                cin,
+                h,
+                wd,
+                &mut padded,
+            );
             for t in 0..9 {
                 let (ky, kx) = (t / 3, t % 3);
                 let offset = ky * pw + kx;
@@ -110,9 +238,26 @@ impl CustomOp2 for Conv3x3Same {
         }
         Ok((CpuStorage::F32(out), Shape::from((n, cout, h, wd))))
     }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        let grad_x = grad.apply_op2_no_bwd(&flipped_transposed(w)?, &Conv3x3Same)?;
+        let grad_w = x
+            .detach()
+            .contiguous()?
+            .apply_op2_no_bwd(&grad, &Conv3x3KernelGrad)?;
+        Ok((Some(grad_x), Some(grad_w)))
+    }
 }
 
-/// Conv2d(k=3, stride 1, padding 1) with the shifted-GEMM fast path for CPU inference.
+/// Conv2d(k=3, stride 1, padding 1) with the shifted-GEMM fast path on the CPU (inference and
+/// training).
 #[derive(Clone, Debug)]
 pub struct Conv3x3 {
     weight: Tensor,
@@ -148,11 +293,7 @@ impl Conv3x3 {
     }
 
     fn use_fast_path(&self, x: &Tensor) -> bool {
-        x.device().is_cpu()
-            && x.dtype() == DType::F32
-            && self.weight.dtype() == DType::F32
-            && !self.weight.is_variable()
-            && !x.track_op()
+        x.device().is_cpu() && x.dtype() == DType::F32 && self.weight.dtype() == DType::F32
     }
 }
 
@@ -161,9 +302,13 @@ impl Module for Conv3x3 {
         if !self.use_fast_path(x) {
             return self.fallback.forward(x);
         }
-        let y = x
-            .contiguous()?
-            .apply_op2_no_bwd(&self.weight.contiguous()?, &Conv3x3Same)?;
+        let x = x.contiguous()?;
+        let w = self.weight.contiguous()?;
+        let y = if x.track_op() || w.track_op() {
+            x.apply_op2(&w, Conv3x3Same)?
+        } else {
+            x.apply_op2_no_bwd(&w, &Conv3x3Same)?
+        };
         match &self.bias {
             Some(b) => y.broadcast_add(&b.reshape((1, b.dim(0)?, 1, 1))?),
             None => Ok(y),
@@ -194,6 +339,36 @@ mod tests {
             let theirs = conv.fallback.forward(&x).unwrap();
             let d = crate::model::max_abs_diff(&ours, &theirs);
             assert!(d < 1e-4, "{n} {cin} {cout} {h} {w}: {d}");
+        }
+    }
+
+    #[test]
+    fn gradients_match_candle_conv2d() {
+        use candle_core::Var;
+        let dev = Device::Cpu;
+        for (n, cin, cout, h, w) in [(2, 3, 5, 7, 9), (1, 4, 6, 5, 1), (3, 8, 4, 6, 11)] {
+            let x = Var::randn(0f32, 1.0, (n, cin, h, w), &dev).unwrap();
+            let k = Var::randn(0f32, 1.0, (cout, cin, 3, 3), &dev).unwrap();
+            let b = Var::randn(0f32, 1.0, cout, &dev).unwrap();
+            // A fixed random weighting of the outputs, so every output element matters.
+            let r = Tensor::randn(0f32, 1.0, (n, cout, h, w), &dev).unwrap();
+            let conv = Conv3x3::from_tensors(k.as_tensor().clone(), Some(b.as_tensor().clone()));
+            assert!(conv.use_fast_path(&x));
+            let grads = |y: Tensor| {
+                let g = (y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+                [x.as_tensor(), k.as_tensor(), b.as_tensor()]
+                    .map(|t| g.get(t).expect("gradient").clone())
+            };
+            let ours = grads(conv.forward(x.as_tensor()).unwrap());
+            let theirs = grads(conv.fallback.forward(x.as_tensor()).unwrap());
+            for (name, (a, b)) in ["input", "kernel", "bias"]
+                .iter()
+                .zip(ours.iter().zip(&theirs))
+            {
+                assert_eq!(a.dims(), b.dims(), "{name}");
+                let d = crate::model::max_abs_diff(a, b);
+                assert!(d < 1e-3, "{name} {n} {cin} {cout} {h} {w}: {d}");
+            }
         }
     }
 }

@@ -116,12 +116,13 @@ impl PatchTransposeConv {
 }
 
 /// Conv2d(k3, s2, p1). candle 0.11's backward of a strided conv mis-sizes the gradient when
-/// the input side is odd, so the differentiable path runs the conv at stride 1 and keeps every
-/// second row and column (the same values; 4x the work, on the training path only).
+/// the input side is odd, so the differentiable path runs the 3x3 conv at stride 1 (the
+/// shifted-GEMM conv, which has a fast backward) and keeps every second row and column: the
+/// same values for 4x the work of a small layer, on the training path only.
 #[derive(Clone, Debug)]
 struct DownConv {
     conv: Conv2d,
-    stride1: Conv2d,
+    stride1: Conv3x3,
     differentiable: bool,
 }
 
@@ -129,14 +130,7 @@ impl DownConv {
     fn new(vb: VarBuilder, c: usize) -> Result<Self> {
         let conv = conv2d(vb, c, c, 3, 2, 1, true)?;
         let differentiable = conv.weight().is_variable();
-        let stride1 = Conv2d::new(
-            conv.weight().clone(),
-            conv.bias().cloned(),
-            Conv2dConfig {
-                padding: 1,
-                ..Default::default()
-            },
-        );
+        let stride1 = Conv3x3::from_tensors(conv.weight().clone(), conv.bias().cloned());
         Ok(Self {
             conv,
             stride1,
@@ -145,7 +139,7 @@ impl DownConv {
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if !self.differentiable {
+        if !self.differentiable && !x.track_op() {
             return self.conv.forward(x);
         }
         let y = self.stride1.forward(x)?;

@@ -62,7 +62,23 @@ pub fn input_size(
     Ok((resized_h, crop_h))
 }
 
-/// Resizes (bilinear) and centre-crops `frame`, adjusting the intrinsics `k`.
+/// Antialiased bilinear (triangle-filter) resize of packed RGB8. fast_image_resize's SIMD
+/// convolution: the image crate's generic Triangle filter took 8 ms for 640x480 to 70 wide,
+/// most of the node's per-window overhead.
+fn resize_rgb8(src: &[u8], from: (u32, u32), to: (u32, u32)) -> anyhow::Result<Vec<u8>> {
+    use fast_image_resize as fr;
+    let src = fr::images::ImageRef::new(from.0, from.1, src, fr::PixelType::U8x3)
+        .with_context(|| format!("{}x{} RGB8 source image", from.0, from.1))?;
+    let mut dst = fr::images::Image::new(to.0, to.1, fr::PixelType::U8x3);
+    let options =
+        fr::ResizeOptions::new().resize_alg(fr::ResizeAlg::Convolution(fr::FilterType::Bilinear));
+    fr::Resizer::new()
+        .resize(&src, &mut dst, &options)
+        .with_context(|| format!("resizing {}x{} to {}x{}", from.0, from.1, to.0, to.1))?;
+    Ok(dst.into_vec())
+}
+
+/// Resizes (antialiased bilinear) and centre-crops `frame`, adjusting the intrinsics `k`.
 pub fn preprocess(
     frame: &RgbFrame,
     k: &[[f64; 3]; 3],
@@ -70,28 +86,28 @@ pub fn preprocess(
     max_height: usize,
 ) -> anyhow::Result<Preprocessed> {
     let (resized_h, crop_h) = input_size(frame.width, frame.height, model_width, max_height)?;
-    let src = ::image::RgbImage::from_raw(frame.width, frame.height, frame.data.clone())
-        .with_context(|| {
-            format!(
-                "RGB buffer of {} bytes does not hold {}x{} pixels",
-                frame.data.len(),
-                frame.width,
-                frame.height
-            )
-        })?;
-    let resized = if src.width() as usize == model_width && src.height() as usize == resized_h {
-        src
+    let needed = frame.width as usize * frame.height as usize * 3;
+    if frame.data.len() < needed {
+        bail!(
+            "RGB buffer of {} bytes does not hold {}x{} pixels ({needed} bytes)",
+            frame.data.len(),
+            frame.width,
+            frame.height
+        );
+    }
+    let src = &frame.data[..needed];
+    let resized = if frame.width as usize == model_width && frame.height as usize == resized_h {
+        std::borrow::Cow::Borrowed(src)
     } else {
-        ::image::imageops::resize(
-            &src,
-            model_width as u32,
-            resized_h as u32,
-            ::image::imageops::FilterType::Triangle,
-        )
+        std::borrow::Cow::Owned(resize_rgb8(
+            src,
+            (frame.width, frame.height),
+            (model_width as u32, resized_h as u32),
+        )?)
     };
     let top = (resized_h - crop_h) / 2;
     let row = model_width * 3;
-    let rgb = resized.as_raw()[top * row..(top + crop_h) * row].to_vec();
+    let rgb = resized[top * row..(top + crop_h) * row].to_vec();
     let plane = crop_h * model_width;
     let mut chw = vec![0f32; 3 * plane];
     for (i, px) in rgb.chunks_exact(3).enumerate() {
@@ -176,5 +192,47 @@ mod tests {
         assert!((p.chw[5] - 5.0 / 255.0).abs() < 1e-7);
         assert!((p.chw[2 * 784] - 7.0 / 255.0).abs() < 1e-7);
         assert_eq!(p.k, k(10.0, 13.5, 13.5));
+    }
+
+    #[test]
+    fn downscale_is_antialiased_and_keeps_a_ramp_in_place() {
+        // Red is a horizontal ramp 0..=213 over 640 columns; a symmetric filter maps it to the
+        // ramp's value at each output pixel's centre (interior columns, away from the clamped
+        // borders), and a constant channel stays constant.
+        let (w, h) = (640u32, 480u32);
+        let mut data = Vec::with_capacity((w * h * 3) as usize);
+        for _y in 0..h {
+            for x in 0..w {
+                data.extend_from_slice(&[(x / 3) as u8, 200, 7]);
+            }
+        }
+        let f = RgbFrame {
+            width: w,
+            height: h,
+            data,
+        };
+        let p = preprocess(&f, &k(500.0, 319.5, 239.5), 70, 518).unwrap();
+        assert_eq!((p.width, p.height), (70, 42));
+        for y in 0..p.height {
+            for x in 2..p.width - 2 {
+                let px = &p.rgb[(y * p.width + x) * 3..][..3];
+                let centre = (x as f64 + 0.5) * 640.0 / 70.0 - 0.5;
+                let ramp = centre / 3.0 - 1.0 / 3.0; // mean of floor(x/3) around the centre
+                assert!(
+                    (px[0] as f64 - ramp).abs() <= 1.0,
+                    "{x},{y}: {} vs {ramp}",
+                    px[0]
+                );
+                assert_eq!(&px[1..], &[200, 7], "{x},{y}");
+            }
+        }
+    }
+
+    #[test]
+    fn short_buffer_is_an_error_not_a_panic() {
+        let mut f = frame(64, 48);
+        f.data.truncate(100);
+        let e = preprocess(&f, &k(50.0, 31.5, 23.5), 28, 518).unwrap_err();
+        assert!(e.to_string().contains("100 bytes"), "{e}");
     }
 }
