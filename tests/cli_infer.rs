@@ -118,3 +118,49 @@ fn infer_reports_bad_input_without_panicking() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("--config"), "{err}");
 }
+
+#[test]
+fn infer_with_half_precision_matmuls() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out.safetensors");
+    let run = |precision: &str| {
+        dept3r()
+            .args([
+                "infer",
+                "--config",
+                "tiny",
+                "--precision",
+                precision,
+                "--weights",
+            ])
+            .arg(fixture("weights.safetensors"))
+            .arg("--input")
+            .arg(fixture("input.safetensors"))
+            .arg("--output")
+            .arg(&out)
+            .output()
+            .unwrap()
+    };
+    assert!(run("f16").status.success());
+    let ours = candle_core::safetensors::load(&out, &Device::Cpu).unwrap();
+    let golden =
+        candle_core::safetensors::load(fixture("output.safetensors"), &Device::Cpu).unwrap();
+    let d: f32 = (&ours["depth"] - &golden["depth"])
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar()
+        .unwrap();
+    assert!(
+        d > 0.0 && d < 1e-2,
+        "f16 depth differs from f32 PyTorch by {d}"
+    );
+    let bad = run("x16");
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("x16") && err.contains("bf16"), "{err}");
+}

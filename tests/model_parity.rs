@@ -179,3 +179,59 @@ fn tiny_a_from_pytorch_pt_file() {
         compare(&model, &out, "pt");
     }
 }
+
+/// Upstream's autocast precision (bf16/f16 products in the transformer blocks, everything else
+/// f32) stays close to the f32 reference, and really changes the products.
+#[test]
+fn tiny_a_low_precision_matmuls_stay_close() {
+    use dept3r::model::MatmulPrecision;
+    let golden = load_all("output.safetensors");
+    let rel = |ours: &Tensor, name: &str| {
+        let r = &golden[name];
+        let scale: f32 = r
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar()
+            .unwrap();
+        max_abs_diff(ours, r) / scale.max(1e-6)
+    };
+    for (p, tol) in [
+        (MatmulPrecision::Bf16, 2e-2f32),
+        (MatmulPrecision::F16, 3e-3),
+    ] {
+        let mut model = Dept3r::load(
+            &fixture("weights.safetensors"),
+            Some(ModelConfig::tiny()),
+            &LoadOptions::default(),
+            &Device::Cpu,
+        )
+        .unwrap();
+        model.set_matmul_precision(p).unwrap();
+        assert_eq!(model.matmul_precision(), p);
+        let out = run(&model);
+        let checks = [
+            ("pose_enc", out.pose_enc.clone()),
+            ("depth", out.depth.clone()),
+            ("world_points", out.world_points.clone()),
+            (
+                "aggregated_tokens_list.1",
+                out.aggregated_tokens[1].clone().unwrap(),
+            ),
+        ];
+        let mut worst = 0f32;
+        for (name, t) in &checks {
+            let e = rel(t, name);
+            eprintln!("[{p}] {name}: relative max error {e:.2e}");
+            assert!(e < tol, "[{p}] {name}: relative max error {e} > {tol}");
+            worst = worst.max(e);
+        }
+        assert!(
+            worst > 1e-6,
+            "[{p}] outputs equal f32's: the precision was not applied"
+        );
+    }
+}

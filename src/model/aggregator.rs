@@ -12,7 +12,7 @@ use candle_nn::VarBuilder;
 use super::config::ModelConfig;
 use super::dino::DinoVit;
 use super::embeddings::{IntrinsicEmbed, QueryEmbed};
-use super::layers::{Block, BlockSpec};
+use super::layers::{Block, BlockSpec, MatmulPrecision};
 use super::rope::{frame_positions, RopeTables};
 
 /// ImageNet statistics (upstream's non-persistent `_resnet_mean` / `_resnet_std` buffers: in no
@@ -99,6 +99,14 @@ impl Aggregator {
 
     /// `images` [B, S, 3, H, W] in [0, 1]; `intrinsics` [B, S, 3, 3] of the same images;
     /// `keep[i]` says whether level i is returned.
+    pub fn set_matmul_precision(&mut self, p: MatmulPrecision) -> Result<()> {
+        self.patch_embed.set_matmul_precision(p)?;
+        self.frame_blocks
+            .iter_mut()
+            .chain(self.global_blocks.iter_mut())
+            .try_for_each(|b| b.set_matmul_precision(p))
+    }
+
     pub fn forward(
         &self,
         images: &Tensor,

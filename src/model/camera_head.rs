@@ -11,7 +11,7 @@ use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{Linear, VarBuilder};
 
 use super::config::ModelConfig;
-use super::layers::{linear, Block, BlockSpec, LayerNorm, Mlp};
+use super::layers::{linear, Block, BlockSpec, LayerNorm, MatmulPrecision, Mlp};
 
 #[derive(Clone, Debug)]
 pub struct CameraHead {
@@ -61,6 +61,13 @@ impl CameraHead {
     }
 
     /// `last_level` [B, S, P, 2E] -> the activated pose encoding of each iteration, [B, S, 9].
+    /// The trunk's blocks; the pose branch and the modulation stay f32 (they are the head).
+    pub fn set_matmul_precision(&mut self, p: MatmulPrecision) -> Result<()> {
+        self.trunk
+            .iter_mut()
+            .try_for_each(|b| b.set_matmul_precision(p))
+    }
+
     pub fn forward(&self, last_level: &Tensor) -> Result<Vec<Tensor>> {
         let (b, s, _p, _c) = last_level.dims4()?;
         let tokens = self

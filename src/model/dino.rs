@@ -9,7 +9,7 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::config::ModelConfig;
-use super::layers::{Block, BlockSpec, LayerNorm};
+use super::layers::{Block, BlockSpec, LayerNorm, MatmulPrecision};
 use super::resize::Resize2d;
 
 #[derive(Clone, Debug)]
@@ -103,6 +103,12 @@ impl DinoVit {
     }
 
     /// `images` [N, 3, H, W] (ImageNet-normalised) -> normalised patch tokens [N, Np, E].
+    pub fn set_matmul_precision(&mut self, p: MatmulPrecision) -> Result<()> {
+        self.blocks
+            .iter_mut()
+            .try_for_each(|b| b.set_matmul_precision(p))
+    }
+
     pub fn forward(&self, images: &Tensor) -> Result<Tensor> {
         let (n, _, h, w) = images.dims4()?;
         let (hp, wp) = (h / self.patch, w / self.patch);

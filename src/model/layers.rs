@@ -105,20 +105,122 @@ pub fn softmax_last_dim(x: &Tensor, differentiable: bool) -> Result<Tensor> {
     }
 }
 
+/// The precision of the transformer blocks' matrix products (qkv, attention, projection, MLP),
+/// as upstream runs them under `torch.autocast`: the residual stream, LayerNorms, RoPE, softmax
+/// and the heads stay f32. `F32` everywhere is the CPU default (candle's CPU bf16/f16 matmuls are
+/// slower than its f32 ones); bf16 is the GPU default.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum MatmulPrecision {
+    #[default]
+    F32,
+    Bf16,
+    F16,
+}
+
+impl MatmulPrecision {
+    pub fn dtype(self) -> DType {
+        match self {
+            Self::F32 => DType::F32,
+            Self::Bf16 => DType::BF16,
+            Self::F16 => DType::F16,
+        }
+    }
+
+    /// The default for a device: bf16 on CUDA (upstream's autocast), f32 elsewhere.
+    pub fn default_for(device: &candle_core::Device) -> Self {
+        if device.is_cuda() {
+            Self::Bf16
+        } else {
+            Self::F32
+        }
+    }
+}
+
+impl std::str::FromStr for MatmulPrecision {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "f32" | "fp32" => Ok(Self::F32),
+            "bf16" => Ok(Self::Bf16),
+            "f16" | "fp16" => Ok(Self::F16),
+            other => Err(format!(
+                "unknown matmul precision {other:?} (f32, bf16 or f16)"
+            )),
+        }
+    }
+}
+
+impl std::fmt::Display for MatmulPrecision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::F32 => "f32",
+            Self::Bf16 => "bf16",
+            Self::F16 => "f16",
+        })
+    }
+}
+
+/// A linear layer whose product may run in a lower precision than its input: the input is cast
+/// to the weights' dtype and the result back to the input's.
+#[derive(Clone, Debug)]
+pub struct CastLinear {
+    inner: Linear,
+}
+
+impl CastLinear {
+    pub fn new(inner: Linear) -> Self {
+        Self { inner }
+    }
+
+    pub fn weight(&self) -> &Tensor {
+        self.inner.weight()
+    }
+
+    /// Re-stores the weights in `dtype` (inference only: the copies are not training variables).
+    pub fn set_dtype(&mut self, dtype: DType) -> Result<()> {
+        let w = self.inner.weight();
+        if w.is_variable() {
+            candle_core::bail!("a matmul precision other than f32 is for inference, not training");
+        }
+        if w.dtype() == dtype {
+            return Ok(());
+        }
+        let b = self.inner.bias().map(|b| b.to_dtype(dtype)).transpose()?;
+        self.inner = Linear::new(w.to_dtype(dtype)?, b);
+        Ok(())
+    }
+}
+
+impl Module for CastLinear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dtype = self.inner.weight().dtype();
+        if x.dtype() == dtype {
+            return self.inner.forward(x);
+        }
+        self.inner.forward(&x.to_dtype(dtype)?)?.to_dtype(x.dtype())
+    }
+}
+
 /// fc1 -> exact (erf) GELU -> fc2. (candle's `gelu()` is the tanh approximation, which moves
 /// VGGT's outputs by ~1e-3.)
 #[derive(Clone, Debug)]
 pub struct Mlp {
-    fc1: Linear,
-    fc2: Linear,
+    fc1: CastLinear,
+    fc2: CastLinear,
 }
 
 impl Mlp {
     pub fn new(vb: VarBuilder, dim: usize, hidden: usize, out: usize) -> Result<Self> {
         Ok(Self {
-            fc1: linear(vb.pp("fc1"), dim, hidden, true)?,
-            fc2: linear(vb.pp("fc2"), hidden, out, true)?,
+            fc1: CastLinear::new(linear(vb.pp("fc1"), dim, hidden, true)?),
+            fc2: CastLinear::new(linear(vb.pp("fc2"), hidden, out, true)?),
         })
+    }
+
+    pub fn set_matmul_precision(&mut self, p: MatmulPrecision) -> Result<()> {
+        self.fc1.set_dtype(p.dtype())?;
+        self.fc2.set_dtype(p.dtype())
     }
 }
 
@@ -133,13 +235,15 @@ impl Module for Mlp {
 /// then 2D RoPE; the ViT and the camera trunk use neither.
 #[derive(Clone, Debug)]
 pub struct Attention {
-    qkv: Linear,
-    proj: Linear,
+    qkv: CastLinear,
+    proj: CastLinear,
     num_heads: usize,
     head_dim: usize,
     q_norm: Option<LayerNorm>,
     k_norm: Option<LayerNorm>,
     differentiable: bool,
+    /// dtype of q, k, v inside the attention products.
+    attention_dtype: DType,
 }
 
 impl Attention {
@@ -159,14 +263,22 @@ impl Attention {
             (None, None)
         };
         Ok(Self {
-            qkv,
-            proj: linear(vb.pp("proj"), dim, dim, true)?,
+            qkv: CastLinear::new(qkv),
+            proj: CastLinear::new(linear(vb.pp("proj"), dim, dim, true)?),
             num_heads,
             head_dim,
             q_norm,
             k_norm,
             differentiable,
+            attention_dtype: DType::F32,
         })
+    }
+
+    pub fn set_matmul_precision(&mut self, p: MatmulPrecision) -> Result<()> {
+        self.qkv.set_dtype(p.dtype())?;
+        self.proj.set_dtype(p.dtype())?;
+        self.attention_dtype = p.dtype();
+        Ok(())
     }
 
     /// `x`: [B, N, C]; `rope`: per-token tables for the N tokens (same for every batch item).
@@ -188,7 +300,13 @@ impl Attention {
             q = rope.apply(&q, self.differentiable)?;
             k = rope.apply(&k, self.differentiable)?;
         }
-        let out = scaled_dot_product_attention(&q, &k, &v, self.differentiable)?; // [B, heads, N, hd]
+        let out = if self.attention_dtype == q.dtype() {
+            scaled_dot_product_attention(&q, &k, &v, self.differentiable)?
+        } else {
+            let lowp = |t: &Tensor| t.to_dtype(self.attention_dtype);
+            scaled_dot_product_attention(&lowp(&q)?, &lowp(&k)?, &lowp(&v)?, false)?
+                .to_dtype(q.dtype())?
+        }; // [B, heads, N, hd]
         let out = out.transpose(1, 2)?.reshape((b, n, c))?;
         self.proj.forward(&out)
     }
@@ -210,10 +328,19 @@ pub fn scaled_dot_product_attention(
     let nk = k.dim(2)?;
     let scale = 1.0 / (hd as f64).sqrt();
     let kt = k.t()?;
+    // Low-precision products keep the softmax in f32 (as fused attention kernels do).
+    let softmax = |scores: &Tensor| -> Result<Tensor> {
+        if scores.dtype() == DType::F32 {
+            softmax_last_dim(scores, differentiable)
+        } else {
+            softmax_last_dim(&scores.to_dtype(DType::F32)?, differentiable)?
+                .to_dtype(scores.dtype())
+        }
+    };
     let rows_per_chunk = (MAX_SCORE_ELEMS / (b * h * nk).max(1)).max(1);
     if rows_per_chunk >= n {
         let scores = (q.matmul(&kt)? * scale)?;
-        return softmax_last_dim(&scores, differentiable)?.matmul(v);
+        return softmax(&scores)?.matmul(v);
     }
     let mut chunks = Vec::with_capacity(n.div_ceil(rows_per_chunk));
     let mut start = 0;
@@ -221,7 +348,7 @@ pub fn scaled_dot_product_attention(
         let len = rows_per_chunk.min(n - start);
         let qc = q.narrow(2, start, len)?;
         let scores = (qc.matmul(&kt)? * scale)?;
-        chunks.push(softmax_last_dim(&scores, differentiable)?.matmul(v)?);
+        chunks.push(softmax(&scores)?.matmul(v)?);
         start += len;
     }
     let _ = (hd, b, h);
@@ -280,6 +407,11 @@ impl Block {
             mlp: Mlp::new(vb.pp("mlp"), spec.dim, hidden, spec.dim)?,
             ls2: LayerScale::new(vb.pp("ls2"), spec.dim)?,
         })
+    }
+
+    pub fn set_matmul_precision(&mut self, p: MatmulPrecision) -> Result<()> {
+        self.attn.set_matmul_precision(p)?;
+        self.mlp.set_matmul_precision(p)
     }
 
     pub fn forward(&self, x: &Tensor, rope: Option<&RopeTables>) -> Result<Tensor> {

@@ -37,6 +37,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 
 pub use config::ModelConfig;
+pub use layers::MatmulPrecision;
 pub use loading::{save_checkpoint, Checkpoint};
 
 use aggregator::Aggregator;
@@ -105,6 +106,7 @@ pub struct Dept3r {
     depth_head: DptHead,
     motion_head: Option<DptHead>,
     device: Device,
+    matmul_precision: MatmulPrecision,
 }
 
 /// Whether a checkpoint tensor belongs to one of the DePT3R additions.
@@ -141,6 +143,7 @@ impl Dept3r {
             depth_head,
             motion_head,
             device,
+            matmul_precision: MatmulPrecision::F32,
         })
     }
 
@@ -233,6 +236,20 @@ impl Dept3r {
 
     pub fn config(&self) -> &ModelConfig {
         &self.config
+    }
+
+    /// Runs the transformer blocks' matrix products (ViT, aggregator, camera trunk) in `p`,
+    /// keeping the residual stream, the norms and the heads in f32 (upstream's autocast). The
+    /// weights of those products are re-stored in `p`, so this is for inference models only.
+    pub fn set_matmul_precision(&mut self, p: MatmulPrecision) -> anyhow::Result<()> {
+        self.aggregator.set_matmul_precision(p)?;
+        self.camera_head.set_matmul_precision(p)?;
+        self.matmul_precision = p;
+        Ok(())
+    }
+
+    pub fn matmul_precision(&self) -> MatmulPrecision {
+        self.matmul_precision
     }
 
     pub fn device(&self) -> &Device {

@@ -37,6 +37,11 @@ pub struct Args {
     runs: usize,
     #[arg(long, default_value = "cpu")]
     device: String,
+    /// Precision of the transformer blocks' matrix products: f32, bf16 or f16 (upstream's
+    /// autocast; norms, softmax and heads stay f32). Default: bf16 on CUDA, f32 on the CPU
+    /// (candle's CPU bf16/f16 matmuls are slower than f32).
+    #[arg(long)]
+    precision: Option<dept3r::model::MatmulPrecision>,
     /// Print one JSON object instead of text.
     #[arg(long)]
     json: bool,
@@ -61,10 +66,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let device: Device = device_from_name(&args.device)?;
     let config = ModelConfig::from_name_or_path(&args.config)?;
     let t0 = Instant::now();
-    let model = match &args.weights {
+    let mut model = match &args.weights {
         Some(w) => Dept3r::load(w, Some(config.clone()), &LoadOptions::default(), &device)?,
         None => Dept3r::random(&config, &device)?,
     };
+    let precision = args
+        .precision
+        .unwrap_or_else(|| dept3r::model::MatmulPrecision::default_for(&device));
+    model.set_matmul_precision(precision)?;
     let build_s = t0.elapsed().as_secs_f64();
     let images = match &args.input {
         Some(p) => candle_core::safetensors::load(p, &device)
@@ -103,11 +112,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "{}",
             serde_json::json!({"config": args.config, "input": dims, "median_s": median,
                 "runs_s": times, "build_s": build_s, "peak_rss_mib": peak, "rss_mib": now,
-                "threads": threads})
+                "threads": threads, "precision": precision.to_string()})
         );
     } else {
         println!(
-            "{} on {:?}: median {:.4} s over {} run(s) {:?}; model build {:.1} s; peak RSS {:.0} MiB (now {:.0} MiB); threads {}",
+            "{} on {:?}: median {:.4} s over {} run(s) {:?}; model build {:.1} s; peak RSS {:.0} MiB (now {:.0} MiB); threads {}; block matmuls {}",
             args.config,
             dims,
             median,
@@ -116,7 +125,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             build_s,
             peak,
             now,
-            threads
+            threads,
+            precision
         );
     }
     Ok(())

@@ -43,6 +43,11 @@ pub struct Args {
     /// cpu, cuda or cuda:N.
     #[arg(long, default_value = "cpu")]
     device: String,
+    /// Precision of the transformer blocks' matrix products: f32, bf16 or f16 (upstream's
+    /// autocast; norms, softmax and heads stay f32). Default: bf16 on CUDA, f32 on the CPU
+    /// (candle's CPU bf16/f16 matmuls are slower than f32).
+    #[arg(long)]
+    precision: Option<dept3r::model::MatmulPrecision>,
     /// For a VGGT checkpoint with a DePT3R config: initialise the additions (motion head
     /// copied from the point head) instead of running reconstruction only.
     #[arg(long)]
@@ -115,7 +120,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .map(ModelConfig::from_name_or_path)
         .transpose()?;
     let t0 = Instant::now();
-    let model = Dept3r::load(
+    let mut model = Dept3r::load(
         &args.weights,
         config,
         &LoadOptions {
@@ -124,8 +129,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         },
         &device,
     )?;
+    let precision = args
+        .precision
+        .unwrap_or_else(|| dept3r::model::MatmulPrecision::default_for(&device));
+    model.set_matmul_precision(precision)?;
     tracing::info!(
-        "model loaded from {} in {:.2?}",
+        "model loaded from {} in {:.2?} (block matmuls in {precision})",
         args.weights.display(),
         t0.elapsed()
     );
