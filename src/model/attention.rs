@@ -64,6 +64,7 @@ impl CustomOp3 for BlockedAttention {
             let kh = &k[bh * nk * d..(bh + 1) * nk * d];
             let vh = &v[bh * nk * dv..(bh + 1) * nk * dv];
             let mut scores = vec![0f32; QUERY_BLOCK * nk];
+            let mut inv_sums = [0f32; QUERY_BLOCK];
             for blk in 0..blocks_per_head {
                 let r0 = blk * QUERY_BLOCK;
                 let rows = QUERY_BLOCK.min(n - r0);
@@ -92,8 +93,8 @@ impl CustomOp3 for BlockedAttention {
                         gemm::Parallelism::None,
                     );
                 }
-                for row in scores[..rows * nk].chunks_mut(nk) {
-                    softmax_in_place(row);
+                for (row, inv) in scores[..rows * nk].chunks_mut(nk).zip(&mut inv_sums) {
+                    *inv = softmax_in_place(row);
                 }
                 let dst = &mut head[r0 * dv..(r0 + rows) * dv];
                 // SAFETY: as above.
@@ -119,6 +120,11 @@ impl CustomOp3 for BlockedAttention {
                         false,
                         gemm::Parallelism::None,
                     );
+                }
+                for (out_row, inv) in dst.chunks_mut(dv).zip(&inv_sums) {
+                    for v in out_row {
+                        *v *= inv;
+                    }
                 }
             }
         });
@@ -154,8 +160,11 @@ fn exp_nonpositive(x: f32) -> f32 {
 /// registers (a single running f32 sum is a serial dependency chain it may not reorder).
 const LANES: usize = 16;
 
+/// Replaces `row` by `exp(row - max(row))` and returns `1 / sum`: the normalisation is left to
+/// the caller, who applies it to the `d`-wide output row instead of the `N`-wide score row
+/// (one pass over the scores fewer). The exponentials and their sum share one pass.
 #[inline(always)]
-fn softmax_row(row: &mut [f32]) {
+fn softmax_row(row: &mut [f32]) -> f32 {
     let mut lanes = [f32::NEG_INFINITY; LANES];
     let mut chunks = row.chunks_exact(LANES);
     for c in &mut chunks {
@@ -167,37 +176,37 @@ fn softmax_row(row: &mut [f32]) {
     for &v in chunks.remainder() {
         max = max.max(v);
     }
-    for v in row.iter_mut() {
-        *v = exp_nonpositive(*v - max);
-    }
     let mut sums = [0f32; LANES];
-    let mut chunks = row.chunks_exact(LANES);
+    let mut chunks = row.chunks_exact_mut(LANES);
     for c in &mut chunks {
-        for (acc, &v) in sums.iter_mut().zip(c) {
-            *acc += v;
+        for (acc, v) in sums.iter_mut().zip(c.iter_mut()) {
+            *v = exp_nonpositive(*v - max);
+            *acc += *v;
         }
     }
-    let sum: f32 = sums.iter().sum::<f32>() + chunks.remainder().iter().sum::<f32>();
-    let inv = 1.0 / sum;
-    for v in row.iter_mut() {
-        *v *= inv;
+    let mut sum: f32 = sums.iter().sum();
+    for v in chunks.into_remainder() {
+        *v = exp_nonpositive(*v - max);
+        sum += *v;
     }
+    1.0 / sum
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma,avx512f")]
-unsafe fn softmax_row_avx512(row: &mut [f32]) {
+unsafe fn softmax_row_avx512(row: &mut [f32]) -> f32 {
     softmax_row(row)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn softmax_row_avx2(row: &mut [f32]) {
+unsafe fn softmax_row_avx2(row: &mut [f32]) -> f32 {
     softmax_row(row)
 }
 
-/// Row softmax, with an AVX2 build of the same code where the CPU has it.
-fn softmax_in_place(row: &mut [f32]) {
+/// Unnormalised row softmax (see [`softmax_row`]), with AVX-512 and AVX2 builds of the same
+/// code where the CPU has them.
+fn softmax_in_place(row: &mut [f32]) -> f32 {
     #[cfg(target_arch = "x86_64")]
     {
         if std::is_x86_feature_detected!("avx512f") {
