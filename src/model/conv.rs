@@ -256,6 +256,91 @@ impl CustomOp2 for Conv3x3Same {
     }
 }
 
+/// `x + b` for `x` [N, C, H, W] and a per-channel bias `b` [C].
+struct ChannelBias;
+
+impl CustomOp2 for ChannelBias {
+    fn name(&self) -> &'static str {
+        "channel-bias-add"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        bs: &CpuStorage,
+        bl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_contiguous(xs, xl, "input")?;
+        let b = f32_contiguous(bs, bl, "bias")?;
+        let (_, c, h, w) = xl.shape().dims4()?;
+        if b.len() != c {
+            candle_core::bail!(
+                "channel bias of {} values for input {:?}",
+                b.len(),
+                xl.shape()
+            );
+        }
+        let mut out = x.to_vec();
+        for (i, plane) in out.chunks_mut((h * w).max(1)).enumerate() {
+            let v = b[i % c];
+            plane.iter_mut().for_each(|p| *p += v);
+        }
+        Ok((CpuStorage::F32(out), xl.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _x: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        let grad_b = grad.apply_op1_no_bwd(&ChannelSum)?;
+        Ok((Some(grad), Some(grad_b)))
+    }
+}
+
+/// Per-channel sums of [N, C, H, W] -> [C] (the bias gradient), one contiguous pass.
+struct ChannelSum;
+
+impl candle_core::CustomOp1 for ChannelSum {
+    fn name(&self) -> &'static str {
+        "channel-sum"
+    }
+
+    fn cpu_fwd(&self, gs: &CpuStorage, gl: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = f32_contiguous(gs, gl, "gradient")?;
+        let (_, c, h, w) = gl.shape().dims4()?;
+        let mut sums = vec![0f64; c];
+        for (i, plane) in g.chunks((h * w).max(1)).enumerate() {
+            sums[i % c] += plane.iter().map(|&v| v as f64).sum::<f64>();
+        }
+        let sums = sums.into_iter().map(|v| v as f32).collect();
+        Ok((CpuStorage::F32(sums), Shape::from(c)))
+    }
+}
+
+/// `x + b` with a per-channel bias `b` [C] over `x` [N, C, H, W]. On the CPU in f32 its
+/// backward sums the gradient per channel plane in one pass: candle's `broadcast_add`
+/// backward reduces over N, H and W with a strided loop, about a fifth of a training step in
+/// the DPT heads. Elsewhere it is `broadcast_add`.
+pub fn add_channel_bias(x: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let c = b.dim(0)?;
+    if !(x.device().is_cpu() && x.dtype() == DType::F32 && b.dtype() == DType::F32) || x.rank() != 4
+    {
+        return x.broadcast_add(&b.reshape((1, c, 1, 1))?);
+    }
+    let x = x.contiguous()?;
+    let b = b.contiguous()?;
+    if x.track_op() || b.track_op() {
+        x.apply_op2(&b, ChannelBias)
+    } else {
+        x.apply_op2_no_bwd(&b, &ChannelBias)
+    }
+}
+
 /// Conv2d(k=3, stride 1, padding 1) with the shifted-GEMM fast path on the CPU (inference and
 /// training).
 #[derive(Clone, Debug)]
@@ -310,7 +395,7 @@ impl Module for Conv3x3 {
             x.apply_op2_no_bwd(&w, &Conv3x3Same)?
         };
         match &self.bias {
-            Some(b) => y.broadcast_add(&b.reshape((1, b.dim(0)?, 1, 1))?),
+            Some(b) => add_channel_bias(&y, b),
             None => Ok(y),
         }
     }
@@ -370,5 +455,32 @@ mod tests {
                 assert!(d < 1e-3, "{name} {n} {cin} {cout} {h} {w}: {d}");
             }
         }
+    }
+
+    #[test]
+    fn channel_bias_matches_broadcast_add_with_gradients() {
+        use candle_core::Var;
+        let dev = Device::Cpu;
+        let x = Var::randn(0f32, 1.0, (2, 5, 3, 4), &dev).unwrap();
+        let b = Var::randn(0f32, 1.0, 5, &dev).unwrap();
+        let r = Tensor::randn(0f32, 1.0, (2, 5, 3, 4), &dev).unwrap();
+        let run = |y: Tensor| {
+            let g = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            let gx = g.get(x.as_tensor()).unwrap().clone();
+            let gb = g.get(b.as_tensor()).unwrap().clone();
+            (y, gx, gb)
+        };
+        let ours = run(add_channel_bias(x.as_tensor(), b.as_tensor()).unwrap());
+        let theirs = run(x
+            .as_tensor()
+            .broadcast_add(&b.as_tensor().reshape((1, 5, 1, 1)).unwrap())
+            .unwrap());
+        assert!(crate::model::max_abs_diff(&ours.0, &theirs.0) < 1e-6);
+        assert!(crate::model::max_abs_diff(&ours.1, &theirs.1) < 1e-6);
+        assert_eq!(ours.2.dims(), &[5]);
+        assert!(crate::model::max_abs_diff(&ours.2, &theirs.2) < 1e-4);
+        // A bias of the wrong length is an error, not a panic.
+        let bad = Tensor::zeros(4, DType::F32, &dev).unwrap();
+        assert!(add_channel_bias(x.as_tensor(), &bad).is_err());
     }
 }

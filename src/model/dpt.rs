@@ -11,7 +11,7 @@ use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
 
 use super::config::ModelConfig;
-use super::conv::Conv3x3;
+use super::conv::{add_channel_bias, Conv3x3};
 use super::layers::LayerNorm;
 use super::resize::resize_bilinear;
 
@@ -74,8 +74,8 @@ impl Conv1x1 {
             .weight
             .broadcast_left(n)?
             .matmul(&x.reshape((n, c, h * w))?)?
-            .broadcast_add(&self.bias.reshape((1, cout, 1))?)?;
-        y.reshape((n, cout, h, w))
+            .reshape((n, cout, h, w))?;
+        add_channel_bias(&y, &self.bias)
     }
 }
 
@@ -111,7 +111,7 @@ impl PatchTransposeConv {
             .permute((0, 3, 1, 4, 2, 5))?
             .contiguous()?
             .reshape((n, self.cout, h * k, w * k))?;
-        y.broadcast_add(&self.bias.reshape((1, self.cout, 1, 1))?)
+        add_channel_bias(&y, &self.bias)
     }
 }
 
