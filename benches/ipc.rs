@@ -66,6 +66,33 @@ fn arg_value(args: &[String], name: &str, default: usize) -> usize {
         .unwrap_or(default)
 }
 
+/// A subscriber child's one-line report: `received p50 p99 max cpu_per_sample` in ns, then the
+/// checksum that keeps the reads from being optimised away.
+fn report(lat: &mut [u64], cpu_ns_total: u64, sink: impl std::fmt::Display) {
+    let n = lat.len().max(1) as u64;
+    println!(
+        "{} {} {} {} {} {sink}",
+        lat.len(),
+        percentile(lat, 0.5),
+        percentile(lat, 0.99),
+        lat.iter().max().copied().unwrap_or(0),
+        cpu_ns_total / n
+    );
+}
+
+/// Reads a child's [`report`] (after it exits): the five numbers, and the raw line.
+fn read_report(child: &mut std::process::Child) -> anyhow::Result<(Vec<u64>, String)> {
+    let mut out = String::new();
+    BufReader::new(child.stdout.take().expect("piped")).read_line(&mut out)?;
+    let _ = child.wait();
+    let v = out
+        .split_whitespace()
+        .take(5)
+        .map(|x| x.parse().unwrap_or(0))
+        .collect();
+    Ok((v, out))
+}
+
 fn percentile(v: &mut [u64], p: f64) -> u64 {
     v.sort_unstable();
     if v.is_empty() {
@@ -104,15 +131,7 @@ fn subscriber(service: &str, count: usize) -> anyhow::Result<()> {
         _ => ControlFlow::Continue(()),
     })?;
     let cpu = cpu_ns() - cpu0;
-    let n = lat.len().max(1) as u64;
-    println!(
-        "{} {} {} {} {} {sink}",
-        lat.len(),
-        percentile(&mut lat, 0.5),
-        percentile(&mut lat, 0.99),
-        lat.iter().max().copied().unwrap_or(0),
-        cpu / n
-    );
+    report(&mut lat, cpu, sink);
     Ok(())
 }
 
@@ -166,14 +185,7 @@ fn main() -> anyhow::Result<()> {
             );
             std::thread::sleep(period.saturating_sub(t.elapsed()));
         }
-        let mut out = String::new();
-        BufReader::new(child.stdout.take().expect("piped")).read_line(&mut out)?;
-        let _ = child.wait();
-        let v: Vec<u64> = out
-            .split_whitespace()
-            .take(5)
-            .map(|x| x.parse().unwrap_or(0))
-            .collect();
+        let (v, out) = read_report(&mut child)?;
         anyhow::ensure!(v.len() == 5 && v[0] > 0, "subscriber reported {out:?}");
         println!(
             "| {} | {} | {} | {} | {} | {} |",

@@ -5,6 +5,10 @@ use std::process::Command;
 
 use candle_core::Device;
 
+#[path = "support/tensors.rs"]
+mod tensors;
+use tensors::max_abs_diff;
+
 fn fixture(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("tests/fixtures/vggt_tiny_a")
@@ -39,16 +43,7 @@ fn infer_on_fixture_matches_golden_outputs() {
         "world_points",
         "world_points_conf",
     ] {
-        let d: f32 = (&ours[key] - &golden[key])
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar()
-            .unwrap();
+        let d = max_abs_diff(&ours[key], &golden[key]);
         assert!(d < 1e-4, "{key}: {d}");
     }
     assert_eq!(ours["extrinsic"].dims(), &[1, 3, 3, 4]);
@@ -145,16 +140,7 @@ fn infer_with_half_precision_matmuls() {
     let ours = candle_core::safetensors::load(&out, &Device::Cpu).unwrap();
     let golden =
         candle_core::safetensors::load(fixture("output.safetensors"), &Device::Cpu).unwrap();
-    let d: f32 = (&ours["depth"] - &golden["depth"])
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar()
-        .unwrap();
+    let d = max_abs_diff(&ours["depth"], &golden["depth"]);
     assert!(
         d > 0.0 && d < 1e-2,
         "f16 depth differs from f32 PyTorch by {d}"

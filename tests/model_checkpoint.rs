@@ -9,6 +9,10 @@ use candle_nn::VarBuilder;
 use dept3r::model::loading::RecordingBackend;
 use dept3r::model::{save_checkpoint, Checkpoint, Dept3r, LoadOptions, ModelConfig};
 
+#[path = "support/tensors.rs"]
+mod tensors;
+use tensors::max_abs_diff;
+
 fn fixtures() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
 }
@@ -239,16 +243,7 @@ fn plain_vggt_checkpoint_runs_reconstruction_only_or_dept3r_init() {
     .unwrap();
     let out = init.forward(&images, Some(&k), 1).unwrap();
     // Motion head copied from the point head and zero embeddings: motion == point map.
-    let d: f32 = (out.motion.unwrap() - out.world_points)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar()
-        .unwrap();
+    let d = max_abs_diff(&out.motion.unwrap(), &out.world_points);
     assert!(d < 1e-6, "{d}");
 }
 

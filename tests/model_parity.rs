@@ -9,6 +9,10 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use dept3r::model::{Dept3r, ForwardOptions, LoadOptions, ModelConfig, Predictions};
 
+#[path = "support/tensors.rs"]
+mod tensors;
+use tensors::{max_abs, max_abs_diff};
+
 const TOL: f32 = 1e-4;
 
 fn fixture(name: &str) -> PathBuf {
@@ -19,20 +23,6 @@ fn fixture(name: &str) -> PathBuf {
 
 fn load_all(name: &str) -> HashMap<String, Tensor> {
     candle_core::safetensors::load(fixture(name), &Device::Cpu).unwrap()
-}
-
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    assert_eq!(a.dims(), b.dims(), "shape mismatch");
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar()
-        .unwrap()
 }
 
 fn run(model: &Dept3r) -> Predictions {
@@ -188,16 +178,7 @@ fn tiny_a_low_precision_matmuls_stay_close() {
     let golden = load_all("output.safetensors");
     let rel = |ours: &Tensor, name: &str| {
         let r = &golden[name];
-        let scale: f32 = r
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar()
-            .unwrap();
-        max_abs_diff(ours, r) / scale.max(1e-6)
+        max_abs_diff(ours, r) / max_abs(r).max(1e-6)
     };
     for (p, tol) in [
         (MatmulPrecision::Bf16, 2e-2f32),

@@ -6,6 +6,10 @@ use candle_core::{Device, Tensor};
 use dept3r::model::ModelConfig;
 use dept3r::train::{NoProgress, Phases, SampleConfig, Start, TrainOptions, Trainable, Trainer};
 
+#[path = "support/tensors.rs"]
+mod tensors;
+use tensors::max_abs_diff;
+
 fn fixture() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/vggt_tiny_a/weights.safetensors")
 }
@@ -44,16 +48,7 @@ fn max_diff(a: &[(String, Tensor)], b: &[(String, Tensor)]) -> f32 {
         .zip(b)
         .map(|((na, ta), (nb, tb))| {
             assert_eq!(na, nb);
-            (ta - tb)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
+            max_abs_diff(ta, tb)
         })
         .fold(0.0, f32::max)
 }

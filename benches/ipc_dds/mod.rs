@@ -14,7 +14,7 @@
 //! timing the `publish` call alone would miss it); the publisher's includes building the
 //! message. Best effort may lose samples; the table gives how many arrived.
 
-use super::{cpu_ns, fmt_bytes, percentile, us, SIZES, WARMUP};
+use super::{cpu_ns, fmt_bytes, read_report, report, us, SIZES, WARMUP};
 use dept3r::msgs::sensor::{PointCloud2, PointField};
 use dept3r::msgs::{Header, Time};
 use ros2_client::dds::rustdds::mio1;
@@ -197,14 +197,7 @@ pub fn inner(count: usize) -> anyhow::Result<()> {
         if child.try_wait()?.is_none() {
             let _ = child.kill();
         }
-        let mut out = String::new();
-        BufReader::new(child.stdout.take().expect("piped")).read_line(&mut out)?;
-        let _ = child.wait();
-        let v: Vec<u64> = out
-            .split_whitespace()
-            .take(5)
-            .map(|x| x.parse().unwrap_or(0))
-            .collect();
+        let (v, _) = read_report(&mut child)?;
         if v.len() < 5 || v[0] == 0 {
             println!(
                 "| {} | 0 of {sent} | - | - | - | {} | - |",
@@ -264,14 +257,6 @@ pub fn subscriber(count: usize) -> anyhow::Result<()> {
         }
     }
     let cpu = cpu_ns().saturating_sub(cpu0);
-    let n = lat.len().max(1) as u64;
-    println!(
-        "{} {} {} {} {} {sink}",
-        lat.len(),
-        percentile(&mut lat, 0.5),
-        percentile(&mut lat, 0.99),
-        lat.iter().max().copied().unwrap_or(0),
-        cpu / n
-    );
+    report(&mut lat, cpu, sink);
     Ok(())
 }

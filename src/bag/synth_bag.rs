@@ -12,7 +12,7 @@ use nalgebra::{Matrix3, Rotation3, UnitQuaternion};
 
 use super::{BagWriter, Qos};
 use crate::msgs::geometry::{Quaternion, Transform, TransformStamped, Vector3};
-use crate::msgs::sensor::{CameraInfo, Image, RegionOfInterest};
+use crate::msgs::sensor::{CameraInfo, Image};
 use crate::msgs::tf2::TFMessage;
 use crate::msgs::{Header, Time};
 use crate::synth::Sequence;
@@ -48,22 +48,8 @@ fn stamp(ns: u64) -> Time {
 }
 
 fn camera_info(header: Header, k: &Matrix3<f64>, width: usize, height: usize) -> CameraInfo {
-    let kk: [f64; 9] = std::array::from_fn(|i| k[(i / 3, i % 3)]);
-    CameraInfo {
-        header,
-        height: height as u32,
-        width: width as u32,
-        distortion_model: "plumb_bob".into(),
-        d: vec![0.0; 5],
-        k: kk,
-        r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-        p: [
-            kk[0], kk[1], kk[2], 0.0, kk[3], kk[4], kk[5], 0.0, 0.0, 0.0, 1.0, 0.0,
-        ],
-        binning_x: 0,
-        binning_y: 0,
-        roi: RegionOfInterest::default(),
-    }
+    let k = std::array::from_fn(|i| k[(i / 3, i % 3)]);
+    CameraInfo::pinhole(header, width as u32, height as u32, k)
 }
 
 /// Writes `seq` to `path`; returns the number of messages.

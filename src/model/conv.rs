@@ -30,6 +30,40 @@ fn pad_planes(img: &[f32], cin: usize, h: usize, wd: usize, padded: &mut [f32]) 
     }
 }
 
+/// `[Cout][Cin][3x3]` kernel -> `[9][Cout][Cin]` per-tap matrices (`to_taps`), or back.
+fn reorder_taps(src: &[f32], cout: usize, cin: usize, to_taps: bool) -> Vec<f32> {
+    let mut dst = vec![0f32; 9 * cout * cin];
+    for co in 0..cout {
+        for ci in 0..cin {
+            for t in 0..9 {
+                let (kernel, tap) = ((co * cin + ci) * 9 + t, (t * cout + co) * cin + ci);
+                if to_taps {
+                    dst[tap] = src[kernel];
+                } else {
+                    dst[kernel] = src[tap];
+                }
+            }
+        }
+    }
+    dst
+}
+
+/// Row by row, the ranges of `c` dense `h x w` planes and of the same rows on the wide grid
+/// (row stride `w + 2`, whose two spare columns per row these ranges leave out).
+fn wide_rows(
+    c: usize,
+    h: usize,
+    w: usize,
+) -> impl Iterator<Item = (std::ops::Range<usize>, std::ops::Range<usize>)> {
+    let (pw, plane) = (w + 2, h * (w + 2));
+    (0..c).flat_map(move |ch| {
+        (0..h).map(move |y| {
+            let (d, wd) = ((ch * h + y) * w, ch * plane + y * pw);
+            (d..d + w, wd..wd + w)
+        })
+    })
+}
+
 fn f32_contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
     let v = match s {
         CpuStorage::F32(v) => v,
@@ -99,11 +133,8 @@ impl CustomOp2 for Conv3x3KernelGrad {
                 &mut padded,
             );
             let gb = &g[b * cout * h * wd..(b + 1) * cout * h * wd];
-            for co in 0..cout {
-                for y in 0..h {
-                    gwide[co * wide + y * pw..co * wide + y * pw + wd]
-                        .copy_from_slice(&gb[(co * h + y) * wd..(co * h + y + 1) * wd]);
-                }
+            for (dense, wide_row) in wide_rows(cout, h, wd) {
+                gwide[wide_row].copy_from_slice(&gb[dense]);
             }
             for t in 0..9 {
                 let offset = (t / 3) * pw + t % 3;
@@ -135,14 +166,7 @@ impl CustomOp2 for Conv3x3KernelGrad {
                 }
             }
         }
-        let mut out = vec![0f32; cout * cin * 9];
-        for co in 0..cout {
-            for ci in 0..cin {
-                for t in 0..9 {
-                    out[(co * cin + ci) * 9 + t] = taps[(t * cout + co) * cin + ci];
-                }
-            }
-        }
+        let out = reorder_taps(&taps, cout, cin, false);
         Ok((CpuStorage::F32(out), Shape::from((cout, cin, 3, 3))))
     }
 }
@@ -178,14 +202,7 @@ impl CustomOp2 for Conv3x3Same {
         let plane = (h + 2) * pw + 2;
         let wide = h * pw;
         // Weights per tap: [9][Cout][Cin].
-        let mut taps = vec![0f32; 9 * cout * cin];
-        for co in 0..cout {
-            for ci in 0..cin {
-                for t in 0..9 {
-                    taps[(t * cout + co) * cin + ci] = w[(co * cin + ci) * 9 + t];
-                }
-            }
-        }
+        let taps = reorder_taps(w, cout, cin, true);
         let mut out = vec![0f32; n * cout * h * wd];
         let mut padded = vec![0f32; cin * plane];
         let mut acc = vec![0f32; cout * wide];
@@ -229,11 +246,8 @@ impl CustomOp2 for Conv3x3Same {
                 }
             }
             let dst = &mut out[b * cout * h * wd..(b + 1) * cout * h * wd];
-            for co in 0..cout {
-                for y in 0..h {
-                    let src = &acc[co * wide + y * pw..co * wide + y * pw + wd];
-                    dst[(co * h + y) * wd..(co * h + y + 1) * wd].copy_from_slice(src);
-                }
+            for (dense, wide_row) in wide_rows(cout, h, wd) {
+                dst[dense].copy_from_slice(&acc[wide_row]);
             }
         }
         Ok((CpuStorage::F32(out), Shape::from((n, cout, h, wd))))

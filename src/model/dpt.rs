@@ -250,10 +250,9 @@ fn linspace_f32(start: f64, end: f64, steps: usize) -> Vec<f32> {
         .collect()
 }
 
-/// The UV position embedding [C, h, w] (already multiplied by 0.1) for a `gh` x `gw` grid of an
-/// image with aspect `W/H`: x in channels [0, C/2), y in [C/2, C), each `[sin, cos]` of
-/// `coord * omega_d`, omega_d = 100^(-d/(C/4)), computed in float64 as upstream.
-pub fn uv_position_embedding(c: usize, gh: usize, gw: usize, aspect: f64) -> Vec<f32> {
+/// The UV embedding's grid: column and row coordinates (normalised by the image diagonal, as
+/// upstream) and the `C/4` frequencies omega_d = 100^(-d/(C/4)).
+fn uv_grid(c: usize, gh: usize, gw: usize, aspect: f64) -> (Vec<f32>, Vec<f32>, Vec<f64>) {
     let diag = (aspect * aspect + 1.0).sqrt();
     let (span_x, span_y) = (aspect / diag, 1.0 / diag);
     let xs = linspace_f32(
@@ -267,9 +266,20 @@ pub fn uv_position_embedding(c: usize, gh: usize, gw: usize, aspect: f64) -> Vec
         gh,
     );
     let quarter = c / 4;
-    let omega: Vec<f64> = (0..quarter)
+    let omega = (0..quarter)
         .map(|d| 1.0 / 100f64.powf(d as f64 / quarter as f64))
         .collect();
+    (xs, ys, omega)
+}
+
+/// The UV position embedding [C, h, w] (already multiplied by 0.1) for a `gh` x `gw` grid of an
+/// image with aspect `W/H`: x in channels [0, C/2), y in [C/2, C), each `[sin, cos]` of
+/// `coord * omega_d`, omega_d = 100^(-d/(C/4)), computed in float64 as upstream. The
+/// reference form of [`uv_embedding_parts`], kept for the tests.
+#[cfg(test)]
+fn uv_position_embedding(c: usize, gh: usize, gw: usize, aspect: f64) -> Vec<f32> {
+    let (xs, ys, omega) = uv_grid(c, gh, gw, aspect);
+    let quarter = c / 4;
     let mut out = vec![0f32; c * gh * gw];
     for y in 0..gh {
         for x in 0..gw {
@@ -292,26 +302,12 @@ pub fn uv_position_embedding(c: usize, gh: usize, gw: usize, aspect: f64) -> Vec
 }
 
 /// The UV embedding factorises: channels [0, C/2) depend only on the column, [C/2, C) only on
-/// the row. Returns ([C/2, gw], [C/2, gh]) with the same values as [`uv_position_embedding`]
+/// the row. Returns ([C/2, gw], [C/2, gh]) with the same values as the full-grid form (tested against it)
 /// (O((h + w) C) sin/cos instead of O(h w C): at 518² that is 34 M f64 sin/cos saved per head
 /// and frame).
 pub fn uv_embedding_parts(c: usize, gh: usize, gw: usize, aspect: f64) -> (Vec<f32>, Vec<f32>) {
-    let diag = (aspect * aspect + 1.0).sqrt();
-    let (span_x, span_y) = (aspect / diag, 1.0 / diag);
-    let xs = linspace_f32(
-        -span_x * (gw as f64 - 1.0) / gw as f64,
-        span_x * (gw as f64 - 1.0) / gw as f64,
-        gw,
-    );
-    let ys = linspace_f32(
-        -span_y * (gh as f64 - 1.0) / gh as f64,
-        span_y * (gh as f64 - 1.0) / gh as f64,
-        gh,
-    );
+    let (xs, ys, omega) = uv_grid(c, gh, gw, aspect);
     let quarter = c / 4;
-    let omega: Vec<f64> = (0..quarter)
-        .map(|d| 1.0 / 100f64.powf(d as f64 / quarter as f64))
-        .collect();
     let table = |coords: &[f32]| {
         let n = coords.len();
         let mut out = vec![0f32; 2 * quarter * n];

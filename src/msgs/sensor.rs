@@ -53,6 +53,37 @@ pub struct CameraInfo {
     pub roi: RegionOfInterest,
 }
 
+impl CameraInfo {
+    /// A distortion-free pinhole camera: `k` row-major, plumb_bob with zero coefficients,
+    /// R = I and P = [K | 0].
+    pub fn pinhole(header: Header, width: u32, height: u32, k: [f64; 9]) -> Self {
+        CameraInfo {
+            header,
+            height,
+            width,
+            distortion_model: "plumb_bob".into(),
+            d: vec![0.0; 5],
+            k,
+            r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            p: [
+                k[0], k[1], k[2], 0.0, k[3], k[4], k[5], 0.0, k[6], k[7], k[8], 0.0,
+            ],
+            ..Default::default()
+        }
+    }
+
+    /// [`CameraInfo::pinhole`] with focal length `f` and the principal point at the centre.
+    pub fn centred(header: Header, width: u32, height: u32, f: f64) -> Self {
+        let (cx, cy) = ((width as f64 - 1.0) / 2.0, (height as f64 - 1.0) / 2.0);
+        Self::pinhole(
+            header,
+            width,
+            height,
+            [f, 0.0, cx, 0.0, f, cy, 0.0, 0.0, 1.0],
+        )
+    }
+}
+
 /// `sensor_msgs/PointField`.
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct PointField {

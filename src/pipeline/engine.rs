@@ -499,22 +499,7 @@ mod tests {
     }
 
     fn info(w: u32, h: u32, f: f64) -> CameraInfo {
-        CameraInfo {
-            width: w,
-            height: h,
-            k: [
-                f,
-                0.0,
-                (w as f64 - 1.0) / 2.0,
-                0.0,
-                f,
-                (h as f64 - 1.0) / 2.0,
-                0.0,
-                0.0,
-                1.0,
-            ],
-            ..Default::default()
-        }
+        CameraInfo::centred(Default::default(), w, h, f)
     }
 
     fn header(sec: i32) -> Header {

@@ -92,18 +92,7 @@ pub fn camera_info(
     sec: i32,
     frame: &str,
 ) -> dept3r::msgs::sensor::CameraInfo {
-    let (cx, cy) = ((w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0);
-    dept3r::msgs::sensor::CameraInfo {
-        header: header(sec, frame),
-        width: w,
-        height: h,
-        distortion_model: "plumb_bob".into(),
-        d: vec![0.0; 5],
-        k: [f, 0.0, cx, 0.0, f, cy, 0.0, 0.0, 1.0],
-        r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-        p: [f, 0.0, cx, 0.0, 0.0, f, cy, 0.0, 0.0, 0.0, 1.0, 0.0],
-        ..Default::default()
-    }
+    dept3r::msgs::sensor::CameraInfo::centred(header(sec, frame), w, h, f)
 }
 
 /// A peer participant with a node for publishing and subscribing in tests.

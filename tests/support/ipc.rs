@@ -39,22 +39,7 @@ fn frame(w: u32, h: u32, t: u32) -> RgbFrame {
 }
 
 fn info(w: u32, h: u32, f: f64) -> CameraInfo {
-    CameraInfo {
-        width: w,
-        height: h,
-        k: [
-            f,
-            0.0,
-            (w as f64 - 1.0) / 2.0,
-            0.0,
-            f,
-            (h as f64 - 1.0) / 2.0,
-            0.0,
-            0.0,
-            1.0,
-        ],
-        ..Default::default()
-    }
+    CameraInfo::centred(Default::default(), w, h, f)
 }
 
 /// `n` runs of the pipeline (PlaneModel, window 2, 56x28 input -> 28x14 model input), with
