@@ -11,6 +11,8 @@
 use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::{Linear, VarBuilder};
 
+use super::attention::{fused_self_attention, QkNormHost};
+use super::kernels;
 use super::rope::RopeTables;
 
 /// Upper bound on the elements of one attention score block (heads x queries x keys). Above it
@@ -57,6 +59,15 @@ impl LayerNorm {
 
     fn differentiable(&self) -> bool {
         self.weight.as_ref().is_some_and(|w| w.is_variable())
+    }
+
+    /// Weight and bias as host f32 vectors (ones and zeros without affine parameters).
+    pub fn host_params(&self, dim: usize) -> Result<(Vec<f32>, Vec<f32>)> {
+        let host = |t: &Option<Tensor>, fill: f32| match t {
+            Some(t) => t.to_dtype(DType::F32)?.to_vec1::<f32>(),
+            None => Ok(vec![fill; dim]),
+        };
+        Ok((host(&self.weight, 1.0)?, host(&self.bias, 0.0)?))
     }
 
     /// The spelled-out form: differentiable, and the reference the fused kernel is tested against.
@@ -192,8 +203,30 @@ impl CastLinear {
     }
 }
 
+impl CastLinear {
+    /// f32 inference on the CPU runs the fused kernels of `kernels.rs`.
+    fn fused_cpu_path(&self, x: &Tensor) -> bool {
+        let w = self.inner.weight();
+        !w.is_variable()
+            && w.dtype() == DType::F32
+            && x.dtype() == DType::F32
+            && x.device().is_cpu()
+    }
+
+    /// `gelu(x W^T + b)` (the MLP's first layer), fused on the CPU inference path.
+    pub fn forward_gelu(&self, x: &Tensor) -> Result<Tensor> {
+        if self.fused_cpu_path(x) {
+            return kernels::linear(x, self.inner.weight(), self.inner.bias(), true);
+        }
+        self.forward(x)?.gelu_erf()
+    }
+}
+
 impl Module for CastLinear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if self.fused_cpu_path(x) {
+            return kernels::linear(x, self.inner.weight(), self.inner.bias(), false);
+        }
         let dtype = self.inner.weight().dtype();
         if x.dtype() == dtype {
             return self.inner.forward(x);
@@ -226,7 +259,7 @@ impl Mlp {
 
 impl Module for Mlp {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward(x)?.gelu_erf()?)
+        self.fc2.forward(&self.fc1.forward_gelu(x)?)
     }
 }
 
@@ -244,6 +277,8 @@ pub struct Attention {
     differentiable: bool,
     /// dtype of q, k, v inside the attention products.
     attention_dtype: DType,
+    /// The qk-norm parameters on the host, for the fused CPU inference path.
+    qk_norm_host: Option<QkNormHost>,
 }
 
 impl Attention {
@@ -262,6 +297,20 @@ impl Attention {
         } else {
             (None, None)
         };
+        let qk_norm_host = match (&q_norm, &k_norm) {
+            (Some(qn), Some(kn)) if !differentiable && qkv.weight().device().is_cpu() => {
+                let (q_weight, q_bias) = qn.host_params(head_dim)?;
+                let (k_weight, k_bias) = kn.host_params(head_dim)?;
+                Some(QkNormHost {
+                    q_weight,
+                    q_bias,
+                    k_weight,
+                    k_bias,
+                    eps: 1e-5,
+                })
+            }
+            _ => None,
+        };
         Ok(Self {
             qkv: CastLinear::new(qkv),
             proj: CastLinear::new(linear(vb.pp("proj"), dim, dim, true)?),
@@ -271,6 +320,7 @@ impl Attention {
             k_norm,
             differentiable,
             attention_dtype: DType::F32,
+            qk_norm_host,
         })
     }
 
@@ -281,9 +331,28 @@ impl Attention {
         Ok(())
     }
 
+    /// Inference in f32 on the CPU runs the fused attention kernel.
+    fn fused_cpu_path(&self, x: &Tensor) -> bool {
+        !self.differentiable
+            && x.device().is_cpu()
+            && x.dtype() == DType::F32
+            && self.attention_dtype == DType::F32
+            && (self.q_norm.is_none() || self.qk_norm_host.is_some())
+    }
+
     /// `x`: [B, N, C]; `rope`: per-token tables for the N tokens (same for every batch item).
     pub fn forward(&self, x: &Tensor, rope: Option<&RopeTables>) -> Result<Tensor> {
         let (b, n, c) = x.dims3()?;
+        if self.fused_cpu_path(x) {
+            let qkv = self.qkv.forward(x)?;
+            let out = fused_self_attention(
+                &qkv,
+                self.num_heads,
+                self.qk_norm_host.as_ref(),
+                rope.map(|r| r.host()),
+            )?;
+            return self.proj.forward(&out);
+        }
         let qkv = self
             .qkv
             .forward(x)?
@@ -369,6 +438,21 @@ impl LayerScale {
     }
 }
 
+impl LayerScale {
+    /// `x + gamma * y`, fused on the CPU inference path.
+    pub fn residual(&self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
+        if !self.gamma.is_variable()
+            && self.gamma.dtype() == DType::F32
+            && y.dtype() == DType::F32
+            && x.dtype() == DType::F32
+            && x.device().is_cpu()
+        {
+            return kernels::residual_scaled_add(x, y, &self.gamma);
+        }
+        x + self.forward(y)?
+    }
+}
+
 impl Module for LayerScale {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         x.broadcast_mul(&self.gamma)
@@ -416,9 +500,9 @@ impl Block {
 
     pub fn forward(&self, x: &Tensor, rope: Option<&RopeTables>) -> Result<Tensor> {
         let a = self.attn.forward(&self.norm1.forward(x)?, rope)?;
-        let x = (x + self.ls1.forward(&a)?)?;
+        let x = self.ls1.residual(x, &a)?;
         let m = self.mlp.forward(&self.norm2.forward(&x)?)?;
-        x + self.ls2.forward(&m)?
+        self.ls2.residual(&x, &m)
     }
 }
 

@@ -24,6 +24,7 @@ pub mod dino;
 pub mod dpt;
 pub mod embeddings;
 pub mod input;
+pub mod kernels;
 pub mod layers;
 pub mod loading;
 pub mod resize;

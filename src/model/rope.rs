@@ -7,7 +7,11 @@
 //! angle table duplicated over both quarters. Patch (r, c) sits at (r+1, c+1); the special
 //! tokens sit at (0, 0), which is no rotation.
 
+use std::sync::Arc;
+
 use candle_core::{Device, Result, Tensor};
+
+use super::attention::RopeHost;
 
 /// Per-token cos/sin tables for one token sequence, ready to apply to q and k of shape
 /// [B, heads, T, head_dim].
@@ -22,6 +26,8 @@ pub struct RopeTables {
     cos_full: Tensor,
     sin_full: Tensor,
     half: usize,
+    /// The quarter tables on the host, for the fused CPU attention.
+    host: Arc<RopeHost>,
 }
 
 /// Token positions (y, x) of one frame: `special` tokens at (0, 0), then the patch grid
@@ -78,6 +84,14 @@ impl RopeTables {
             }
         }
         let [cy, sy, cx, sx] = tabs;
+        let host = Arc::new(RopeHost {
+            tokens: t,
+            quarter,
+            cos_y: cy.clone(),
+            sin_y: sy.clone(),
+            cos_x: cx.clone(),
+            sin_x: sx.clone(),
+        });
         Ok(Self {
             cos_y: Tensor::from_vec(cy, (t, quarter), dev)?,
             sin_y: Tensor::from_vec(sy, (t, quarter), dev)?,
@@ -86,12 +100,23 @@ impl RopeTables {
             cos_full: Tensor::from_vec(cos_full, (t, head_dim), dev)?,
             sin_full: Tensor::from_vec(sin_full, (t, head_dim), dev)?,
             half,
+            host,
         })
     }
 
     /// The same per-frame tables repeated for `frames` frames (global attention has no time index).
     pub fn repeat_frames(&self, frames: usize) -> Result<Self> {
         let rep = |t: &Tensor| Tensor::cat(&vec![t.clone(); frames], 0);
+        let h = &self.host;
+        let rep_host = |v: &Vec<f32>| v.repeat(frames);
+        let host = Arc::new(RopeHost {
+            tokens: h.tokens * frames,
+            quarter: h.quarter,
+            cos_y: rep_host(&h.cos_y),
+            sin_y: rep_host(&h.sin_y),
+            cos_x: rep_host(&h.cos_x),
+            sin_x: rep_host(&h.sin_x),
+        });
         Ok(Self {
             cos_y: rep(&self.cos_y)?,
             sin_y: rep(&self.sin_y)?,
@@ -100,7 +125,13 @@ impl RopeTables {
             cos_full: rep(&self.cos_full)?,
             sin_full: rep(&self.sin_full)?,
             half: self.half,
+            host,
         })
+    }
+
+    /// The host tables of the fused CPU attention.
+    pub fn host(&self) -> &RopeHost {
+        &self.host
     }
 
     /// Rotates `x` [B, heads, T, head_dim].

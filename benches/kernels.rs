@@ -1,0 +1,135 @@
+//! Micro-benchmarks of the CPU inference kernels at VGGT-1B shapes (one 518x518 frame: 1374
+//! tokens, width 1024, 16 heads): the fused self-attention against the composed path it
+//! replaced, and the elementwise and skinny-matmul kernels. Prints the best and the median of
+//! several runs (the best is the figure least disturbed by other load on a shared machine).
+//! Run with `cargo bench --bench kernels [-- FILTER]`.
+
+use candle_core::{DType, Device, Module, Tensor};
+use dept3r::model::attention::{blocked_attention, fused_self_attention, QkNormHost};
+use dept3r::model::conv::Conv3x3;
+use dept3r::model::kernels;
+use dept3r::model::layers::LayerNorm;
+use dept3r::model::rope::{frame_positions, RopeTables};
+use std::time::Instant;
+
+fn time(name: &str, runs: usize, mut f: impl FnMut() -> candle_core::Result<Tensor>) {
+    let filter = std::env::args().nth(1).filter(|a| !a.starts_with('-'));
+    if filter.is_some_and(|f| !name.contains(&f)) {
+        return;
+    }
+    f().expect("warm-up run");
+    let mut t: Vec<f64> = (0..runs)
+        .map(|_| {
+            let s = Instant::now();
+            std::hint::black_box(f().expect("run"));
+            s.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    t.sort_by(|a, b| a.total_cmp(b));
+    println!(
+        "{name:<44} best {:>9.3} ms   median {:>9.3} ms",
+        t[0],
+        t[runs / 2]
+    );
+}
+
+fn main() -> candle_core::Result<()> {
+    let dev = Device::Cpu;
+    println!("threads: {}", candle_core::utils::get_num_threads());
+    let (n, c, heads) = (1374usize, 1024usize, 16usize);
+    let hd = c / heads;
+    let qkv = Tensor::randn(0f32, 1.0, (1, n, 3 * c), &dev)?;
+    let rope = RopeTables::new(&frame_positions(5, 37, 37), hd, 100.0, &dev)?;
+    let norm = QkNormHost {
+        q_weight: vec![1.0; hd],
+        q_bias: vec![0.0; hd],
+        k_weight: vec![1.0; hd],
+        k_bias: vec![0.0; hd],
+        eps: 1e-5,
+    };
+    let ln = LayerNorm::no_affine(1e-5);
+    time("attention: fused (qk-norm + RoPE)", 7, || {
+        fused_self_attention(&qkv, heads, Some(&norm), Some(rope.host()))
+    });
+    time("attention: composed + blocked (qk-norm + RoPE)", 7, || {
+        let t = qkv
+            .reshape((1, n, 3, heads, hd))?
+            .permute((2, 0, 3, 1, 4))?;
+        let q = rope.apply(&ln.forward(&t.get(0)?.contiguous()?)?, false)?;
+        let k = rope.apply(&ln.forward(&t.get(1)?.contiguous()?)?, false)?;
+        let v = t.get(2)?.contiguous()?;
+        blocked_attention(&q, &k, &v)?
+            .transpose(1, 2)?
+            .reshape((1, n, c))
+    });
+    let h = Tensor::randn(0f32, 1.0, (1, n, 4 * c), &dev)?;
+    time("gelu (erf) 1374x4096: candle", 7, || h.gelu_erf());
+    time("gelu (erf) 1374x4096: fused kernel", 7, || {
+        kernels::gelu_erf(&h)
+    });
+    let x = Tensor::randn(0f32, 1.0, (1, n, c), &dev)?;
+    let w = Tensor::randn(0f32, 0.02, (4 * c, c), &dev)?;
+    let b = Tensor::zeros(4 * c, DType::F32, &dev)?;
+    let fc = candle_nn::Linear::new(w.clone(), Some(b.clone()));
+    time("linear 1374x1024 -> 4096: candle", 5, || fc.forward(&x));
+    time("linear 1374x1024 -> 4096: fused kernel", 5, || {
+        kernels::linear(&x, &w, Some(&b), false)
+    });
+    time("linear + gelu 1374x1024 -> 4096: fused kernel", 5, || {
+        kernels::linear(&x, &w, Some(&b), true)
+    });
+    let wt = w.t()?.contiguous()?;
+    let x2 = x.reshape((n, c))?;
+    time("matmul 1374x1024 x [1024,4096] contiguous", 5, || {
+        x2.matmul(&wt)?.broadcast_add(&b)
+    });
+    time("matmul 1374x1024 x W^T (2D)", 5, || x2.matmul(&w.t()?));
+    let cam = Tensor::randn(0f32, 1.0, (1, 2, 2 * c), &dev)?;
+    let w2 = Tensor::randn(0f32, 0.02, (8 * c, 2 * c), &dev)?;
+    let fc2 = candle_nn::Linear::new(w2, None);
+    time("linear 2x2048 -> 8192 (camera trunk): candle", 9, || {
+        fc2.forward(&cam)
+    });
+    time(
+        "linear 2x2048 -> 8192 (camera trunk): fused kernel",
+        9,
+        || kernels::linear(&cam, fc2.weight(), None, false),
+    );
+    let y = Tensor::randn(0f32, 1.0, (1, n, c), &dev)?;
+    let g = Tensor::randn(0f32, 1.0, c, &dev)?;
+    time("residual x + gamma * y: candle", 9, || {
+        &x + y.broadcast_mul(&g)?
+    });
+    time("residual x + gamma * y: fused kernel", 9, || {
+        kernels::residual_scaled_add(&x, &y, &g)
+    });
+    // DPT convolutions of one 518x518 frame: refinenet1's 256 -> 256 at 148x148 (the heads'
+    // largest 3x3 layers), output_conv1's 256 -> 128 at 296x296, output_conv2's 128 -> 32 at
+    // 518x518, and the stride-2 1024-channel downsampling at 37x37.
+    for (cin, cout, side) in [
+        (256usize, 256usize, 148usize),
+        (256, 128, 296),
+        (128, 32, 518),
+    ] {
+        let x = Tensor::randn(0f32, 1.0, (1, cin, side, side), &dev)?;
+        let w = Tensor::randn(0f32, 0.02, (cout, cin, 3, 3), &dev)?;
+        let conv = Conv3x3::from_tensors(w, Some(Tensor::zeros(cout, DType::F32, &dev)?));
+        let gflop = 2.0 * (side * side * cin * cout * 9) as f64 / 1e9;
+        time(
+            &format!("conv3x3 {cin}->{cout} at {side}^2 ({gflop:.1} GFLOP)"),
+            3,
+            || conv.forward(&x),
+        );
+    }
+    let x = Tensor::randn(0f32, 1.0, (1, 1024, 37, 37), &dev)?;
+    let w = Tensor::randn(0f32, 0.02, (1024, 1024, 3, 3), &dev)?;
+    let cfg = candle_nn::Conv2dConfig {
+        padding: 1,
+        stride: 2,
+        ..Default::default()
+    };
+    time("conv2d 1024->1024 stride 2 at 37^2 (candle)", 3, || {
+        x.conv2d(&w, cfg.padding, cfg.stride, 1, 1)
+    });
+    Ok(())
+}

@@ -1,0 +1,472 @@
+//! Fused CPU kernels of the transformer blocks' inference path (f32).
+//!
+//! candle runs `x W^T + b`, the GELU and the LayerScale residual as separate ops, each a full
+//! pass over a [tokens, width] buffer with its own allocation and thread-pool round (for a
+//! VGGT-1B frame, the MLP hidden state alone is 1374 x 4096). Here:
+//!
+//! * [`linear`]: the bias is written into the output first and the GEMM accumulates onto it, with
+//!   an optional exact-GELU epilogue (the MLP's first layer); inputs of a few rows (the camera
+//!   trunk runs one token per frame) take a dot-product path instead, because the GEMM would pack
+//!   the whole weight matrix for every call;
+//! * [`residual_scaled_add`]: `x + gamma * y` in one pass.
+//!
+//! The training path keeps candle's ops (they have a backward pass).
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+use super::attention::exp_nonpositive;
+
+/// Inputs with at most this many rows use the dot-product path.
+const SKINNY_ROWS: usize = 8;
+
+fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+    let data = match s {
+        CpuStorage::F32(d) => d,
+        _ => candle_core::bail!("cpu kernel: {what} must be f32"),
+    };
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&data[a..b]),
+        None => candle_core::bail!("cpu kernel: {what} must be contiguous"),
+    }
+}
+
+/// erf(x) by Abramowitz & Stegun 7.1.26 (absolute error below 1.5e-7), branch-free so that
+/// loops over it vectorise; libm's scalar `erff` made candle's `gelu_erf` cost ~4 ns a value.
+#[inline(always)]
+pub fn erf(x: f32) -> f32 {
+    const P: f32 = 0.327_591_1;
+    const A: [f32; 5] = [
+        0.254_829_6,
+        -0.284_496_74,
+        1.421_413_8,
+        -1.453_152_1,
+        1.061_405_4,
+    ];
+    let a = x.abs();
+    let t = 1.0 / (1.0 + P * a);
+    let poly = t * (A[0] + t * (A[1] + t * (A[2] + t * (A[3] + t * A[4]))));
+    let y = 1.0 - poly * exp_nonpositive(-a * a);
+    y.copysign(x)
+}
+
+/// Exact (erf) GELU: `x/2 (1 + erf(x / sqrt 2))`.
+#[inline(always)]
+pub fn gelu(x: f32) -> f32 {
+    0.5 * x * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2))
+}
+
+fn gelu_in_place(v: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the feature was just detected.
+            return unsafe { gelu_avx512(v) };
+        }
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            // SAFETY: the features were just detected.
+            return unsafe { gelu_avx2(v) };
+        }
+    }
+    gelu_slice(v)
+}
+
+#[inline(always)]
+fn gelu_slice(v: &mut [f32]) {
+    for x in v {
+        *x = gelu(*x);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma,avx512f")]
+unsafe fn gelu_avx512(v: &mut [f32]) {
+    gelu_slice(v)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn gelu_avx2(v: &mut [f32]) {
+    gelu_slice(v)
+}
+
+/// Applies the exact GELU to every element, in parallel chunks.
+fn gelu_par(v: &mut [f32]) {
+    v.par_chunks_mut(1 << 14).for_each(gelu_in_place);
+}
+
+/// `out[r][j] = x_r . w_j` for `R` input rows and the rows `w_j` of `w` (each `k` long): each
+/// weight row is read once for all input rows, with independent SIMD-width accumulators.
+#[inline(always)]
+fn dot_rows<const R: usize>(xs: [&[f32]; R], w: &[f32], k: usize, out: &mut [[f32; R]]) {
+    const LANES: usize = 16;
+    let body = k / LANES * LANES;
+    for (o, row) in out.iter_mut().zip(w.chunks_exact(k)) {
+        let mut acc = [[0f32; LANES]; R];
+        for c in (0..body).step_by(LANES) {
+            let wc = &row[c..c + LANES];
+            for r in 0..R {
+                let xc = &xs[r][c..c + LANES];
+                for l in 0..LANES {
+                    acc[r][l] += xc[l] * wc[l];
+                }
+            }
+        }
+        for r in 0..R {
+            let tail: f32 = (body..k).map(|i| xs[r][i] * row[i]).sum();
+            o[r] = acc[r].iter().sum::<f32>() + tail;
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma,avx512f")]
+unsafe fn dot_rows_avx512<const R: usize>(
+    xs: [&[f32]; R],
+    w: &[f32],
+    k: usize,
+    out: &mut [[f32; R]],
+) {
+    dot_rows(xs, w, k, out)
+}
+
+/// [`dot_rows`] with the AVX-512 build where the CPU has it; the results go to `dst[r][j]`.
+fn dot_rows_dispatch<const R: usize>(xs: [&[f32]; R], w: &[f32], k: usize, dst: &mut [Vec<f32>]) {
+    let n = w.len() / k;
+    let mut out = vec![[0f32; R]; n];
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the feature was just detected.
+            unsafe { dot_rows_avx512(xs, w, k, &mut out) };
+        } else {
+            dot_rows(xs, w, k, &mut out);
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    dot_rows(xs, w, k, &mut out);
+    for (j, o) in out.iter().enumerate() {
+        for r in 0..R {
+            dst[r][j] = o[r];
+        }
+    }
+}
+
+/// Rows `x` [m, k] (m <= SKINNY_ROWS) times W^T, by feature blocks in parallel: [m, n].
+fn skinny_matmul(x: &[f32], w: &[f32], m: usize, n: usize, k: usize) -> Vec<f32> {
+    const BLOCK: usize = 64;
+    let blocks: Vec<Vec<Vec<f32>>> = (0..n.div_ceil(BLOCK))
+        .into_par_iter()
+        .map(|blk| {
+            let (j0, cols) = (blk * BLOCK, BLOCK.min(n - blk * BLOCK));
+            let wblk = &w[j0 * k..(j0 + cols) * k];
+            let mut dst = vec![vec![0f32; cols]; m];
+            let row = |r: usize| &x[r * k..(r + 1) * k];
+            let mut r = 0;
+            while r < m {
+                let left = m - r;
+                if left >= 4 {
+                    dot_rows_dispatch(
+                        [row(r), row(r + 1), row(r + 2), row(r + 3)],
+                        wblk,
+                        k,
+                        &mut dst[r..],
+                    );
+                    r += 4;
+                } else if left >= 2 {
+                    dot_rows_dispatch([row(r), row(r + 1)], wblk, k, &mut dst[r..]);
+                    r += 2;
+                } else {
+                    dot_rows_dispatch([row(r)], wblk, k, &mut dst[r..]);
+                    r += 1;
+                }
+            }
+            dst
+        })
+        .collect();
+    let mut out = vec![0f32; m * n];
+    for (blk, rows) in blocks.iter().enumerate() {
+        for (r, part) in rows.iter().enumerate() {
+            out[r * n + blk * BLOCK..r * n + blk * BLOCK + part.len()].copy_from_slice(part);
+        }
+    }
+    out
+}
+
+/// `x W^T (+ b)`, then optionally GELU; x [.., K], W [N, K], b [N].
+struct FusedLinear {
+    gelu: bool,
+}
+
+impl FusedLinear {
+    fn run(
+        &self,
+        x: &[f32],
+        xl: &Layout,
+        w: &[f32],
+        wl: &Layout,
+        b: Option<&[f32]>,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (n, k) = wl.shape().dims2()?;
+        let dims = xl.shape().dims();
+        let Some((&kx, lead)) = dims.split_last() else {
+            candle_core::bail!("linear: input is a scalar");
+        };
+        if kx != k || b.is_some_and(|b| b.len() != n) {
+            candle_core::bail!(
+                "linear: input {:?} does not fit weight {:?} (bias {:?})",
+                xl.shape(),
+                wl.shape(),
+                b.map(|b| b.len())
+            );
+        }
+        let m: usize = lead.iter().product();
+        let mut out;
+        if m <= SKINNY_ROWS {
+            out = skinny_matmul(x, w, m, n, k);
+            if let Some(b) = b {
+                for row in out.chunks_mut(n) {
+                    for (o, bi) in row.iter_mut().zip(b) {
+                        *o += bi;
+                    }
+                }
+            }
+            if self.gelu {
+                gelu_in_place(&mut out);
+            }
+        } else {
+            out = vec![0f32; m * n];
+            if let Some(b) = b {
+                out.par_chunks_mut(n).for_each(|row| row.copy_from_slice(b));
+            }
+            // SAFETY: dst is m x n row-major, lhs m x k row-major, rhs (k x n) is W^T: element
+            // (kk, j) = w[j * k + kk]. All are live buffers of exactly these sizes.
+            unsafe {
+                gemm::gemm(
+                    m,
+                    n,
+                    k,
+                    out.as_mut_ptr(),
+                    1,
+                    n as isize,
+                    b.is_some(),
+                    x.as_ptr(),
+                    1,
+                    k as isize,
+                    w.as_ptr(),
+                    k as isize,
+                    1,
+                    1.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    gemm::Parallelism::Rayon(candle_core::utils::get_num_threads()),
+                );
+            }
+            if self.gelu {
+                gelu_par(&mut out);
+            }
+        }
+        let mut shape = lead.to_vec();
+        shape.push(n);
+        Ok((CpuStorage::F32(out), Shape::from(shape)))
+    }
+}
+
+impl CustomOp2 for FusedLinear {
+    fn name(&self) -> &'static str {
+        "fused-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous(xs, xl, "input")?;
+        let w = contiguous(ws, wl, "weight")?;
+        self.run(x, xl, w, wl, None)
+    }
+}
+
+impl CustomOp3 for FusedLinear {
+    fn name(&self) -> &'static str {
+        "fused-linear-bias"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+        bs: &CpuStorage,
+        bl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous(xs, xl, "input")?;
+        let w = contiguous(ws, wl, "weight")?;
+        let b = contiguous(bs, bl, "bias")?;
+        self.run(x, xl, w, wl, Some(b))
+    }
+}
+
+/// `x W^T + b` (and the exact GELU of it with `gelu`) for f32 CPU tensors, x [.., K],
+/// W [N, K], b [N]. Inference only (no backward pass).
+pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>, gelu: bool) -> Result<Tensor> {
+    let x = x.contiguous()?;
+    let w = w.contiguous()?;
+    let op = FusedLinear { gelu };
+    match b {
+        Some(b) => x.apply_op3_no_bwd(&w, &b.contiguous()?, &op),
+        None => x.apply_op2_no_bwd(&w, &op),
+    }
+}
+
+/// `x + gamma * y` over the last axis (`gamma` [C]).
+struct ResidualScaledAdd;
+
+impl CustomOp3 for ResidualScaledAdd {
+    fn name(&self) -> &'static str {
+        "residual-scaled-add"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ys: &CpuStorage,
+        yl: &Layout,
+        gs: &CpuStorage,
+        gl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous(xs, xl, "x")?;
+        let y = contiguous(ys, yl, "y")?;
+        let g = contiguous(gs, gl, "gamma")?;
+        let c = g.len();
+        if xl.shape() != yl.shape() || c == 0 || xl.shape().dims().last() != Some(&c) {
+            candle_core::bail!(
+                "residual add: x {:?}, y {:?} and gamma {:?} do not fit",
+                xl.shape(),
+                yl.shape(),
+                gl.shape()
+            );
+        }
+        let mut out = vec![0f32; x.len()];
+        out.par_chunks_mut(c * 64)
+            .zip(x.par_chunks(c * 64).zip(y.par_chunks(c * 64)))
+            .for_each(|(o, (xa, ya))| {
+                for ((orow, xrow), yrow) in o.chunks_mut(c).zip(xa.chunks(c)).zip(ya.chunks(c)) {
+                    for (((o, &xv), &yv), &gv) in orow.iter_mut().zip(xrow).zip(yrow).zip(g) {
+                        *o = xv + gv * yv;
+                    }
+                }
+            });
+        Ok((CpuStorage::F32(out), xl.shape().clone()))
+    }
+}
+
+/// `x + gamma * y` for f32 CPU tensors of the same shape, `gamma` over the last axis.
+pub fn residual_scaled_add(x: &Tensor, y: &Tensor, gamma: &Tensor) -> Result<Tensor> {
+    x.contiguous()?
+        .apply_op3_no_bwd(&y.contiguous()?, &gamma.contiguous()?, &ResidualScaledAdd)
+}
+
+/// Exact GELU of an f32 CPU tensor (the fused kernel's epilogue on its own).
+struct Gelu;
+
+impl CustomOp1 for Gelu {
+    fn name(&self) -> &'static str {
+        "gelu-erf"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let mut v = contiguous(s, l, "input")?.to_vec();
+        gelu_par(&mut v);
+        Ok((CpuStorage::F32(v), l.shape().clone()))
+    }
+}
+
+/// Exact (erf) GELU for f32 CPU tensors; inference only.
+pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op1_no_bwd(&Gelu)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Module};
+
+    #[test]
+    fn erf_matches_libm() {
+        let mut worst = 0f64;
+        let mut x = -6.0f32;
+        while x <= 6.0 {
+            let e = libm::erf(x as f64);
+            worst = worst.max((erf(x) as f64 - e).abs());
+            x += 0.00173;
+        }
+        assert!(worst < 1e-6, "worst absolute error {worst}");
+        assert!(erf(0.0).abs() < 1e-7);
+        assert_eq!(erf(f32::INFINITY), 1.0);
+        assert_eq!(erf(f32::NEG_INFINITY), -1.0);
+    }
+
+    #[test]
+    fn gelu_matches_candle() {
+        let x = Tensor::randn(0f32, 3.0, (7, 333), &Device::Cpu).unwrap();
+        let d = crate::model::max_abs_diff(&gelu_erf(&x).unwrap(), &x.gelu_erf().unwrap());
+        assert!(d < 2e-6, "{d}");
+    }
+
+    #[test]
+    fn linear_matches_candle_for_every_path() {
+        let dev = Device::Cpu;
+        // (leading dims, K, N): skinny rows, a partial feature block, and the GEMM path.
+        for (lead, k, n) in [
+            (vec![1usize, 2], 48usize, 200usize),
+            (vec![5], 33, 64),
+            (vec![2, 3, 7], 40, 70),
+            (vec![130], 96, 17),
+        ] {
+            let mut shape = lead.clone();
+            shape.push(k);
+            let x = Tensor::randn(0f32, 1.0, shape, &dev).unwrap();
+            let w = Tensor::randn(0f32, 0.2, (n, k), &dev).unwrap();
+            let b = Tensor::randn(0f32, 1.0, n, &dev).unwrap();
+            for bias in [true, false] {
+                let lin = candle_nn::Linear::new(w.clone(), bias.then(|| b.clone()));
+                let want = lin.forward(&x).unwrap();
+                let got = linear(&x, &w, bias.then_some(&b), false).unwrap();
+                assert_eq!(got.dims(), want.dims());
+                let d = crate::model::max_abs_diff(&got, &want);
+                assert!(d < 1e-4, "{lead:?} {k} {n} bias {bias}: {d}");
+                let got = linear(&x, &w, bias.then_some(&b), true).unwrap();
+                let d = crate::model::max_abs_diff(&got, &want.gelu_erf().unwrap());
+                assert!(d < 1e-4, "{lead:?} {k} {n} bias {bias} gelu: {d}");
+            }
+        }
+    }
+
+    #[test]
+    fn linear_rejects_mismatched_shapes() {
+        let dev = Device::Cpu;
+        let x = Tensor::zeros((3, 5), candle_core::DType::F32, &dev).unwrap();
+        let w = Tensor::zeros((4, 6), candle_core::DType::F32, &dev).unwrap();
+        let err = linear(&x, &w, None, false).unwrap_err().to_string();
+        assert!(err.contains("does not fit"), "{err}");
+    }
+
+    #[test]
+    fn residual_add_matches_composed() {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 1.0, (2, 70, 24), &dev).unwrap();
+        let y = Tensor::randn(0f32, 1.0, (2, 70, 24), &dev).unwrap();
+        let g = Tensor::randn(0f32, 1.0, 24, &dev).unwrap();
+        let want = (&x + y.broadcast_mul(&g).unwrap()).unwrap();
+        let d = crate::model::max_abs_diff(&residual_scaled_add(&x, &y, &g).unwrap(), &want);
+        assert!(d < 1e-6, "{d}");
+    }
+}
