@@ -8,7 +8,7 @@ use candle_core::{DType, Device, Module, Tensor};
 use dept3r::model::attention::{blocked_attention, fused_self_attention, QkNormHost};
 use dept3r::model::conv::Conv3x3;
 use dept3r::model::kernels;
-use dept3r::model::layers::LayerNorm;
+use dept3r::model::layers::{Block, BlockSpec, LayerNorm};
 use dept3r::model::rope::{frame_positions, RopeTables};
 use std::time::Instant;
 
@@ -48,6 +48,28 @@ fn main() -> candle_core::Result<()> {
         eps: 1e-5,
     };
     let ln = LayerNorm::no_affine(1e-5);
+    let vb = candle_nn::VarBuilder::zeros(DType::F32, &dev);
+    for qk_norm in [false, true] {
+        let block = Block::new(
+            vb.clone(),
+            BlockSpec {
+                dim: c,
+                num_heads: heads,
+                mlp_ratio: 4.0,
+                norm_eps: 1e-6,
+                qk_norm,
+            },
+        )?;
+        let x = Tensor::randn(0f32, 1.0, (1, n, c), &dev)?;
+        let tabs = qk_norm.then_some(&rope);
+        let name = if qk_norm {
+            "block 1374x1024 (aggregator: qk-norm, RoPE)"
+        } else {
+            "block 1374x1024 (ViT)"
+        };
+        time(name, 5, || block.forward(&x, tabs));
+        time("layer norm 1374x1024", 9, || ln.forward(&x));
+    }
     time("attention: fused (qk-norm + RoPE)", 7, || {
         fused_self_attention(&qkv, heads, Some(&norm), Some(rope.host()))
     });

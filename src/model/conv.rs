@@ -15,6 +15,7 @@
 //! Non-CPU devices and other dtypes use candle's conv2d.
 
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Module, Result, Shape, Tensor};
+use rayon::prelude::*;
 
 /// The padded planes of one image: `cin` planes of `(h+2) x (w+2)` plus two spare elements, so
 /// that every tap's run of `h * (w+2)` elements stays in bounds.
@@ -26,6 +27,74 @@ fn pad_planes(img: &[f32], cin: usize, h: usize, wd: usize, padded: &mut [f32]) 
         for y in 0..h {
             let row = &img[(ci * h + y) * wd..(ci * h + y + 1) * wd];
             dst[(y + 1) * pw + 1..(y + 1) * pw + 1 + wd].copy_from_slice(row);
+        }
+    }
+}
+
+/// The forward pass's input layout for stride `st` (1 or 2): `st * st` phase planes per
+/// channel, `Q_ab[r][c] = x[st r + a - 1][st c + b - 1]` (zero outside the image). Output
+/// (oy, ox) sits at wide position `j = oy * qw + ox`, and its tap (ky, kx) reads phase
+/// `(ky % st, kx % st)` at `j + (ky / st) * qw + kx / st`: every tap is one GEMM with unit
+/// column stride. For stride 1 this is the single padded plane of [`pad_planes`].
+struct PhaseGrid {
+    st: usize,
+    ho: usize,
+    wo: usize,
+    qh: usize,
+    qw: usize,
+    /// Elements per phase plane (two spare ones keep the last tap's run in bounds).
+    plane: usize,
+}
+
+impl PhaseGrid {
+    fn new(h: usize, w: usize, st: usize) -> Self {
+        let (ho, wo) = ((h - 1) / st + 1, (w - 1) / st + 1);
+        let (qh, qw) = (ho + 2 / st, wo + 2 / st);
+        Self {
+            st,
+            ho,
+            wo,
+            qh,
+            qw,
+            plane: qh * qw + 2,
+        }
+    }
+
+    fn wide(&self) -> usize {
+        self.ho * self.qw
+    }
+
+    /// Offset of tap t's run inside the `[phase][Cin][plane]` buffer of `cin` channels.
+    fn tap_offset(&self, t: usize, cin: usize) -> usize {
+        let (ky, kx, st) = (t / 3, t % 3, self.st);
+        ((ky % st) * st + kx % st) * cin * self.plane + (ky / st) * self.qw + kx / st
+    }
+
+    /// Fills `dst` (`st * st * cin * plane` zeros) from one image `[cin, h, w]`.
+    fn fill(&self, img: &[f32], cin: usize, h: usize, w: usize, dst: &mut [f32]) {
+        let st = self.st;
+        for a in 0..st {
+            for bb in 0..st {
+                for ci in 0..cin {
+                    let q = &mut dst[((a * st + bb) * cin + ci) * self.plane..][..self.plane];
+                    for r in 0..self.qh {
+                        let Some(y) = (st * r + a).checked_sub(1).filter(|&y| y < h) else {
+                            continue;
+                        };
+                        let src = &img[(ci * h + y) * w..(ci * h + y + 1) * w];
+                        let row = &mut q[r * self.qw..(r + 1) * self.qw];
+                        if st == 1 {
+                            row[1..1 + w].copy_from_slice(src);
+                            continue;
+                        }
+                        for (c, v) in row.iter_mut().enumerate() {
+                            if let Some(xx) = (st * c + bb).checked_sub(1).filter(|&xx| xx < w) {
+                                *v = src[xx];
+                            }
+                        }
+                    }
+                }
+            }
         }
     }
 }
@@ -172,7 +241,12 @@ impl CustomOp2 for Conv3x3KernelGrad {
 }
 use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
 
-struct Conv3x3Same;
+/// Floats of one column tile's working set (accumulator plus input runs), ~1 MiB.
+const TILE_FLOATS: usize = 1 << 20;
+
+struct Conv3x3Same {
+    stride: usize,
+}
 
 impl CustomOp2 for Conv3x3Same {
     fn name(&self) -> &'static str {
@@ -197,60 +271,85 @@ impl CustomOp2 for Conv3x3Same {
                 xl.shape()
             );
         }
-        let pw = wd + 2;
-        // Two spare elements so the last tap's run stays in bounds.
-        let plane = (h + 2) * pw + 2;
-        let wide = h * pw;
+        let st = self.stride;
+        if st == 0 || st > 2 {
+            candle_core::bail!("conv3x3: stride {st} is not 1 or 2");
+        }
+        let grid = PhaseGrid::new(h, wd, st);
+        let (ho, wo, qw, wide) = (grid.ho, grid.wo, grid.qw, grid.wide());
         // Weights per tap: [9][Cout][Cin].
         let taps = reorder_taps(w, cout, cin, true);
-        let mut out = vec![0f32; n * cout * h * wd];
-        let mut padded = vec![0f32; cin * plane];
-        let mut acc = vec![0f32; cout * wide];
-        let par = gemm::Parallelism::Rayon(candle_core::utils::get_num_threads());
+        // The wide grid in column tiles: a tile's accumulator and the input runs its taps read
+        // stay in L2 across the 9 taps (one GEMM over the whole grid re-streamed both from
+        // memory 9 times: 66-130 GFLOP/s on the DPT heads' full-resolution layers), and the
+        // tiles give the threads independent work.
+        let tile = (TILE_FLOATS / (3 * cin + cout)).clamp(256, 8192).min(wide);
+        let tiles = wide.div_ceil(tile);
+        let mut out = vec![0f32; n * cout * ho * wo];
+        let mut padded = vec![0f32; st * st * cin * grid.plane];
+        let mut acc = vec![0f32; tiles * cout * tile]; // [tile][Cout][tile columns]
         for b in 0..n {
-            pad_planes(
+            if b > 0 {
+                padded.fill(0.0);
+            }
+            grid.fill(
                 &x[b * cin * h * wd..(b + 1) * cin * h * wd],
                 cin,
                 h,
                 wd,
                 &mut padded,
             );
-            for t in 0..9 {
-                let (ky, kx) = (t / 3, t % 3);
-                let offset = ky * pw + kx;
-                // SAFETY: dst is cout x wide (row stride wide); lhs is cout x cin contiguous;
-                // rhs reads, for channel ci, plane[ci][offset .. offset + wide), which ends at
-                // most at (h+2)*pw + 1 < plane. All pointers come from live Vecs of these sizes.
-                unsafe {
-                    gemm::gemm(
-                        cout,
-                        wide,
-                        cin,
-                        acc.as_mut_ptr(),
-                        1,
-                        wide as isize,
-                        t > 0,
-                        taps.as_ptr().add(t * cout * cin),
-                        1,
-                        cin as isize,
-                        padded.as_ptr().add(offset),
-                        1,
-                        plane as isize,
-                        1.0,
-                        1.0,
-                        false,
-                        false,
-                        false,
-                        par,
-                    );
-                }
-            }
-            let dst = &mut out[b * cout * h * wd..(b + 1) * cout * h * wd];
-            for (dense, wide_row) in wide_rows(cout, h, wd) {
-                dst[dense].copy_from_slice(&acc[wide_row]);
-            }
+            let (padded, taps, grid) = (&padded, &taps, &grid);
+            acc.par_chunks_mut(cout * tile)
+                .enumerate()
+                .for_each(|(ti, dst)| {
+                    let j0 = ti * tile;
+                    let cols = tile.min(wide - j0);
+                    for t in 0..9 {
+                        let offset = grid.tap_offset(t, cin) + j0;
+                        // SAFETY: dst is cout x cols (row stride `tile`) inside this tile's
+                        // block; lhs is cout x cin contiguous; rhs reads, for channel ci,
+                        // elements offset + ci * plane + c for c < cols, which stay inside
+                        // the tap's phase plane (see `PhaseGrid`). All pointers come from live
+                        // Vecs of these sizes.
+                        unsafe {
+                            gemm::gemm(
+                                cout,
+                                cols,
+                                cin,
+                                dst.as_mut_ptr(),
+                                1,
+                                tile as isize,
+                                t > 0,
+                                taps.as_ptr().add(t * cout * cin),
+                                1,
+                                cin as isize,
+                                padded.as_ptr().add(offset),
+                                1,
+                                grid.plane as isize,
+                                1.0,
+                                1.0,
+                                false,
+                                false,
+                                false,
+                                gemm::Parallelism::None,
+                            );
+                        }
+                    }
+                });
+            let dst = &mut out[b * cout * ho * wo..(b + 1) * cout * ho * wo];
+            dst.par_chunks_mut(ho * wo)
+                .enumerate()
+                .for_each(|(co, plane_out)| {
+                    for (oy, row) in plane_out.chunks_mut(wo).enumerate() {
+                        for (ox, v) in row.iter_mut().enumerate() {
+                            let j = oy * qw + ox;
+                            *v = acc[(j / tile) * cout * tile + co * tile + j % tile];
+                        }
+                    }
+                });
         }
-        Ok((CpuStorage::F32(out), Shape::from((n, cout, h, wd))))
+        Ok((CpuStorage::F32(out), Shape::from((n, cout, ho, wo))))
     }
 
     fn bwd(
@@ -260,8 +359,11 @@ impl CustomOp2 for Conv3x3Same {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        if self.stride != 1 {
+            candle_core::bail!("conv3x3: the backward pass is for stride 1 only");
+        }
         let grad = grad.contiguous()?;
-        let grad_x = grad.apply_op2_no_bwd(&flipped_transposed(w)?, &Conv3x3Same)?;
+        let grad_x = grad.apply_op2_no_bwd(&flipped_transposed(w)?, &Conv3x3Same { stride: 1 })?;
         let grad_w = x
             .detach()
             .contiguous()?
@@ -391,8 +493,33 @@ impl Conv3x3 {
         }
     }
 
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
     fn use_fast_path(&self, x: &Tensor) -> bool {
         x.device().is_cpu() && x.dtype() == DType::F32 && self.weight.dtype() == DType::F32
+    }
+}
+
+impl Conv3x3 {
+    /// The same kernel at stride 2 (padding 1): inference only on the fast path (candle's
+    /// conv2d elsewhere), e.g. the DPT's downsampling layer.
+    pub fn forward_stride2(&self, x: &Tensor) -> Result<Tensor> {
+        if !self.use_fast_path(x) || x.track_op() || self.weight.track_op() {
+            let y = x.conv2d(&self.weight, 1, 2, 1, 1)?;
+            return match &self.bias {
+                Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?),
+                None => Ok(y),
+            };
+        }
+        let y = x
+            .contiguous()?
+            .apply_op2_no_bwd(&self.weight.contiguous()?, &Conv3x3Same { stride: 2 })?;
+        match &self.bias {
+            Some(b) => add_channel_bias(&y, b),
+            None => Ok(y),
+        }
     }
 }
 
@@ -403,10 +530,11 @@ impl Module for Conv3x3 {
         }
         let x = x.contiguous()?;
         let w = self.weight.contiguous()?;
+        let op = Conv3x3Same { stride: 1 };
         let y = if x.track_op() || w.track_op() {
-            x.apply_op2(&w, Conv3x3Same)?
+            x.apply_op2(&w, op)?
         } else {
-            x.apply_op2_no_bwd(&w, &Conv3x3Same)?
+            x.apply_op2_no_bwd(&w, &op)?
         };
         match &self.bias {
             Some(b) => add_channel_bias(&y, b),
@@ -428,6 +556,8 @@ mod tests {
             (1, 8, 4, 1, 1),
             (1, 4, 6, 5, 1),
             (3, 16, 16, 12, 10),
+            // Several column tiles, the last one partial.
+            (1, 40, 8, 37, 61),
         ] {
             let x = Tensor::randn(0f32, 1.0, (n, cin, h, w), &dev).unwrap();
             let k = Tensor::randn(0f32, 1.0, (cout, cin, 3, 3), &dev).unwrap();
@@ -436,6 +566,34 @@ mod tests {
             assert!(conv.use_fast_path(&x));
             let ours = conv.forward(&x).unwrap();
             let theirs = conv.fallback.forward(&x).unwrap();
+            let d = crate::model::max_abs_diff(&ours, &theirs);
+            assert!(d < 1e-4, "{n} {cin} {cout} {h} {w}: {d}");
+        }
+    }
+
+    #[test]
+    fn stride2_matches_candle_conv2d() {
+        let dev = Device::Cpu;
+        // Odd and even sides (the padded row is rounded up to an even length), one pixel, and
+        // several column tiles.
+        for (n, cin, cout, h, w) in [
+            (2, 3, 5, 7, 9),
+            (1, 4, 6, 8, 6),
+            (1, 2, 3, 1, 1),
+            (1, 5, 2, 2, 7),
+            (1, 40, 8, 75, 93),
+        ] {
+            let x = Tensor::randn(0f32, 1.0, (n, cin, h, w), &dev).unwrap();
+            let k = Tensor::randn(0f32, 1.0, (cout, cin, 3, 3), &dev).unwrap();
+            let b = Tensor::randn(0f32, 1.0, cout, &dev).unwrap();
+            let conv = Conv3x3::from_tensors(k.clone(), Some(b.clone()));
+            let ours = conv.forward_stride2(&x).unwrap();
+            let theirs = x
+                .conv2d(&k, 1, 2, 1, 1)
+                .unwrap()
+                .broadcast_add(&b.reshape((1, cout, 1, 1)).unwrap())
+                .unwrap();
+            assert_eq!(ours.dims(), theirs.dims(), "{n} {cin} {cout} {h} {w}");
             let d = crate::model::max_abs_diff(&ours, &theirs);
             assert!(d < 1e-4, "{n} {cin} {cout} {h} {w}: {d}");
         }

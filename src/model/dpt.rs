@@ -8,7 +8,7 @@
 //! no ReLU after the last conv.
 
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
+use candle_nn::VarBuilder;
 
 use super::config::ModelConfig;
 use super::conv::{add_channel_bias, Conv3x3};
@@ -22,34 +22,6 @@ pub enum Activation {
     Exp,
     /// `sign(y) * (exp(|y|) - 1)` (world points, motion)
     InvLog,
-}
-
-fn conv2d(
-    vb: VarBuilder,
-    cin: usize,
-    cout: usize,
-    k: usize,
-    stride: usize,
-    pad: usize,
-    bias: bool,
-) -> Result<Conv2d> {
-    let w = vb.get((cout, cin, k, k), "weight")?;
-    let b = if bias {
-        Some(vb.get(cout, "bias")?)
-    } else {
-        None
-    };
-    Ok(Conv2d::new(
-        w,
-        b,
-        Conv2dConfig {
-            padding: pad,
-            stride,
-            dilation: 1,
-            groups: 1,
-            cudnn_fwd_algo: None,
-        },
-    ))
 }
 
 /// A 1x1 convolution as a matmul over channels: [N, Cin, H, W] -> [N, Cout, H, W].
@@ -118,31 +90,29 @@ impl PatchTransposeConv {
 /// Conv2d(k3, s2, p1). candle 0.11's backward of a strided conv mis-sizes the gradient when
 /// the input side is odd, so the differentiable path runs the 3x3 conv at stride 1 (the
 /// shifted-GEMM conv, which has a fast backward) and keeps every second row and column: the
-/// same values for 4x the work of a small layer, on the training path only.
+/// same values for 4x the work of a small layer, on the training path only. Inference runs the
+/// shifted-GEMM conv at stride 2 directly (candle's im2col conv2d took ~90 ms per frame here).
 #[derive(Clone, Debug)]
 struct DownConv {
-    conv: Conv2d,
-    stride1: Conv3x3,
+    conv: Conv3x3,
     differentiable: bool,
 }
 
 impl DownConv {
     fn new(vb: VarBuilder, c: usize) -> Result<Self> {
-        let conv = conv2d(vb, c, c, 3, 2, 1, true)?;
+        let conv = Conv3x3::new(vb, c, c, true)?;
         let differentiable = conv.weight().is_variable();
-        let stride1 = Conv3x3::from_tensors(conv.weight().clone(), conv.bias().cloned());
         Ok(Self {
             conv,
-            stride1,
             differentiable,
         })
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         if !self.differentiable && !x.track_op() {
-            return self.conv.forward(x);
+            return self.conv.forward_stride2(x);
         }
-        let y = self.stride1.forward(x)?;
+        let y = self.conv.forward(x)?;
         let (_, _, h, w) = y.dims4()?;
         let rows: Vec<u32> = (0..h as u32).step_by(2).collect();
         let cols: Vec<u32> = (0..w as u32).step_by(2).collect();
