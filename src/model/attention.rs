@@ -10,6 +10,8 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use super::kernels::{chunks_for_each, map_collect, threaded};
+
 /// Queries per block: 128 x 1374 scores (one VGGT-1B frame) stay within L2; larger blocks
 /// amortise the packing of k and v better (64 -> 128 was ~4% faster per attention call).
 const QUERY_BLOCK: usize = 128;
@@ -60,7 +62,8 @@ impl CustomOp3 for BlockedAttention {
         let mut out = vec![0f32; b * h * n * dv];
         // One task per (batch, head); each owns its rows of `out`.
         let head_out: Vec<&mut [f32]> = out.chunks_mut(n * dv).collect();
-        head_out.into_par_iter().enumerate().for_each(|(bh, head)| {
+        let work = b * h * n * nk * (d + dv);
+        let task = |(bh, head): (usize, &mut [f32])| {
             attend_head(
                 &q[bh * n * d..(bh + 1) * n * d],
                 &k[bh * nk * d..(bh + 1) * nk * d],
@@ -69,7 +72,12 @@ impl CustomOp3 for BlockedAttention {
                 self.scale,
                 head,
             );
-        });
+        };
+        if threaded(work) {
+            head_out.into_par_iter().enumerate().for_each(task);
+        } else {
+            head_out.into_iter().enumerate().for_each(task);
+        }
         Ok((CpuStorage::F32(out), Shape::from((b, h, n, dv))))
     }
 }
@@ -254,38 +262,36 @@ impl CustomOp1 for FusedSelfAttention<'_> {
             d: hd,
             dv: hd,
         };
-        let heads: Vec<Vec<f32>> = (0..b * self.heads)
-            .into_par_iter()
-            .map(|bh| {
-                let (bi, h) = (bh / self.heads, bh % self.heads);
-                let (mut qh, mut kh, mut vh) =
-                    (vec![0f32; n * hd], vec![0f32; n * hd], vec![0f32; n * hd]);
-                for t in 0..n {
-                    let row = &qkv[(bi * n + t) * c3..(bi * n + t + 1) * c3];
-                    let (qr, kr, vr) = (
-                        &mut qh[t * hd..(t + 1) * hd],
-                        &mut kh[t * hd..(t + 1) * hd],
-                        &mut vh[t * hd..(t + 1) * hd],
-                    );
-                    qr.copy_from_slice(&row[h * hd..(h + 1) * hd]);
-                    kr.copy_from_slice(&row[c + h * hd..c + (h + 1) * hd]);
-                    vr.copy_from_slice(&row[2 * c + h * hd..2 * c + (h + 1) * hd]);
-                    if let Some(nm) = self.qk_norm {
-                        layer_norm_row(qr, &nm.q_weight, &nm.q_bias, nm.eps);
-                        layer_norm_row(kr, &nm.k_weight, &nm.k_bias, nm.eps);
-                    }
-                    if let Some(r) = self.rope {
-                        r.rotate(t, qr);
-                        r.rotate(t, kr);
-                    }
+        let work = b * self.heads * n * n * 2 * hd;
+        let heads: Vec<Vec<f32>> = map_collect(b * self.heads, work, |bh| {
+            let (bi, h) = (bh / self.heads, bh % self.heads);
+            let (mut qh, mut kh, mut vh) =
+                (vec![0f32; n * hd], vec![0f32; n * hd], vec![0f32; n * hd]);
+            for t in 0..n {
+                let row = &qkv[(bi * n + t) * c3..(bi * n + t + 1) * c3];
+                let (qr, kr, vr) = (
+                    &mut qh[t * hd..(t + 1) * hd],
+                    &mut kh[t * hd..(t + 1) * hd],
+                    &mut vh[t * hd..(t + 1) * hd],
+                );
+                qr.copy_from_slice(&row[h * hd..(h + 1) * hd]);
+                kr.copy_from_slice(&row[c + h * hd..c + (h + 1) * hd]);
+                vr.copy_from_slice(&row[2 * c + h * hd..2 * c + (h + 1) * hd]);
+                if let Some(nm) = self.qk_norm {
+                    layer_norm_row(qr, &nm.q_weight, &nm.q_bias, nm.eps);
+                    layer_norm_row(kr, &nm.k_weight, &nm.k_bias, nm.eps);
                 }
-                let mut out = vec![0f32; n * hd];
-                attend_head(&qh, &kh, &vh, dims, scale, &mut out);
-                out
-            })
-            .collect();
+                if let Some(r) = self.rope {
+                    r.rotate(t, qr);
+                    r.rotate(t, kr);
+                }
+            }
+            let mut out = vec![0f32; n * hd];
+            attend_head(&qh, &kh, &vh, dims, scale, &mut out);
+            out
+        });
         let mut out = vec![0f32; b * n * c];
-        out.par_chunks_mut(c).enumerate().for_each(|(row, dst)| {
+        chunks_for_each(&mut out, c, b * n * c, |row, dst| {
             let (bi, t) = (row / n, row % n);
             for (h, part) in dst.chunks_exact_mut(hd).enumerate() {
                 part.copy_from_slice(&heads[bi * self.heads + h][t * hd..(t + 1) * hd]);

@@ -8,10 +8,10 @@
 //! only.
 
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
 
 use super::config::ModelConfig;
-use super::layers::{linear, Block, BlockSpec, LayerNorm, MatmulPrecision, Mlp};
+use super::layers::{linear, Block, BlockSpec, CastLinear, LayerNorm, MatmulPrecision, Mlp};
 
 #[derive(Clone, Debug)]
 pub struct CameraHead {
@@ -19,8 +19,8 @@ pub struct CameraHead {
     trunk: Vec<Block>,
     trunk_norm: LayerNorm,
     adaln_norm: LayerNorm,
-    embed_pose: Linear,
-    pose_ln_modulation: Linear,
+    embed_pose: CastLinear,
+    pose_ln_modulation: CastLinear,
     pose_branch: Mlp,
     empty_pose_tokens: Tensor, // [1, 1, 9]
     iterations: usize,
@@ -44,9 +44,14 @@ impl CameraHead {
             trunk,
             trunk_norm: LayerNorm::new(vb.pp("trunk_norm"), d, 1e-5)?,
             adaln_norm: LayerNorm::no_affine(1e-6),
-            embed_pose: linear(vb.pp("embed_pose"), 9, d, true)?,
+            embed_pose: CastLinear::new(linear(vb.pp("embed_pose"), 9, d, true)?),
             // Index 0 of upstream's Sequential is the parameter-free SiLU.
-            pose_ln_modulation: linear(vb.pp("poseLN_modulation.1"), d, 3 * d, true)?,
+            pose_ln_modulation: CastLinear::new(linear(
+                vb.pp("poseLN_modulation.1"),
+                d,
+                3 * d,
+                true,
+            )?),
             pose_branch: Mlp::new(vb.pp("pose_branch"), d, d / 2, 9)?,
             empty_pose_tokens: vb.get((1, 1, 9), "empty_pose_tokens")?,
             iterations: cfg.camera_head.iterations,

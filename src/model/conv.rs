@@ -14,8 +14,8 @@
 //! whole-image-kernel conv) ran on scalar dot products and took about half of a training step.
 //! Non-CPU devices and other dtypes use candle's conv2d.
 
+use super::kernels::chunks_for_each;
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Module, Result, Shape, Tensor};
-use rayon::prelude::*;
 
 /// The padded planes of one image: `cin` planes of `(h+2) x (w+2)` plus two spare elements, so
 /// that every tap's run of `h * (w+2)` elements stays in bounds.
@@ -300,54 +300,55 @@ impl CustomOp2 for Conv3x3Same {
                 &mut padded,
             );
             let (padded, taps, grid) = (&padded, &taps, &grid);
-            acc.par_chunks_mut(cout * tile)
-                .enumerate()
-                .for_each(|(ti, dst)| {
-                    let j0 = ti * tile;
-                    let cols = tile.min(wide - j0);
-                    for t in 0..9 {
-                        let offset = grid.tap_offset(t, cin) + j0;
-                        // SAFETY: dst is cout x cols (row stride `tile`) inside this tile's
-                        // block; lhs is cout x cin contiguous; rhs reads, for channel ci,
-                        // elements offset + ci * plane + c for c < cols, which stay inside
-                        // the tap's phase plane (see `PhaseGrid`). All pointers come from live
-                        // Vecs of these sizes.
-                        unsafe {
-                            gemm::gemm(
-                                cout,
-                                cols,
-                                cin,
-                                dst.as_mut_ptr(),
-                                1,
-                                tile as isize,
-                                t > 0,
-                                taps.as_ptr().add(t * cout * cin),
-                                1,
-                                cin as isize,
-                                padded.as_ptr().add(offset),
-                                1,
-                                grid.plane as isize,
-                                1.0,
-                                1.0,
-                                false,
-                                false,
-                                false,
-                                gemm::Parallelism::None,
-                            );
-                        }
+            chunks_for_each(&mut acc, cout * tile, 9 * cout * cin * wide, |ti, dst| {
+                let j0 = ti * tile;
+                let cols = tile.min(wide - j0);
+                for t in 0..9 {
+                    let offset = grid.tap_offset(t, cin) + j0;
+                    // SAFETY: dst is cout x cols (row stride `tile`) inside this tile's
+                    // block; lhs is cout x cin contiguous; rhs reads, for channel ci,
+                    // elements offset + ci * plane + c for c < cols, which stay inside
+                    // the tap's phase plane (see `PhaseGrid`). All pointers come from live
+                    // Vecs of these sizes.
+                    unsafe {
+                        gemm::gemm(
+                            cout,
+                            cols,
+                            cin,
+                            dst.as_mut_ptr(),
+                            1,
+                            tile as isize,
+                            t > 0,
+                            taps.as_ptr().add(t * cout * cin),
+                            1,
+                            cin as isize,
+                            padded.as_ptr().add(offset),
+                            1,
+                            grid.plane as isize,
+                            1.0,
+                            1.0,
+                            false,
+                            false,
+                            false,
+                            gemm::Parallelism::None,
+                        );
                     }
-                });
+                }
+            });
             let dst = &mut out[b * cout * ho * wo..(b + 1) * cout * ho * wo];
-            dst.par_chunks_mut(ho * wo)
-                .enumerate()
-                .for_each(|(co, plane_out)| {
-                    for (oy, row) in plane_out.chunks_mut(wo).enumerate() {
-                        for (ox, v) in row.iter_mut().enumerate() {
-                            let j = oy * qw + ox;
-                            *v = acc[(j / tile) * cout * tile + co * tile + j % tile];
-                        }
+            chunks_for_each(dst, ho * wo, cout * ho * wo, |co, plane_out| {
+                for (oy, row) in plane_out.chunks_mut(wo).enumerate() {
+                    // The row's wide run, in pieces that end at tile boundaries.
+                    let (mut j, mut ox) = (oy * qw, 0);
+                    while ox < wo {
+                        let (ti, off) = (j / tile, j % tile);
+                        let len = (tile - off).min(wo - ox);
+                        let src = &acc[ti * cout * tile + co * tile + off..][..len];
+                        row[ox..ox + len].copy_from_slice(src);
+                        (j, ox) = (j + len, ox + len);
                     }
-                });
+                }
+            });
         }
         Ok((CpuStorage::F32(out), Shape::from((n, cout, ho, wo))))
     }

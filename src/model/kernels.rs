@@ -20,6 +20,58 @@ use super::attention::exp_nonpositive;
 /// Inputs with at most this many rows use the dot-product path.
 const SKINNY_ROWS: usize = 8;
 
+/// Work (elements or multiply-adds) below which a kernel stays on the calling thread: handing
+/// a job to rayon's pool costs a wake-up and a context switch each way, which is more than a
+/// small op takes (the tiny model's forward spent ~30% in the scheduler when every kernel went
+/// through the pool).
+const PAR_MIN_WORK: usize = 1 << 18;
+
+/// Whether `work` is worth rayon's pool.
+pub(crate) fn threaded(work: usize) -> bool {
+    work >= PAR_MIN_WORK && rayon::current_num_threads() > 1
+}
+
+/// gemm's parallelism for a product of `madds` multiply-adds.
+pub(crate) fn gemm_parallelism(madds: usize) -> gemm::Parallelism {
+    if threaded(madds >> 4) {
+        gemm::Parallelism::Rayon(candle_core::utils::get_num_threads())
+    } else {
+        gemm::Parallelism::None
+    }
+}
+
+/// `f(index, chunk)` over the `chunk`-sized pieces of `data`, on rayon's pool only when `work`
+/// is large enough.
+pub(crate) fn chunks_for_each<T: Send>(
+    data: &mut [T],
+    chunk: usize,
+    work: usize,
+    f: impl Fn(usize, &mut [T]) + Sync + Send,
+) {
+    if threaded(work) {
+        data.par_chunks_mut(chunk)
+            .enumerate()
+            .for_each(|(i, c)| f(i, c));
+    } else {
+        data.chunks_mut(chunk)
+            .enumerate()
+            .for_each(|(i, c)| f(i, c));
+    }
+}
+
+/// `(0..count).map(f).collect()`, on rayon's pool only when `work` is large enough.
+pub(crate) fn map_collect<R: Send>(
+    count: usize,
+    work: usize,
+    f: impl Fn(usize) -> R + Sync + Send,
+) -> Vec<R> {
+    if threaded(work) {
+        (0..count).into_par_iter().map(f).collect()
+    } else {
+        (0..count).map(f).collect()
+    }
+}
+
 fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
     let data = match s {
         CpuStorage::F32(d) => d,
@@ -92,7 +144,8 @@ unsafe fn gelu_avx2(v: &mut [f32]) {
 
 /// Applies the exact GELU to every element, in parallel chunks.
 fn gelu_par(v: &mut [f32]) {
-    v.par_chunks_mut(1 << 14).for_each(gelu_in_place);
+    let len = v.len();
+    chunks_for_each(v, 1 << 14, len, |_, c| gelu_in_place(c));
 }
 
 /// `out[r][j] = x_r . w_j` for `R` input rows and the rows `w_j` of `w` (each `k` long): each
@@ -155,35 +208,32 @@ fn dot_rows_dispatch<const R: usize>(xs: [&[f32]; R], w: &[f32], k: usize, dst: 
 /// Rows `x` [m, k] (m <= SKINNY_ROWS) times W^T, by feature blocks in parallel: [m, n].
 fn skinny_matmul(x: &[f32], w: &[f32], m: usize, n: usize, k: usize) -> Vec<f32> {
     const BLOCK: usize = 64;
-    let blocks: Vec<Vec<Vec<f32>>> = (0..n.div_ceil(BLOCK))
-        .into_par_iter()
-        .map(|blk| {
-            let (j0, cols) = (blk * BLOCK, BLOCK.min(n - blk * BLOCK));
-            let wblk = &w[j0 * k..(j0 + cols) * k];
-            let mut dst = vec![vec![0f32; cols]; m];
-            let row = |r: usize| &x[r * k..(r + 1) * k];
-            let mut r = 0;
-            while r < m {
-                let left = m - r;
-                if left >= 4 {
-                    dot_rows_dispatch(
-                        [row(r), row(r + 1), row(r + 2), row(r + 3)],
-                        wblk,
-                        k,
-                        &mut dst[r..],
-                    );
-                    r += 4;
-                } else if left >= 2 {
-                    dot_rows_dispatch([row(r), row(r + 1)], wblk, k, &mut dst[r..]);
-                    r += 2;
-                } else {
-                    dot_rows_dispatch([row(r)], wblk, k, &mut dst[r..]);
-                    r += 1;
-                }
+    let blocks: Vec<Vec<Vec<f32>>> = map_collect(n.div_ceil(BLOCK), m * n * k, |blk| {
+        let (j0, cols) = (blk * BLOCK, BLOCK.min(n - blk * BLOCK));
+        let wblk = &w[j0 * k..(j0 + cols) * k];
+        let mut dst = vec![vec![0f32; cols]; m];
+        let row = |r: usize| &x[r * k..(r + 1) * k];
+        let mut r = 0;
+        while r < m {
+            let left = m - r;
+            if left >= 4 {
+                dot_rows_dispatch(
+                    [row(r), row(r + 1), row(r + 2), row(r + 3)],
+                    wblk,
+                    k,
+                    &mut dst[r..],
+                );
+                r += 4;
+            } else if left >= 2 {
+                dot_rows_dispatch([row(r), row(r + 1)], wblk, k, &mut dst[r..]);
+                r += 2;
+            } else {
+                dot_rows_dispatch([row(r)], wblk, k, &mut dst[r..]);
+                r += 1;
             }
-            dst
-        })
-        .collect();
+        }
+        dst
+    });
     let mut out = vec![0f32; m * n];
     for (blk, rows) in blocks.iter().enumerate() {
         for (r, part) in rows.iter().enumerate() {
@@ -237,7 +287,7 @@ impl FusedLinear {
         } else {
             out = vec![0f32; m * n];
             if let Some(b) = b {
-                out.par_chunks_mut(n).for_each(|row| row.copy_from_slice(b));
+                chunks_for_each(&mut out, n, m * n, |_, row| row.copy_from_slice(b));
             }
             // SAFETY: dst is m x n row-major, lhs m x k row-major, rhs (k x n) is W^T: element
             // (kk, j) = w[j * k + kk]. All are live buffers of exactly these sizes.
@@ -261,7 +311,7 @@ impl FusedLinear {
                     false,
                     false,
                     false,
-                    gemm::Parallelism::Rayon(candle_core::utils::get_num_threads()),
+                    gemm_parallelism(m * n * k),
                 );
             }
             if self.gelu {
@@ -355,15 +405,15 @@ impl CustomOp3 for ResidualScaledAdd {
             );
         }
         let mut out = vec![0f32; x.len()];
-        out.par_chunks_mut(c * 64)
-            .zip(x.par_chunks(c * 64).zip(y.par_chunks(c * 64)))
-            .for_each(|(o, (xa, ya))| {
-                for ((orow, xrow), yrow) in o.chunks_mut(c).zip(xa.chunks(c)).zip(ya.chunks(c)) {
-                    for (((o, &xv), &yv), &gv) in orow.iter_mut().zip(xrow).zip(yrow).zip(g) {
-                        *o = xv + gv * yv;
-                    }
+        let len = out.len();
+        chunks_for_each(&mut out, c * 64, len, |i, o| {
+            let (xa, ya) = (&x[i * c * 64..][..o.len()], &y[i * c * 64..][..o.len()]);
+            for ((orow, xrow), yrow) in o.chunks_mut(c).zip(xa.chunks(c)).zip(ya.chunks(c)) {
+                for (((o, &xv), &yv), &gv) in orow.iter_mut().zip(xrow).zip(yrow).zip(g) {
+                    *o = xv + gv * yv;
                 }
-            });
+            }
+        });
         Ok((CpuStorage::F32(out), xl.shape().clone()))
     }
 }

@@ -195,7 +195,6 @@ impl candle_core::CustomOp1 for BilinearTaps {
         s: &candle_core::CpuStorage,
         l: &candle_core::Layout,
     ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        use rayon::prelude::*;
         let data = match s {
             candle_core::CpuStorage::F32(d) => d,
             _ => candle_core::bail!("bilinear taps: f32 only"),
@@ -209,21 +208,21 @@ impl candle_core::CustomOp1 for BilinearTaps {
         let rows = bilinear_taps(h, oh);
         let cols = bilinear_taps(w, ow);
         let mut out = vec![0f32; n * c * oh * ow];
-        out.par_chunks_mut(oh * ow)
-            .zip(x.par_chunks(h * w))
-            .for_each(|(dst, src)| {
-                let mut tmp = vec![0f32; w];
-                for (y, &(y0, y1, ly)) in rows.iter().enumerate() {
-                    let (r0, r1) = (&src[y0 * w..(y0 + 1) * w], &src[y1 * w..(y1 + 1) * w]);
-                    for ((t, a), b) in tmp.iter_mut().zip(r0).zip(r1) {
-                        *t = a + (b - a) * ly;
-                    }
-                    let drow = &mut dst[y * ow..(y + 1) * ow];
-                    for (d, &(x0, x1, lx)) in drow.iter_mut().zip(&cols) {
-                        *d = tmp[x0] + (tmp[x1] - tmp[x0]) * lx;
-                    }
+        let len = out.len();
+        super::kernels::chunks_for_each(&mut out, oh * ow, len, |i, dst| {
+            let src = &x[i * h * w..(i + 1) * h * w];
+            let mut tmp = vec![0f32; w];
+            for (y, &(y0, y1, ly)) in rows.iter().enumerate() {
+                let (r0, r1) = (&src[y0 * w..(y0 + 1) * w], &src[y1 * w..(y1 + 1) * w]);
+                for ((t, a), b) in tmp.iter_mut().zip(r0).zip(r1) {
+                    *t = a + (b - a) * ly;
                 }
-            });
+                let drow = &mut dst[y * ow..(y + 1) * ow];
+                for (d, &(x0, x1, lx)) in drow.iter_mut().zip(&cols) {
+                    *d = tmp[x0] + (tmp[x1] - tmp[x0]) * lx;
+                }
+            }
+        });
         Ok((
             candle_core::CpuStorage::F32(out),
             candle_core::Shape::from((n, c, oh, ow)),
