@@ -241,8 +241,9 @@ impl CustomOp2 for Conv3x3KernelGrad {
 }
 use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
 
-/// Floats of one column tile's working set (accumulator plus input runs), ~1 MiB.
-const TILE_FLOATS: usize = 1 << 20;
+/// Floats of one column tile's working set (accumulator plus the three kernel rows' input
+/// runs), 1 MiB: 1 MiB and 4 MiB tiles timed the same within noise.
+const TILE_FLOATS: usize = 1 << 18;
 
 struct Conv3x3Same {
     stride: usize,

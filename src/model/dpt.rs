@@ -7,7 +7,7 @@
 //! §10.7): the residual units add `relu(x)`, not `x`; refinenet4 has no first residual unit;
 //! no ReLU after the last conv.
 
-use candle_core::{Module, Result, Tensor, D};
+use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
 use super::config::ModelConfig;
@@ -405,12 +405,13 @@ impl DptHead {
             let t = self.norm.forward(&t)?;
             let (pw, pb) = &self.projects[k];
             let oc = pw.dim(0)?;
-            let t = t
-                .broadcast_matmul(&pw.t()?)?
-                .broadcast_add(pb)?
-                .transpose(1, 2)?
-                .contiguous()?
-                .reshape((n, oc, hp, wp))?;
+            let fused = !pw.is_variable() && t.device().is_cpu() && t.dtype() == DType::F32;
+            let t = if fused {
+                super::kernels::linear(&t, pw, Some(pb), false)?
+            } else {
+                t.broadcast_matmul(&pw.t()?)?.broadcast_add(pb)?
+            };
+            let t = t.transpose(1, 2)?.contiguous()?.reshape((n, oc, hp, wp))?;
             let t = add_uv_embedding(&t, aspect)?;
             feats.push(self.resize_layers[k].forward(&t)?);
         }
