@@ -117,14 +117,6 @@ fn main() -> candle_core::Result<()> {
         9,
         || kernels::linear(&cam, fc2.weight(), None, false),
     );
-    let y = Tensor::randn(0f32, 1.0, (1, n, c), &dev)?;
-    let g = Tensor::randn(0f32, 1.0, c, &dev)?;
-    time("residual x + gamma * y: candle", 9, || {
-        &x + y.broadcast_mul(&g)?
-    });
-    time("residual x + gamma * y: fused kernel", 9, || {
-        kernels::residual_scaled_add(&x, &y, &g)
-    });
     // DPT convolutions of one 518x518 frame: refinenet1's 256 -> 256 at 148x148 (the heads'
     // largest 3x3 layers), output_conv1's 256 -> 128 at 296x296, output_conv2's 128 -> 32 at
     // 518x518, and the stride-2 1024-channel downsampling at 37x37.
@@ -152,6 +144,10 @@ fn main() -> candle_core::Result<()> {
     };
     time("conv2d 1024->1024 stride 2 at 37^2 (candle)", 3, || {
         x.conv2d(&w, cfg.padding, cfg.stride, 1, 1)
+    });
+    let down = Conv3x3::from_tensors(w.clone(), None);
+    time("conv3x3 1024->1024 stride 2 at 37^2 (ours)", 3, || {
+        down.forward_stride2(&x)
     });
     Ok(())
 }

@@ -1,14 +1,12 @@
 //! Fused CPU kernels of the transformer blocks' inference path (f32).
 //!
-//! candle runs `x W^T + b`, the GELU and the LayerScale residual as separate ops, each a full
-//! pass over a [tokens, width] buffer with its own allocation and thread-pool round (for a
-//! VGGT-1B frame, the MLP hidden state alone is 1374 x 4096). Here:
-//!
-//! * [`linear`]: the bias is written into the output first and the GEMM accumulates onto it, with
-//!   an optional exact-GELU epilogue (the MLP's first layer); inputs of a few rows (the camera
-//!   trunk runs one token per frame) take a dot-product path instead, because the GEMM would pack
-//!   the whole weight matrix for every call;
-//! * [`residual_scaled_add`]: `x + gamma * y` in one pass.
+//! candle runs `x W^T`, the bias and the GELU as separate ops, each a full pass over a
+//! [tokens, width] buffer with its own allocation (for a VGGT-1B frame, the MLP hidden state
+//! alone is 1374 x 4096), and its erf GELU calls libm's scalar `erff`. Here [`linear`] writes
+//! the bias into the output first and lets the GEMM accumulate onto it, with an optional
+//! vectorised exact-GELU epilogue (the MLP's first layer). Inputs of a few rows (the camera
+//! trunk runs one token per frame) take a dot-product path instead, because the GEMM would pack
+//! the whole weight matrix for every call. Small ops stay on the calling thread ([`threaded`]).
 //!
 //! The training path keeps candle's ops (they have a backward pass).
 
@@ -375,55 +373,6 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>, gelu: bool) -> Result<
     }
 }
 
-/// `x + gamma * y` over the last axis (`gamma` [C]).
-struct ResidualScaledAdd;
-
-impl CustomOp3 for ResidualScaledAdd {
-    fn name(&self) -> &'static str {
-        "residual-scaled-add"
-    }
-
-    fn cpu_fwd(
-        &self,
-        xs: &CpuStorage,
-        xl: &Layout,
-        ys: &CpuStorage,
-        yl: &Layout,
-        gs: &CpuStorage,
-        gl: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous(xs, xl, "x")?;
-        let y = contiguous(ys, yl, "y")?;
-        let g = contiguous(gs, gl, "gamma")?;
-        let c = g.len();
-        if xl.shape() != yl.shape() || c == 0 || xl.shape().dims().last() != Some(&c) {
-            candle_core::bail!(
-                "residual add: x {:?}, y {:?} and gamma {:?} do not fit",
-                xl.shape(),
-                yl.shape(),
-                gl.shape()
-            );
-        }
-        let mut out = vec![0f32; x.len()];
-        let len = out.len();
-        chunks_for_each(&mut out, c * 64, len, |i, o| {
-            let (xa, ya) = (&x[i * c * 64..][..o.len()], &y[i * c * 64..][..o.len()]);
-            for ((orow, xrow), yrow) in o.chunks_mut(c).zip(xa.chunks(c)).zip(ya.chunks(c)) {
-                for (((o, &xv), &yv), &gv) in orow.iter_mut().zip(xrow).zip(yrow).zip(g) {
-                    *o = xv + gv * yv;
-                }
-            }
-        });
-        Ok((CpuStorage::F32(out), xl.shape().clone()))
-    }
-}
-
-/// `x + gamma * y` for f32 CPU tensors of the same shape, `gamma` over the last axis.
-pub fn residual_scaled_add(x: &Tensor, y: &Tensor, gamma: &Tensor) -> Result<Tensor> {
-    x.contiguous()?
-        .apply_op3_no_bwd(&y.contiguous()?, &gamma.contiguous()?, &ResidualScaledAdd)
-}
-
 /// Exact GELU of an f32 CPU tensor (the fused kernel's epilogue on its own).
 struct Gelu;
 
@@ -507,16 +456,5 @@ mod tests {
         let w = Tensor::zeros((4, 6), candle_core::DType::F32, &dev).unwrap();
         let err = linear(&x, &w, None, false).unwrap_err().to_string();
         assert!(err.contains("does not fit"), "{err}");
-    }
-
-    #[test]
-    fn residual_add_matches_composed() {
-        let dev = Device::Cpu;
-        let x = Tensor::randn(0f32, 1.0, (2, 70, 24), &dev).unwrap();
-        let y = Tensor::randn(0f32, 1.0, (2, 70, 24), &dev).unwrap();
-        let g = Tensor::randn(0f32, 1.0, 24, &dev).unwrap();
-        let want = (&x + y.broadcast_mul(&g).unwrap()).unwrap();
-        let d = crate::model::max_abs_diff(&residual_scaled_add(&x, &y, &g).unwrap(), &want);
-        assert!(d < 1e-6, "{d}");
     }
 }

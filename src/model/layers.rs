@@ -438,21 +438,6 @@ impl LayerScale {
     }
 }
 
-impl LayerScale {
-    /// `x + gamma * y`, fused on the CPU inference path.
-    pub fn residual(&self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
-        if !self.gamma.is_variable()
-            && self.gamma.dtype() == DType::F32
-            && y.dtype() == DType::F32
-            && x.dtype() == DType::F32
-            && x.device().is_cpu()
-        {
-            return kernels::residual_scaled_add(x, y, &self.gamma);
-        }
-        x + self.forward(y)?
-    }
-}
-
 impl Module for LayerScale {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         x.broadcast_mul(&self.gamma)
@@ -500,9 +485,9 @@ impl Block {
 
     pub fn forward(&self, x: &Tensor, rope: Option<&RopeTables>) -> Result<Tensor> {
         let a = self.attn.forward(&self.norm1.forward(x)?, rope)?;
-        let x = self.ls1.residual(x, &a)?;
+        let x = (x + self.ls1.forward(&a)?)?;
         let m = self.mlp.forward(&self.norm2.forward(&x)?)?;
-        self.ls2.residual(&x, &m)
+        x + self.ls2.forward(&m)?
     }
 }
 
