@@ -6,11 +6,14 @@
 //! otherwise allocate 16·(1374·S)² floats per block) and no large buffer is faulted in and
 //! freed per layer. Each block sees every key, so the softmax is exact (no online rescaling).
 //! Inference only: the training path keeps the composed ops, which have a backward pass.
+//!
+//! The model's blocks use [`fused_self_attention`], which also takes over the head split,
+//! the qk-norm and RoPE; [`blocked_attention`] is the same kernel for separate q, k, v.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::kernels::{chunks_for_each, map_collect, threaded};
+use super::kernels::{chunks_for_each, f32_contiguous, map_collect, threaded};
 
 /// Queries per block: 128 x 1374 scores (one VGGT-1B frame) stay within L2; larger blocks
 /// amortise the packing of k and v better (64 -> 128 was ~4% faster per attention call).
@@ -18,17 +21,6 @@ const QUERY_BLOCK: usize = 128;
 
 struct BlockedAttention {
     scale: f32,
-}
-
-fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
-    let data = match s {
-        CpuStorage::F32(d) => d,
-        _ => candle_core::bail!("blocked attention: {what} must be f32"),
-    };
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&data[a..b]),
-        None => candle_core::bail!("blocked attention: {what} must be contiguous"),
-    }
 }
 
 impl CustomOp3 for BlockedAttention {
@@ -45,9 +37,9 @@ impl CustomOp3 for BlockedAttention {
         vs: &CpuStorage,
         vl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let q = contiguous(qs, ql, "q")?;
-        let k = contiguous(ks, kl, "k")?;
-        let v = contiguous(vs, vl, "v")?;
+        let q = f32_contiguous(qs, ql, "blocked attention: q")?;
+        let k = f32_contiguous(ks, kl, "blocked attention: k")?;
+        let v = f32_contiguous(vs, vl, "blocked attention: v")?;
         let (b, h, n, d) = ql.shape().dims4()?;
         let (_, _, nk, dk) = kl.shape().dims4()?;
         let dv = vl.shape().dims4()?.3;
@@ -236,7 +228,7 @@ impl CustomOp1 for FusedSelfAttention<'_> {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let qkv = contiguous(s, l, "qkv")?;
+        let qkv = f32_contiguous(s, l, "fused attention: qkv")?;
         let (b, n, c3) = l.shape().dims3()?;
         if c3 % (3 * self.heads) != 0 {
             candle_core::bail!(

@@ -14,7 +14,7 @@
 //! whole-image-kernel conv) ran on scalar dot products and took about half of a training step.
 //! Non-CPU devices and other dtypes use candle's conv2d.
 
-use super::kernels::chunks_for_each;
+use super::kernels::{chunks_for_each, f32_contiguous};
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Module, Result, Shape, Tensor};
 
 /// The padded planes of one image: `cin` planes of `(h+2) x (w+2)` plus two spare elements, so
@@ -133,17 +133,6 @@ fn wide_rows(
     })
 }
 
-fn f32_contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
-    let v = match s {
-        CpuStorage::F32(v) => v,
-        _ => candle_core::bail!("conv3x3: {what} must be f32"),
-    };
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&v[a..b]),
-        None => candle_core::bail!("conv3x3: {what} must be contiguous"),
-    }
-}
-
 /// `[Cout, Cin, 3, 3]` -> `[Cin, Cout, 3, 3]` with the taps reversed: the kernel whose "same"
 /// convolution of the output gradient is the input gradient.
 fn flipped_transposed(w: &Tensor) -> Result<Tensor> {
@@ -173,8 +162,8 @@ impl CustomOp2 for Conv3x3KernelGrad {
         gs: &CpuStorage,
         gl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = f32_contiguous(xs, xl, "input")?;
-        let g = f32_contiguous(gs, gl, "output gradient")?;
+        let x = f32_contiguous(xs, xl, "conv3x3: input")?;
+        let g = f32_contiguous(gs, gl, "conv3x3: output gradient")?;
         let (n, cin, h, wd) = xl.shape().dims4()?;
         let (gn, cout, gh, gw) = gl.shape().dims4()?;
         if (gn, gh, gw) != (n, h, wd) {
@@ -261,8 +250,8 @@ impl CustomOp2 for Conv3x3Same {
         ws: &CpuStorage,
         wl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = f32_contiguous(xs, xl, "input")?;
-        let w = f32_contiguous(ws, wl, "kernel")?;
+        let x = f32_contiguous(xs, xl, "conv3x3: input")?;
+        let w = f32_contiguous(ws, wl, "conv3x3: kernel")?;
         let (n, cin, h, wd) = xl.shape().dims4()?;
         let (cout, cin_w, kh, kw) = wl.shape().dims4()?;
         if cin_w != cin || kh != 3 || kw != 3 {
@@ -389,8 +378,8 @@ impl CustomOp2 for ChannelBias {
         bs: &CpuStorage,
         bl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = f32_contiguous(xs, xl, "input")?;
-        let b = f32_contiguous(bs, bl, "bias")?;
+        let x = f32_contiguous(xs, xl, "channel bias: input")?;
+        let b = f32_contiguous(bs, bl, "channel bias: bias")?;
         let (_, c, h, w) = xl.shape().dims4()?;
         if b.len() != c {
             candle_core::bail!(
@@ -429,7 +418,7 @@ impl candle_core::CustomOp1 for ChannelSum {
     }
 
     fn cpu_fwd(&self, gs: &CpuStorage, gl: &Layout) -> Result<(CpuStorage, Shape)> {
-        let g = f32_contiguous(gs, gl, "gradient")?;
+        let g = f32_contiguous(gs, gl, "channel bias: gradient")?;
         let (_, c, h, w) = gl.shape().dims4()?;
         let mut sums = vec![0f64; c];
         for (i, plane) in g.chunks((h * w).max(1)).enumerate() {

@@ -70,14 +70,16 @@ pub(crate) fn map_collect<R: Send>(
     }
 }
 
-fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+/// The f32 elements of a contiguous CPU operand of a custom op; `what` names the op and the
+/// operand in the error (e.g. "conv3x3: kernel").
+pub(crate) fn f32_contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
     let data = match s {
         CpuStorage::F32(d) => d,
-        _ => candle_core::bail!("cpu kernel: {what} must be f32"),
+        _ => candle_core::bail!("{what} must be f32"),
     };
     match l.contiguous_offsets() {
         Some((a, b)) => Ok(&data[a..b]),
-        None => candle_core::bail!("cpu kernel: {what} must be contiguous"),
+        None => candle_core::bail!("{what} must be contiguous"),
     }
 }
 
@@ -334,8 +336,8 @@ impl CustomOp2 for FusedLinear {
         ws: &CpuStorage,
         wl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous(xs, xl, "input")?;
-        let w = contiguous(ws, wl, "weight")?;
+        let x = f32_contiguous(xs, xl, "linear: input")?;
+        let w = f32_contiguous(ws, wl, "linear: weight")?;
         self.run(x, xl, w, wl, None)
     }
 }
@@ -354,9 +356,9 @@ impl CustomOp3 for FusedLinear {
         bs: &CpuStorage,
         bl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous(xs, xl, "input")?;
-        let w = contiguous(ws, wl, "weight")?;
-        let b = contiguous(bs, bl, "bias")?;
+        let x = f32_contiguous(xs, xl, "linear: input")?;
+        let w = f32_contiguous(ws, wl, "linear: weight")?;
+        let b = f32_contiguous(bs, bl, "linear: bias")?;
         self.run(x, xl, w, wl, Some(b))
     }
 }
@@ -382,7 +384,7 @@ impl CustomOp1 for Gelu {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let mut v = contiguous(s, l, "input")?.to_vec();
+        let mut v = f32_contiguous(s, l, "gelu: input")?.to_vec();
         gelu_par(&mut v);
         Ok((CpuStorage::F32(v), l.shape().clone()))
     }
