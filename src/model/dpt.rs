@@ -7,12 +7,12 @@
 //! §10.7): the residual units add `relu(x)`, not `x`; refinenet4 has no first residual unit;
 //! no ReLU after the last conv.
 
-use candle_core::{DType, Module, Result, Tensor, D};
-use candle_nn::VarBuilder;
+use candle_core::{Module, Result, Tensor, D};
+use candle_nn::{Linear, VarBuilder};
 
 use super::config::ModelConfig;
 use super::conv::{add_channel_bias, Conv3x3};
-use super::layers::LayerNorm;
+use super::layers::{CastLinear, LayerNorm};
 use super::resize::resize_bilinear;
 
 /// How the raw output channels become predictions.
@@ -307,7 +307,8 @@ fn add_uv_embedding(x: &Tensor, aspect: f64) -> Result<Tensor> {
 #[derive(Clone, Debug)]
 pub struct DptHead {
     norm: LayerNorm,
-    projects: Vec<(Tensor, Tensor)>, // ([oc, 2E], [oc]) 1x1 convs applied in token space
+    /// 1x1 convs applied in token space: [oc, 2E] weights.
+    projects: Vec<CastLinear>,
     resize_layers: Vec<ResizeLayer>,
     layer_rn: Vec<Conv3x3>,
     refinenets: Vec<FusionBlock>, // refinenet1..4
@@ -338,11 +339,11 @@ impl DptHead {
         let projects = (0..4)
             .map(|i| {
                 let p = vb.pp(format!("projects.{i}"));
-                Ok((
+                Ok(CastLinear::new(Linear::new(
                     p.get((oc[i], dim_in, 1, 1), "weight")?
                         .reshape((oc[i], dim_in))?,
-                    p.get(oc[i], "bias")?,
-                ))
+                    Some(p.get(oc[i], "bias")?),
+                )))
             })
             .collect::<Result<Vec<_>>>()?;
         let resize_layers = vec![
@@ -403,15 +404,13 @@ impl DptHead {
                 .contiguous()?
                 .reshape((n, hp * wp, c))?;
             let t = self.norm.forward(&t)?;
-            let (pw, pb) = &self.projects[k];
-            let oc = pw.dim(0)?;
-            let fused = !pw.is_variable() && t.device().is_cpu() && t.dtype() == DType::F32;
-            let t = if fused {
-                super::kernels::linear(&t, pw, Some(pb), false)?
-            } else {
-                t.broadcast_matmul(&pw.t()?)?.broadcast_add(pb)?
-            };
-            let t = t.transpose(1, 2)?.contiguous()?.reshape((n, oc, hp, wp))?;
+            let proj = &self.projects[k];
+            let oc = proj.weight().dim(0)?;
+            let t = proj
+                .forward(&t)?
+                .transpose(1, 2)?
+                .contiguous()?
+                .reshape((n, oc, hp, wp))?;
             let t = add_uv_embedding(&t, aspect)?;
             feats.push(self.resize_layers[k].forward(&t)?);
         }

@@ -201,13 +201,14 @@ impl CastLinear {
         self.inner = Linear::new(w.to_dtype(dtype)?, b);
         Ok(())
     }
-}
 
-impl CastLinear {
-    /// f32 inference on the CPU runs the fused kernels of `kernels.rs`.
+    /// f32 inference on the CPU runs the fused kernels of `kernels.rs`. They have no backward
+    /// pass, so anything that carries a gradient (a training variable, or an input computed
+    /// from one: a reshaped weight is no longer `is_variable`) takes candle's ops.
     fn fused_cpu_path(&self, x: &Tensor) -> bool {
         let w = self.inner.weight();
-        !w.is_variable()
+        !w.track_op()
+            && !x.track_op()
             && w.dtype() == DType::F32
             && x.dtype() == DType::F32
             && x.device().is_cpu()
@@ -334,6 +335,7 @@ impl Attention {
     /// Inference in f32 on the CPU runs the fused attention kernel.
     fn fused_cpu_path(&self, x: &Tensor) -> bool {
         !self.differentiable
+            && !x.track_op()
             && x.device().is_cpu()
             && x.dtype() == DType::F32
             && self.attention_dtype == DType::F32

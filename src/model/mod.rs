@@ -549,3 +549,57 @@ pub(crate) fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
         .and_then(|d| d.to_scalar::<f32>())
         .expect("difference of two tensors")
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_nn::VarMap;
+
+    /// The fused inference kernels have no backward pass, so a model built from a `VarMap`
+    /// must not take them: every weight of the heads and of the aggregator gets a gradient.
+    #[test]
+    fn a_trainable_model_gets_gradients_everywhere() {
+        let dev = Device::Cpu;
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+        let cfg = ModelConfig::tiny();
+        let model = Dept3r::new(vb, &cfg).unwrap();
+        // A VarMap starts at zero, where most gradients vanish: random weights instead.
+        for var in varmap.all_vars() {
+            let r = Tensor::randn(0f32, 0.2, var.shape(), &dev).unwrap();
+            var.set(&r).unwrap();
+        }
+        let images = Tensor::rand(0f32, 1.0, (1, 2, 3, 28, 42), &dev).unwrap();
+        let out = model.forward(&images, None, 0).unwrap();
+        let loss = (out.depth.sum_all().unwrap()
+            + out.world_points.sum_all().unwrap()
+            + out.pose_enc_list.last().unwrap().sum_all().unwrap())
+        .unwrap();
+        let grads = loss.backward().unwrap();
+        let data = varmap.data().lock().unwrap();
+        let mut missing: Vec<&str> = data
+            .iter()
+            .filter(|(name, _)| {
+                ["aggregator.", "depth_head.", "point_head.", "camera_head."]
+                    .iter()
+                    .any(|p| name.starts_with(p))
+            })
+            // DINOv2's mask token is for masked pre-training; upstream VGGT never uses it.
+            .filter(|(name, _)| name.as_str() != "aggregator.patch_embed.mask_token")
+            .filter(|(_, var)| {
+                grads.get(var.as_tensor()).is_none_or(|g| {
+                    g.abs()
+                        .unwrap()
+                        .sum_all()
+                        .unwrap()
+                        .to_scalar::<f32>()
+                        .unwrap()
+                        == 0.0
+                })
+            })
+            .map(|(name, _)| name.as_str())
+            .collect();
+        missing.sort();
+        assert!(missing.is_empty(), "no gradient for {missing:?}");
+    }
+}
