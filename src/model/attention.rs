@@ -14,6 +14,7 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tenso
 use rayon::prelude::*;
 
 use super::kernels::{chunks_for_each, f32_contiguous, map_collect, threaded};
+use super::rope::RopeHost;
 
 /// Queries per block: 128 x 1374 scores (one VGGT-1B frame) stay within L2; larger blocks
 /// amortise the packing of k and v better (64 -> 128 was ~4% faster per attention call).
@@ -160,44 +161,6 @@ pub struct QkNormHost {
     pub k_weight: Vec<f32>,
     pub k_bias: Vec<f32>,
     pub eps: f32,
-}
-
-/// The rotate-half 2D RoPE tables as host vectors: `[tokens, quarter]` cos/sin of the y half
-/// and of the x half of each head (see `rope.rs`).
-#[derive(Clone, Debug)]
-pub struct RopeHost {
-    pub tokens: usize,
-    pub quarter: usize,
-    pub cos_y: Vec<f32>,
-    pub sin_y: Vec<f32>,
-    pub cos_x: Vec<f32>,
-    pub sin_x: Vec<f32>,
-}
-
-impl RopeHost {
-    /// Rotates one head row of token `t` in place: channels `[0, 2q)` by the y angles,
-    /// `[2q, 4q)` by the x angles, each as rotate-half pairs `(j, j + q)`.
-    fn rotate(&self, t: usize, row: &mut [f32]) {
-        let q = self.quarter;
-        let tabs = [
-            (
-                &self.cos_y[t * q..(t + 1) * q],
-                &self.sin_y[t * q..(t + 1) * q],
-            ),
-            (
-                &self.cos_x[t * q..(t + 1) * q],
-                &self.sin_x[t * q..(t + 1) * q],
-            ),
-        ];
-        for (half, (cos, sin)) in row.chunks_exact_mut(2 * q).zip(tabs) {
-            let (lo, hi) = half.split_at_mut(q);
-            for j in 0..q {
-                let (a, b) = (lo[j], hi[j]);
-                lo[j] = a * cos[j] - b * sin[j];
-                hi[j] = b * cos[j] + a * sin[j];
-            }
-        }
-    }
 }
 
 /// LayerNorm of one row in place (two-pass mean and variance, biased, as PyTorch).

@@ -17,25 +17,12 @@
 use super::kernels::{chunks_for_each, f32_contiguous};
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Module, Result, Shape, Tensor};
 
-/// The padded planes of one image: `cin` planes of `(h+2) x (w+2)` plus two spare elements, so
-/// that every tap's run of `h * (w+2)` elements stays in bounds.
-fn pad_planes(img: &[f32], cin: usize, h: usize, wd: usize, padded: &mut [f32]) {
-    let pw = wd + 2;
-    let plane = (h + 2) * pw + 2;
-    for ci in 0..cin {
-        let dst = &mut padded[ci * plane..(ci + 1) * plane];
-        for y in 0..h {
-            let row = &img[(ci * h + y) * wd..(ci * h + y + 1) * wd];
-            dst[(y + 1) * pw + 1..(y + 1) * pw + 1 + wd].copy_from_slice(row);
-        }
-    }
-}
-
 /// The forward pass's input layout for stride `st` (1 or 2): `st * st` phase planes per
 /// channel, `Q_ab[r][c] = x[st r + a - 1][st c + b - 1]` (zero outside the image). Output
 /// (oy, ox) sits at wide position `j = oy * qw + ox`, and its tap (ky, kx) reads phase
 /// `(ky % st, kx % st)` at `j + (ky / st) * qw + kx / st`: every tap is one GEMM with unit
-/// column stride. For stride 1 this is the single padded plane of [`pad_planes`].
+/// column stride. For stride 1 this is the single zero-padded plane of `(h+2) x (w+2)` (plus
+/// two spare elements) that the backward pass uses too.
 struct PhaseGrid {
     st: usize,
     ho: usize,
@@ -70,7 +57,9 @@ impl PhaseGrid {
         ((ky % st) * st + kx % st) * cin * self.plane + (ky / st) * self.qw + kx / st
     }
 
-    /// Fills `dst` (`st * st * cin * plane` zeros) from one image `[cin, h, w]`.
+    /// Fills `dst` (`st * st * cin * plane` elements, zero at first) from one image
+    /// `[cin, h, w]`. The elements it writes depend only on the shapes, so the zero padding
+    /// survives when the buffer is refilled with the next image.
     fn fill(&self, img: &[f32], cin: usize, h: usize, w: usize, dst: &mut [f32]) {
         let st = self.st;
         for a in 0..st {
@@ -173,9 +162,8 @@ impl CustomOp2 for Conv3x3KernelGrad {
                 xl.shape()
             );
         }
-        let pw = wd + 2;
-        let plane = (h + 2) * pw + 2;
-        let wide = h * pw;
+        let grid = PhaseGrid::new(h, wd, 1);
+        let (pw, plane, wide) = (grid.qw, grid.plane, grid.wide());
         let mut padded = vec![0f32; cin * plane];
         // The output gradient on the wide grid; the spare columns stay zero so the
         // throw-away outputs of the forward pass contribute nothing.
@@ -183,7 +171,7 @@ impl CustomOp2 for Conv3x3KernelGrad {
         let mut taps = vec![0f32; 9 * cout * cin]; // [9][Cout][Cin]
         let par = gemm::Parallelism::Rayon(candle_core::utils::get_num_threads());
         for b in 0..n {
-            pad_planes(
+            grid.fill(
                 &x[b * cin * h * wd..(b + 1) * cin * h * wd],
                 cin,
                 h,
@@ -279,9 +267,6 @@ impl CustomOp2 for Conv3x3Same {
         let mut padded = vec![0f32; st * st * cin * grid.plane];
         let mut acc = vec![0f32; tiles * cout * tile]; // [tile][Cout][tile columns]
         for b in 0..n {
-            if b > 0 {
-                padded.fill(0.0);
-            }
             grid.fill(
                 &x[b * cin * h * wd..(b + 1) * cin * h * wd],
                 cin,

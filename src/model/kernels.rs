@@ -83,8 +83,9 @@ pub(crate) fn f32_contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> R
     }
 }
 
-/// erf(x) by Abramowitz & Stegun 7.1.26 (absolute error below 1.5e-7), branch-free so that
-/// loops over it vectorise; libm's scalar `erff` made candle's `gelu_erf` cost ~4 ns a value.
+/// erf(x) by Abramowitz & Stegun 7.1.26 (absolute error 1.5e-7 in exact arithmetic, ~5e-7 in
+/// f32; the test bounds it by 1e-6), branch-free so that loops over it vectorise; libm's scalar
+/// `erff` made candle's `gelu_erf` cost ~4 ns a value.
 #[inline(always)]
 pub fn erf(x: f32) -> f32 {
     const P: f32 = 0.327_591_1;

@@ -307,7 +307,7 @@ impl Attention {
                     q_bias,
                     k_weight,
                     k_bias,
-                    eps: 1e-5,
+                    eps: qn.eps as f32,
                 })
             }
             _ => None,
@@ -553,6 +553,46 @@ mod tests {
             (tanh[0] - y[0]).abs() > 1e-4,
             "the approximation must differ"
         );
+    }
+
+    /// The fused CPU attention (inference) against the composed ops (training path) with the
+    /// same weights: qk-norm with non-trivial affine parameters, RoPE, several batch items and
+    /// more tokens than one query block.
+    #[test]
+    fn fused_attention_matches_the_composed_path() {
+        use super::super::rope::{frame_positions, RopeTables};
+        let dev = Device::Cpu;
+        let (dim, heads) = (32, 2);
+        let varmap = candle_nn::VarMap::new();
+        let trainable = Attention::new(
+            VarBuilder::from_varmap(&varmap, DType::F32, &dev),
+            dim,
+            heads,
+            true,
+        )
+        .unwrap();
+        let mut plain = std::collections::HashMap::new();
+        for (name, var) in varmap.data().lock().unwrap().iter() {
+            let r = Tensor::randn(0f32, 0.3, var.shape(), &dev).unwrap();
+            var.set(&r).unwrap();
+            plain.insert(name.clone(), r);
+        }
+        let inference = Attention::new(
+            VarBuilder::from_tensors(plain, DType::F32, &dev),
+            dim,
+            heads,
+            true,
+        )
+        .unwrap();
+        assert!(trainable.differentiable && !inference.differentiable);
+        let positions = frame_positions(5, 11, 14); // 159 tokens: two query blocks
+        let rope = RopeTables::new(&positions, dim / heads, 100.0, &dev).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (2, positions.len(), dim), &dev).unwrap();
+        assert!(inference.fused_cpu_path(&x));
+        let fused = inference.forward(&x, Some(&rope)).unwrap();
+        let composed = trainable.forward(&x, Some(&rope)).unwrap();
+        let d = max_abs(&fused, &composed);
+        assert!(d < 1e-5, "fused vs composed attention differ by {d}");
     }
 
     #[test]
