@@ -7,9 +7,11 @@
 use candle_core::{DType, Device, Module, Tensor};
 use dept3r::model::attention::{blocked_attention, fused_self_attention, QkNormHost};
 use dept3r::model::conv::Conv3x3;
+use dept3r::model::dpt::{Activation, DptHead};
 use dept3r::model::kernels;
 use dept3r::model::layers::{Block, BlockSpec, LayerNorm};
 use dept3r::model::rope::{frame_positions, RopeTables};
+use dept3r::model::ModelConfig;
 use std::time::Instant;
 
 fn time(name: &str, runs: usize, mut f: impl FnMut() -> candle_core::Result<Tensor>) {
@@ -131,7 +133,7 @@ fn main() -> candle_core::Result<()> {
         let gflop = 2.0 * (side * side * cin * cout * 9) as f64 / 1e9;
         time(
             &format!("conv3x3 {cin}->{cout} at {side}^2 ({gflop:.1} GFLOP)"),
-            3,
+            5,
             || conv.forward(&x),
         );
     }
@@ -148,6 +150,17 @@ fn main() -> candle_core::Result<()> {
     let down = Conv3x3::from_tensors(w.clone(), None);
     time("conv3x3 1024->1024 stride 2 at 37^2 (ours)", 3, || {
         down.forward_stride2(&x)
+    });
+    // A whole DPT head (VGGT-1B's depth head, zero weights: the time does not depend on the
+    // values) on one 518x518 frame's aggregator levels.
+    let cfg = ModelConfig::from_name_or_path("vggt-1b").map_err(candle_core::Error::wrap)?;
+    let head = DptHead::new(vb.pp("depth_head"), &cfg, 2, Activation::Exp)?;
+    let mut levels: Vec<Option<Tensor>> = vec![None; cfg.aggregator.depth];
+    for i in cfg.needed_layers() {
+        levels[i] = Some(Tensor::randn(0f32, 1.0, (1, 1, n, 2 * c), &dev)?);
+    }
+    time("dpt head (depth), one 518x518 frame", 3, || {
+        Ok(head.forward(&levels, 5, (518, 518), 1, 1)?.values)
     });
     Ok(())
 }

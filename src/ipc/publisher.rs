@@ -275,7 +275,7 @@ pub fn write_tracks(
     out: &mut [MaybeUninit<f32>],
 ) -> anyhow::Result<()> {
     let want = per_track * tracks.tracks.len();
-    if out.len() != want || per_track < 3 || (per_track - 3) % 4 != 0 {
+    if out.len() != want || per_track < 3 || !(per_track - 3).is_multiple_of(4) {
         anyhow::bail!(
             "tracks: destination holds {} floats, the layout needs {want} ({} tracks of {per_track})",
             out.len(),

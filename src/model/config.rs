@@ -257,14 +257,14 @@ impl ModelConfig {
     pub fn validate(&self) -> anyhow::Result<()> {
         let e = self.embed_dim;
         let check_heads = |what: &str, dim: usize, heads: usize, div: usize| {
-            if heads == 0 || dim % heads != 0 || (dim / heads) % div != 0 {
+            if heads == 0 || !dim.is_multiple_of(heads) || !(dim / heads).is_multiple_of(div) {
                 anyhow::bail!(
                     "{what}: width {dim} must split into {heads} heads whose size is a multiple of {div}"
                 );
             }
             Ok(())
         };
-        if self.patch_size == 0 || self.img_size % self.patch_size != 0 {
+        if self.patch_size == 0 || !self.img_size.is_multiple_of(self.patch_size) {
             anyhow::bail!(
                 "img_size {} must be a positive multiple of patch_size {}",
                 self.img_size,
@@ -291,7 +291,7 @@ impl ModelConfig {
                 self.aggregator.depth
             );
         }
-        if self.dpt.features % 8 != 0 || self.dpt.features < 8 {
+        if !self.dpt.features.is_multiple_of(8) || self.dpt.features < 8 {
             anyhow::bail!(
                 "dpt.features {} must be a multiple of 8 (the UV embedding needs features/2 divisible by 4)",
                 self.dpt.features

@@ -14,8 +14,10 @@
 //! whole-image-kernel conv) ran on scalar dot products and took about half of a training step.
 //! Non-CPU devices and other dtypes use candle's conv2d.
 
-use super::kernels::{chunks_for_each, f32_contiguous};
+use super::conv_kernel;
+use super::kernels::{chunks_for_each, f32_contiguous, for_each_index};
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Module, Result, Shape, Tensor};
+use std::cell::RefCell;
 
 /// The forward pass's input layout for stride `st` (1 or 2): `st * st` phase planes per
 /// channel, `Q_ab[r][c] = x[st r + a - 1][st c + b - 1]` (zero outside the image). Output
@@ -51,40 +53,55 @@ impl PhaseGrid {
         self.ho * self.qw
     }
 
+    /// The runs of real outputs among wide columns `[j0, j0 + cols)`: `(start, len)` pairs
+    /// that skip the spare columns at the end of each grid row.
+    fn valid_runs(&self, j0: usize, cols: usize) -> impl Iterator<Item = (usize, usize)> + '_ {
+        let end = j0 + cols;
+        let first_row = j0 / self.qw;
+        (first_row..end.div_ceil(self.qw)).filter_map(move |oy| {
+            let start = j0.max(oy * self.qw);
+            let stop = end.min(oy * self.qw + self.wo);
+            (start < stop).then(|| (start, stop - start))
+        })
+    }
+
     /// Offset of tap t's run inside the `[phase][Cin][plane]` buffer of `cin` channels.
     fn tap_offset(&self, t: usize, cin: usize) -> usize {
         let (ky, kx, st) = (t / 3, t % 3, self.st);
         ((ky % st) * st + kx % st) * cin * self.plane + (ky / st) * self.qw + kx / st
     }
 
-    /// Fills `dst` (`st * st * cin * plane` elements, zero at first) from one image
-    /// `[cin, h, w]`. The elements it writes depend only on the shapes, so the zero padding
-    /// survives when the buffer is refilled with the next image.
+    /// Fills the first `st * st * cin * plane` elements of `dst` from one image `[cin, h, w]`,
+    /// padding included: every element is written, so `dst` may hold anything before (a
+    /// reused scratch buffer).
     fn fill(&self, img: &[f32], cin: usize, h: usize, w: usize, dst: &mut [f32]) {
         let st = self.st;
-        for a in 0..st {
-            for bb in 0..st {
-                for ci in 0..cin {
-                    let q = &mut dst[((a * st + bb) * cin + ci) * self.plane..][..self.plane];
-                    for r in 0..self.qh {
-                        let Some(y) = (st * r + a).checked_sub(1).filter(|&y| y < h) else {
-                            continue;
-                        };
-                        let src = &img[(ci * h + y) * w..(ci * h + y + 1) * w];
-                        let row = &mut q[r * self.qw..(r + 1) * self.qw];
-                        if st == 1 {
-                            row[1..1 + w].copy_from_slice(src);
-                            continue;
-                        }
-                        for (c, v) in row.iter_mut().enumerate() {
-                            if let Some(xx) = (st * c + bb).checked_sub(1).filter(|&xx| xx < w) {
-                                *v = src[xx];
-                            }
-                        }
-                    }
+        let planes = &mut dst[..st * st * cin * self.plane];
+        chunks_for_each(planes, self.plane, planes.len(), |i, q| {
+            let (phase, ci) = (i / cin, i % cin);
+            let (a, bb) = (phase / st, phase % st);
+            let (rows, spare) = q.split_at_mut(self.qh * self.qw);
+            spare.fill(0.0);
+            for (r, row) in rows.chunks_mut(self.qw).enumerate() {
+                let Some(y) = (st * r + a).checked_sub(1).filter(|&y| y < h) else {
+                    row.fill(0.0);
+                    continue;
+                };
+                let src = &img[(ci * h + y) * w..(ci * h + y + 1) * w];
+                if st == 1 {
+                    row[0] = 0.0;
+                    row[1..1 + w].copy_from_slice(src);
+                    row[1 + w..].fill(0.0);
+                    continue;
+                }
+                for (c, v) in row.iter_mut().enumerate() {
+                    *v = match (st * c + bb).checked_sub(1).filter(|&xx| xx < w) {
+                        Some(xx) => src[xx],
+                        None => 0.0,
+                    };
                 }
             }
-        }
+        });
     }
 }
 
@@ -222,8 +239,154 @@ use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
 /// runs), 1 MiB: 1 MiB and 4 MiB tiles timed the same within noise.
 const TILE_FLOATS: usize = 1 << 18;
 
+thread_local! {
+    /// The padded input planes, kept by the calling thread between convolutions: a fresh
+    /// buffer of this size (up to ~140 MB at 518 x 518) spent more time in page faults than
+    /// the fill itself.
+    static PADDED: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    /// One column tile's outputs, per worker thread.
+    static TILE: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// `f` on `len` floats of the thread's `key` buffer (grown as needed, contents arbitrary), or
+/// on a fresh buffer if this thread is already using it (a nested call).
+fn with_scratch<R>(
+    key: &'static std::thread::LocalKey<RefCell<Vec<f32>>>,
+    len: usize,
+    f: impl FnOnce(&mut [f32]) -> R,
+) -> R {
+    key.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut buf) => {
+            if buf.len() < len {
+                *buf = Vec::new();
+                *buf = huge_vec(len);
+            }
+            f(&mut buf[..len])
+        }
+        Err(_) => f(&mut vec![0f32; len]),
+    })
+}
+
+/// `len` zeros in memory the kernel is asked to back with transparent huge pages (where THP is
+/// in `madvise` mode): the microkernel reads 64 channel planes at once, one 4 KiB page each,
+/// more than the L1 TLB holds.
+fn huge_vec(len: usize) -> Vec<f32> {
+    let mut v: Vec<f32> = Vec::with_capacity(len);
+    #[cfg(target_os = "linux")]
+    {
+        const HUGE: usize = 2 << 20;
+        let start = v.as_ptr() as usize;
+        let (lo, hi) = (start.div_ceil(HUGE) * HUGE, (start + len * 4) / HUGE * HUGE);
+        if hi > lo {
+            // SAFETY: [lo, hi) lies inside the Vec's allocation; MADV_HUGEPAGE only changes
+            // how the kernel backs it. A failure (THP off) leaves ordinary pages.
+            unsafe {
+                libc::madvise(lo as *mut libc::c_void, hi - lo, libc::MADV_HUGEPAGE);
+            }
+        }
+    }
+    v.resize(len, 0.0);
+    v
+}
+
+/// The output buffer, shared by the tiles, which write disjoint elements of it.
+#[derive(Clone, Copy)]
+struct OutPtr(*mut f32);
+// SAFETY: the pointer is only written through at elements that exactly one tile owns (see the
+// forward pass), while the Vec it points into outlives the parallel loop.
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+
+impl OutPtr {
+    /// The address of element `i` (a method, so closures capture the Sync wrapper rather
+    /// than its raw-pointer field).
+    ///
+    /// # Safety
+    /// `i` must lie inside the buffer.
+    unsafe fn at(self, i: usize) -> *mut f32 {
+        self.0.add(i)
+    }
+}
+
+/// The shifted-GEMM path (CPUs without AVX-512, or `cout` not a multiple of 8): 9 gemm
+/// calls, one per tap, accumulate one tile's `cout x cols` outputs into `dst` (row stride
+/// `ld`).
+#[allow(clippy::too_many_arguments)]
+fn gemm_tile(
+    padded: &[f32],
+    taps: &[f32],
+    offsets: &[usize; 9],
+    plane: usize,
+    cin: usize,
+    cout: usize,
+    j0: usize,
+    cols: usize,
+    dst: &mut [f32],
+    ld: usize,
+) {
+    assert!(taps.len() == 9 * cout * cin && dst.len() >= (cout.max(1) - 1) * ld + cols);
+    assert!(
+        cin == 0 || (cin - 1) * plane + offsets.iter().max().unwrap() + j0 + cols <= padded.len()
+    );
+    for (t, &offset) in offsets.iter().enumerate() {
+        // SAFETY: dst is cout x cols (row stride ld, checked above); lhs is the tap's
+        // cout x cin block of `taps`; rhs reads, for channel ci, elements
+        // offset + j0 + ci * plane + c for c < cols, inside `padded` (checked above).
+        unsafe {
+            gemm::gemm(
+                cout,
+                cols,
+                cin,
+                dst.as_mut_ptr(),
+                1,
+                ld as isize,
+                t > 0,
+                taps.as_ptr().add(t * cout * cin),
+                1,
+                cin as isize,
+                padded.as_ptr().add(offset + j0),
+                1,
+                plane as isize,
+                1.0,
+                1.0,
+                false,
+                false,
+                false,
+                gemm::Parallelism::None,
+            );
+        }
+    }
+}
+
+/// Columns per tile of the microkernel path for a wide grid of `wide` columns whose taps reach
+/// `reach` columns past a tile. Its outputs live in registers, so the budget is the input run
+/// of one channel block, `CI_BLOCK x (tile + reach)` floats, in a quarter of L2 (a half and
+/// an eighth timed the same or slower). Tiles come in a
+/// multiple of the thread count, so no thread waits for a last odd tile.
+fn direct_tile(wide: usize, reach: usize) -> usize {
+    use conv_kernel::{CI_BLOCK, COLS};
+    let max = (TILE_FLOATS / 4 / CI_BLOCK).saturating_sub(reach).max(COLS);
+    let threads = candle_core::utils::get_num_threads().max(1);
+    let tiles = wide.div_ceil(max).div_ceil(threads) * threads;
+    wide.div_ceil(tiles).div_ceil(COLS) * COLS
+}
+
 struct Conv3x3Same {
     stride: usize,
+    /// Inference only (the backward pass knows neither): a per-channel bias and an output
+    /// ReLU applied as the outputs are stored.
+    bias: Option<Vec<f32>>,
+    relu: bool,
+}
+
+impl Conv3x3Same {
+    fn plain(stride: usize) -> Self {
+        Self {
+            stride,
+            bias: None,
+            relu: false,
+        }
+    }
 }
 
 impl CustomOp2 for Conv3x3Same {
@@ -249,82 +412,104 @@ impl CustomOp2 for Conv3x3Same {
                 xl.shape()
             );
         }
+        if let Some(b) = &self.bias {
+            if b.len() != cout {
+                candle_core::bail!("conv3x3: {} bias values for {cout} channels", b.len());
+            }
+        }
         let st = self.stride;
         if st == 0 || st > 2 {
             candle_core::bail!("conv3x3: stride {st} is not 1 or 2");
         }
         let grid = PhaseGrid::new(h, wd, st);
         let (ho, wo, qw, wide) = (grid.ho, grid.wo, grid.qw, grid.wide());
-        // Weights per tap: [9][Cout][Cin].
-        let taps = reorder_taps(w, cout, cin, true);
-        // The wide grid in column tiles: a tile's accumulator and the input runs its taps read
+        let direct = conv_kernel::available(cout);
+        // The wide grid in column tiles: a tile's outputs and the input runs its taps read
         // stay in L2 across the 9 taps (one GEMM over the whole grid re-streamed both from
         // memory 9 times: 66-130 GFLOP/s on the DPT heads' full-resolution layers), and the
-        // tiles give the threads independent work.
-        let tile = (TILE_FLOATS / (3 * cin + cout)).clamp(256, 8192).min(wide);
+        // tiles give the threads independent work. The microkernel keeps its outputs in
+        // registers, so its tiles budget for the input run alone: the tile's columns plus the
+        // taps' reach (two grid rows at stride 1), for every input channel.
+        let tile = if direct {
+            direct_tile(wide, grid.tap_offset(8, 1) % grid.plane)
+        } else {
+            (TILE_FLOATS / (3 * cin + cout)).clamp(256, 8192).min(wide)
+        };
         let tiles = wide.div_ceil(tile);
+        // Weights per tap, [9][Cout][Cin], for gemm; or in the microkernel's order.
+        let taps = if direct {
+            conv_kernel::pack_weights(w, cout, cin)
+        } else {
+            reorder_taps(w, cout, cin, true)
+        };
         let mut out = vec![0f32; n * cout * ho * wo];
-        let mut padded = vec![0f32; st * st * cin * grid.plane];
-        let mut acc = vec![0f32; tiles * cout * tile]; // [tile][Cout][tile columns]
-        for b in 0..n {
-            grid.fill(
-                &x[b * cin * h * wd..(b + 1) * cin * h * wd],
-                cin,
-                h,
-                wd,
-                &mut padded,
-            );
-            let (padded, taps, grid) = (&padded, &taps, &grid);
-            chunks_for_each(&mut acc, cout * tile, 9 * cout * cin * wide, |ti, dst| {
-                let j0 = ti * tile;
-                let cols = tile.min(wide - j0);
-                for t in 0..9 {
-                    let offset = grid.tap_offset(t, cin) + j0;
-                    // SAFETY: dst is cout x cols (row stride `tile`) inside this tile's
-                    // block; lhs is cout x cin contiguous; rhs reads, for channel ci,
-                    // elements offset + ci * plane + c for c < cols, which stay inside
-                    // the tap's phase plane (see `PhaseGrid`). All pointers come from live
-                    // Vecs of these sizes.
-                    unsafe {
-                        gemm::gemm(
-                            cout,
-                            cols,
-                            cin,
-                            dst.as_mut_ptr(),
-                            1,
-                            tile as isize,
-                            t > 0,
-                            taps.as_ptr().add(t * cout * cin),
-                            1,
-                            cin as isize,
-                            padded.as_ptr().add(offset),
-                            1,
-                            grid.plane as isize,
-                            1.0,
-                            1.0,
-                            false,
-                            false,
-                            false,
-                            gemm::Parallelism::None,
-                        );
-                    }
-                }
-            });
-            let dst = &mut out[b * cout * ho * wo..(b + 1) * cout * ho * wo];
-            chunks_for_each(dst, ho * wo, cout * ho * wo, |co, plane_out| {
-                for (oy, row) in plane_out.chunks_mut(wo).enumerate() {
-                    // The row's wide run, in pieces that end at tile boundaries.
-                    let (mut j, mut ox) = (oy * qw, 0);
-                    while ox < wo {
-                        let (ti, off) = (j / tile, j % tile);
-                        let len = (tile - off).min(wo - ox);
-                        let src = &acc[ti * cout * tile + co * tile + off..][..len];
-                        row[ox..ox + len].copy_from_slice(src);
-                        (j, ox) = (j + len, ox + len);
-                    }
-                }
-            });
-        }
+        let offsets: [usize; 9] = std::array::from_fn(|t| grid.tap_offset(t, cin));
+        // The microkernel's last column block may read up to COLS - 1 floats past the grid.
+        let padded_len = st * st * cin * grid.plane + conv_kernel::COLS;
+        with_scratch(&PADDED, padded_len, |padded| {
+            for b in 0..n {
+                grid.fill(
+                    &x[b * cin * h * wd..(b + 1) * cin * h * wd],
+                    cin,
+                    h,
+                    wd,
+                    padded,
+                );
+                let padded = &*padded;
+                let image_out = OutPtr(out[b * cout * ho * wo..].as_mut_ptr());
+                for_each_index(tiles, 9 * cout * cin * wide, |ti| {
+                    let j0 = ti * tile;
+                    let cols = tile.min(wide - j0);
+                    with_scratch(&TILE, cout * tile, |dst| {
+                        if direct {
+                            let input = conv_kernel::TapInput {
+                                x: padded,
+                                offsets,
+                                plane: grid.plane,
+                                cin,
+                            };
+                            let bias = self.bias.as_deref();
+                            conv_kernel::conv_tile(
+                                &input, &taps, bias, self.relu, cout, j0, cols, dst, tile,
+                            );
+                        } else {
+                            gemm_tile(
+                                padded, &taps, &offsets, grid.plane, cin, cout, j0, cols, dst, tile,
+                            );
+                        }
+                        // The gemm path adds the bias and applies the ReLU as it copies out.
+                        let post = !direct && (self.bias.is_some() || self.relu);
+                        let (bias, relu) = (self.bias.as_deref(), self.relu);
+                        for (co, src) in dst.chunks(tile).enumerate() {
+                            let shift = bias.filter(|_| post).map_or(0.0, |b| b[co]);
+                            for (j, len) in grid.valid_runs(j0, cols) {
+                                let (oy, ox) = (j / qw, j % qw);
+                                let run = &src[j - j0..][..len];
+                                // SAFETY: (co, oy, ox..ox+len) lies inside this image's
+                                // [cout, ho, wo] block of `out` (valid_runs keeps ox + len
+                                // <= wo and oy < ho), and the tiles partition the wide
+                                // grid, so no two tiles write the same element.
+                                let row = unsafe {
+                                    std::slice::from_raw_parts_mut(
+                                        image_out.at((co * ho + oy) * wo + ox),
+                                        len,
+                                    )
+                                };
+                                row.copy_from_slice(run);
+                                if post {
+                                    for v in row.iter_mut() {
+                                        *v += shift;
+                                        if relu {
+                                            *v = v.max(0.0);
+                                        }
+                                    }
+                                }
+                            }
+                        }
+                    });
+                });
+            }
+        });
         Ok((CpuStorage::F32(out), Shape::from((n, cout, ho, wo))))
     }
 
@@ -339,7 +524,7 @@ impl CustomOp2 for Conv3x3Same {
             candle_core::bail!("conv3x3: the backward pass is for stride 1 only");
         }
         let grad = grad.contiguous()?;
-        let grad_x = grad.apply_op2_no_bwd(&flipped_transposed(w)?, &Conv3x3Same { stride: 1 })?;
+        let grad_x = grad.apply_op2_no_bwd(&flipped_transposed(w)?, &Conv3x3Same::plain(1))?;
         let grad_w = x
             .detach()
             .contiguous()?
@@ -479,23 +664,43 @@ impl Conv3x3 {
 }
 
 impl Conv3x3 {
+    /// The inference op: bias (and optionally the ReLU that follows) folded into the store.
+    fn inference_op(&self, stride: usize, relu: bool) -> Result<Conv3x3Same> {
+        let bias = match &self.bias {
+            Some(b) => Some(b.to_dtype(DType::F32)?.to_vec1::<f32>()?),
+            None => None,
+        };
+        Ok(Conv3x3Same { stride, bias, relu })
+    }
+
+    fn is_inference(&self, x: &Tensor) -> bool {
+        self.use_fast_path(x)
+            && !x.track_op()
+            && !self.weight.track_op()
+            && !self.bias.as_ref().is_some_and(|b| b.track_op())
+    }
+
     /// The same kernel at stride 2 (padding 1): inference only on the fast path (candle's
     /// conv2d elsewhere), e.g. the DPT's downsampling layer.
     pub fn forward_stride2(&self, x: &Tensor) -> Result<Tensor> {
-        if !self.use_fast_path(x) || x.track_op() || self.weight.track_op() {
+        if !self.is_inference(x) {
             let y = x.conv2d(&self.weight, 1, 2, 1, 1)?;
             return match &self.bias {
                 Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?),
                 None => Ok(y),
             };
         }
-        let y = x
-            .contiguous()?
-            .apply_op2_no_bwd(&self.weight.contiguous()?, &Conv3x3Same { stride: 2 })?;
-        match &self.bias {
-            Some(b) => add_channel_bias(&y, b),
-            None => Ok(y),
+        x.contiguous()?
+            .apply_op2_no_bwd(&self.weight.contiguous()?, &self.inference_op(2, false)?)
+    }
+
+    /// `relu(conv(x))`, with the ReLU applied as the outputs are stored in inference.
+    pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
+        if !self.is_inference(x) {
+            return self.forward(x)?.relu();
         }
+        x.contiguous()?
+            .apply_op2_no_bwd(&self.weight.contiguous()?, &self.inference_op(1, true)?)
     }
 }
 
@@ -504,14 +709,14 @@ impl Module for Conv3x3 {
         if !self.use_fast_path(x) {
             return self.fallback.forward(x);
         }
+        if self.is_inference(x) {
+            return x
+                .contiguous()?
+                .apply_op2_no_bwd(&self.weight.contiguous()?, &self.inference_op(1, false)?);
+        }
         let x = x.contiguous()?;
         let w = self.weight.contiguous()?;
-        let op = Conv3x3Same { stride: 1 };
-        let y = if x.track_op() || w.track_op() {
-            x.apply_op2(&w, op)?
-        } else {
-            x.apply_op2_no_bwd(&w, &op)?
-        };
+        let y = x.apply_op2(&w, Conv3x3Same::plain(1))?;
         match &self.bias {
             Some(b) => add_channel_bias(&y, b),
             None => Ok(y),
@@ -527,6 +732,9 @@ mod tests {
     #[test]
     fn matches_candle_conv2d() {
         let dev = Device::Cpu;
+        // Output channels that are a multiple of 8 take the AVX-512 microkernel (where the CPU
+        // has it), the others the gemm path. The shapes run one after another on this thread,
+        // smaller after larger, so the reused padding buffer holds stale values each time.
         for (n, cin, cout, h, w) in [
             (2, 3, 5, 7, 9),
             (1, 8, 4, 1, 1),
@@ -534,6 +742,9 @@ mod tests {
             (3, 16, 16, 12, 10),
             // Several column tiles, the last one partial.
             (1, 40, 8, 37, 61),
+            // Three blocks of input channels, the last one partial.
+            (1, 130, 16, 20, 30),
+            (1, 2, 8, 3, 4),
         ] {
             let x = Tensor::randn(0f32, 1.0, (n, cin, h, w), &dev).unwrap();
             let k = Tensor::randn(0f32, 1.0, (cout, cin, 3, 3), &dev).unwrap();
@@ -543,8 +754,44 @@ mod tests {
             let ours = conv.forward(&x).unwrap();
             let theirs = conv.fallback.forward(&x).unwrap();
             let d = crate::model::max_abs_diff(&ours, &theirs);
-            assert!(d < 1e-4, "{n} {cin} {cout} {h} {w}: {d}");
+            // Sums of 9 * cin products of unit-variance terms, in another order than candle's.
+            let tol = 1e-4 * ((9 * cin) as f32 / 100.0).sqrt().max(1.0);
+            assert!(d < tol, "{n} {cin} {cout} {h} {w}: {d}");
         }
+    }
+
+    #[test]
+    fn fused_relu_matches_conv_then_relu() {
+        let dev = Device::Cpu;
+        for (cin, cout) in [(12, 16), (7, 5)] {
+            let x = Tensor::randn(0f32, 1.0, (2, cin, 9, 13), &dev).unwrap();
+            let k = Tensor::randn(0f32, 1.0, (cout, cin, 3, 3), &dev).unwrap();
+            let b = Tensor::randn(0f32, 1.0, cout, &dev).unwrap();
+            let conv = Conv3x3::from_tensors(k, Some(b));
+            let ours = conv.forward_relu(&x).unwrap();
+            let theirs = conv.fallback.forward(&x).unwrap().relu().unwrap();
+            let d = crate::model::max_abs_diff(&ours, &theirs);
+            assert!(d < 1e-4, "{cin} -> {cout}: {d}");
+            assert!(
+                ours.flatten_all()
+                    .unwrap()
+                    .min(0)
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+                    >= 0.0
+            );
+        }
+    }
+
+    #[test]
+    fn valid_runs_skip_the_spare_columns() {
+        // 3 x 4 outputs on a grid of rows of 6 (two spare columns each).
+        let grid = PhaseGrid::new(3, 4, 1);
+        assert_eq!(grid.qw, 6);
+        let runs: Vec<_> = grid.valid_runs(2, 12).collect();
+        assert_eq!(runs, vec![(2, 2), (6, 4), (12, 2)]);
+        assert_eq!(grid.valid_runs(4, 2).count(), 0);
     }
 
     #[test]

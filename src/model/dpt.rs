@@ -157,7 +157,7 @@ impl ResidualConvUnit {
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let x = x.relu()?;
-        let y = self.conv2.forward(&self.conv1.forward(&x)?.relu()?)?;
+        let y = self.conv2.forward(&self.conv1.forward_relu(&x)?)?;
         y + x
     }
 }
@@ -430,7 +430,7 @@ impl DptHead {
         let out = self.output_conv1.forward(&out)?;
         let out = resize_bilinear(&out, hp * self.patch, wp * self.patch)?;
         let out = add_uv_embedding(&out, aspect)?;
-        let out = self.output_conv2a.forward(&out)?.relu()?;
+        let out = self.output_conv2a.forward_relu(&out)?;
         self.output_conv2b.forward(&out)
     }
 

@@ -57,6 +57,15 @@ pub(crate) fn chunks_for_each<T: Send>(
     }
 }
 
+/// `f(i)` for `i` in `0..count`, on rayon's pool only when `work` is large enough.
+pub(crate) fn for_each_index(count: usize, work: usize, f: impl Fn(usize) + Sync + Send) {
+    if threaded(work) {
+        (0..count).into_par_iter().for_each(f);
+    } else {
+        (0..count).for_each(f);
+    }
+}
+
 /// `(0..count).map(f).collect()`, on rayon's pool only when `work` is large enough.
 pub(crate) fn map_collect<R: Send>(
     count: usize,

@@ -284,7 +284,7 @@ pub struct Attention {
 
 impl Attention {
     pub fn new(vb: VarBuilder, dim: usize, num_heads: usize, qk_norm: bool) -> Result<Self> {
-        if num_heads == 0 || dim % num_heads != 0 {
+        if num_heads == 0 || !dim.is_multiple_of(num_heads) {
             candle_core::bail!("attention width {dim} is not divisible by {num_heads} heads");
         }
         let head_dim = dim / num_heads;

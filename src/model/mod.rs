@@ -19,6 +19,7 @@ pub mod bundled;
 pub mod camera_head;
 pub mod config;
 pub mod conv;
+mod conv_kernel;
 pub mod dense;
 pub mod dino;
 pub mod dpt;

@@ -81,7 +81,7 @@ pub fn frame_positions(special: usize, hp: usize, wp: usize) -> Vec<(u32, u32)> 
 impl RopeTables {
     /// Tables for the given positions. `head_dim` must be divisible by 4.
     pub fn new(positions: &[(u32, u32)], head_dim: usize, base: f64, dev: &Device) -> Result<Self> {
-        if head_dim % 4 != 0 {
+        if !head_dim.is_multiple_of(4) {
             candle_core::bail!("2D RoPE needs a head_dim divisible by 4, got {head_dim}");
         }
         let half = head_dim / 2;

@@ -149,7 +149,7 @@ impl<'m> Engine<'m> {
             anyhow::bail!("track grid step 0 is invalid: it must be at least 1 pixel");
         }
         let mw = model.input_width();
-        if mw == 0 || mw % super::preprocess::PATCH != 0 {
+        if mw == 0 || !mw.is_multiple_of(super::preprocess::PATCH) {
             anyhow::bail!(
                 "model input width {mw} is not a positive multiple of {}",
                 super::preprocess::PATCH

@@ -16,7 +16,7 @@ impl NetworkModel {
         let p = model.config().patch_size;
         let input_width = input_width.unwrap_or(model.config().img_size);
         anyhow::ensure!(
-            input_width >= p && input_width % p == 0,
+            input_width >= p && input_width.is_multiple_of(p),
             "model input width {input_width} must be a positive multiple of the patch size {p}"
         );
         Ok(Self { model, input_width })

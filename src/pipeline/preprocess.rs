@@ -46,7 +46,7 @@ pub fn input_size(
     model_width: usize,
     max_height: usize,
 ) -> anyhow::Result<(usize, usize)> {
-    if model_width == 0 || model_width % PATCH != 0 {
+    if model_width == 0 || !model_width.is_multiple_of(PATCH) {
         bail!("model input width {model_width} is not a positive multiple of {PATCH}");
     }
     if w == 0 || h == 0 {

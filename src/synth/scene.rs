@@ -184,7 +184,7 @@ impl Room {
     /// Inward unit normal of a face.
     pub fn normal(face: usize) -> Vector3<f64> {
         let mut n = Vector3::zeros();
-        n[face / 2] = if face % 2 == 0 { 1.0 } else { -1.0 };
+        n[face / 2] = if face.is_multiple_of(2) { 1.0 } else { -1.0 };
         n
     }
 }
