@@ -750,7 +750,9 @@ impl Trainer {
             self.history.seconds += t0.elapsed().as_secs_f64();
             progress.step(&rec, self.opts.steps);
             let done = self.history.step == self.opts.steps;
-            if (self.opts.eval_every > 0 && self.history.step.is_multiple_of(self.opts.eval_every)) || done {
+            if (self.opts.eval_every > 0 && self.history.step.is_multiple_of(self.opts.eval_every))
+                || done
+            {
                 let e = self.eval_now(self.history.step)?;
                 progress.eval(&e);
             }

@@ -71,7 +71,10 @@ fn load_predictor(
 pub fn run(args: Args) -> anyhow::Result<()> {
     anyhow::ensure!(args.frames >= 1, "--frames must be at least 1");
     anyhow::ensure!(args.width >= 14, "--width must be at least 14");
-    if !args.width.is_multiple_of(14) || !args.size.0.is_multiple_of(14) || !args.size.1.is_multiple_of(14) {
+    if !args.width.is_multiple_of(14)
+        || !args.size.0.is_multiple_of(14)
+        || !args.size.1.is_multiple_of(14)
+    {
         tracing::warn!("the model expects image sizes that are multiples of 14 (its patch size)");
     }
     let model = match args.predictor {
