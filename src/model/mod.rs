@@ -15,6 +15,7 @@
 
 pub mod aggregator;
 pub mod attention;
+mod attention_kernel;
 pub mod bundled;
 pub mod camera_head;
 pub mod config;
