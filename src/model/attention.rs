@@ -13,7 +13,6 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::attention_kernel::{self, PV_ROWS, QK_KEYS, QK_ROWS};
 use super::kernels::{chunks_for_each, f32_contiguous, map_collect, threaded};
 use super::rope::RopeHost;
 
@@ -89,19 +88,6 @@ struct HeadDims {
 /// [n, dv], all contiguous, in blocks of `QUERY_BLOCK` queries against every key.
 fn attend_head(q: &[f32], k: &[f32], v: &[f32], dims: HeadDims, scale: f32, out: &mut [f32]) {
     let HeadDims { n, nk, d, dv } = dims;
-    if d == dv && nk > 0 && attention_kernel::available(d) {
-        let n_pad = n.div_ceil(QK_ROWS) * QK_ROWS;
-        if n_pad == n {
-            return attend_head_avx512(q, k, v, n, nk, scale, out);
-        }
-        // The kernels take whole blocks of 8 queries: pad with zero rows, drop their outputs.
-        let mut qp = vec![0f32; n_pad * d];
-        qp[..n * d].copy_from_slice(q);
-        let mut op = vec![0f32; n_pad * d];
-        attend_head_avx512(&qp, k, v, n_pad, nk, scale, &mut op);
-        out[..n * d].copy_from_slice(&op[..n * d]);
-        return;
-    }
     let mut scores = vec![0f32; QUERY_BLOCK.min(n) * nk];
     let mut inv_sums = [0f32; QUERY_BLOCK];
     for r0 in (0..n).step_by(QUERY_BLOCK) {
@@ -162,74 +148,6 @@ fn attend_head(q: &[f32], k: &[f32], v: &[f32], dims: HeadDims, scale: f32, out:
         for (out_row, inv) in dst.chunks_mut(dv).zip(&inv_sums) {
             for v in out_row {
                 *v *= inv;
-            }
-        }
-    }
-}
-
-/// Keys per chunk of the `p v` product: their rows of v (32 KiB) stay in L1 while every query
-/// of the block takes them in.
-const PV_KEY_CHUNK: usize = 128;
-
-/// [`attend_head`] on the AVX-512 kernels for heads of width 64: `n` (a multiple of 8)
-/// queries, `nk` keys.
-fn attend_head_avx512(
-    q: &[f32],
-    k: &[f32],
-    v: &[f32],
-    n: usize,
-    nk: usize,
-    scale: f32,
-    out: &mut [f32],
-) {
-    const D: usize = attention_kernel::HEAD_DIM;
-    let nk_pad = nk.div_ceil(QK_KEYS) * QK_KEYS;
-    // k^T [D, nk_pad] and v [nk_pad, D], zero past nk; the padded keys' probabilities are
-    // set to zero after the softmax, so they add nothing.
-    let mut kt = vec![0f32; D * nk_pad];
-    for (j, row) in k.chunks_exact(D).take(nk).enumerate() {
-        for (dd, &x) in row.iter().enumerate() {
-            kt[dd * nk_pad + j] = x;
-        }
-    }
-    let mut vp = vec![0f32; nk_pad * D];
-    vp[..nk * D].copy_from_slice(&v[..nk * D]);
-    // Query rows per block: the block's scores (rows x nk_pad) in ~512 KiB of L2.
-    let block = ((1usize << 17) / nk_pad).clamp(QK_ROWS, 128) / QK_ROWS * QK_ROWS;
-    let mut scores = vec![0f32; block * nk_pad];
-    let mut inv = vec![0f32; block];
-    for r0 in (0..n).step_by(block) {
-        let rows = block.min(n - r0);
-        // Key blocks outer: a 48-key slice of k^T (12 KiB) stays in L1 for all the rows.
-        for j0 in (0..nk_pad).step_by(QK_KEYS) {
-            for rr in (0..rows).step_by(QK_ROWS) {
-                attention_kernel::qk_block(
-                    &q[(r0 + rr) * D..],
-                    &kt[j0..],
-                    nk_pad,
-                    scale,
-                    &mut scores[rr * nk_pad + j0..],
-                    nk_pad,
-                );
-            }
-        }
-        for (row, s) in scores.chunks_exact_mut(nk_pad).take(rows).zip(&mut inv) {
-            *s = softmax_in_place(&mut row[..nk]);
-            row[nk..].fill(0.0);
-        }
-        for c0 in (0..nk_pad).step_by(PV_KEY_CHUNK) {
-            let keys = PV_KEY_CHUNK.min(nk_pad - c0);
-            let last = c0 + keys == nk_pad;
-            for rr in (0..rows).step_by(PV_ROWS) {
-                attention_kernel::pv_block(
-                    &scores[rr * nk_pad + c0..],
-                    nk_pad,
-                    &vp[c0 * D..],
-                    keys,
-                    c0 == 0,
-                    last.then(|| &inv[rr..rr + PV_ROWS]),
-                    &mut out[(r0 + rr) * D..(r0 + rr + PV_ROWS) * D],
-                );
             }
         }
     }
@@ -490,17 +408,7 @@ mod tests {
     #[test]
     fn matches_naive_attention() {
         let dev = Device::Cpu;
-        // Head width 64 takes the AVX-512 kernels (where the CPU has them): queries that are
-        // not a multiple of 8, fewer keys than one 48-key block, several query blocks and
-        // key chunks, and enough keys to shrink the query block.
-        for (b, h, n, nk, d) in [
-            (1, 2, 5, 5, 8),
-            (2, 3, 130, 130, 16),
-            (1, 1, 64, 200, 4),
-            (1, 2, 13, 13, 64),
-            (2, 1, 150, 300, 64),
-            (1, 1, 100, 3000, 64),
-        ] {
+        for (b, h, n, nk, d) in [(1, 2, 5, 5, 8), (2, 3, 130, 130, 16), (1, 1, 64, 200, 4)] {
             let q = Tensor::randn(0f32, 1.0, (b, h, n, d), &dev).unwrap();
             let k = Tensor::randn(0f32, 1.0, (b, h, nk, d), &dev).unwrap();
             let v = Tensor::randn(0f32, 1.0, (b, h, nk, d), &dev).unwrap();

@@ -15,7 +15,6 @@
 
 pub mod aggregator;
 pub mod attention;
-mod attention_kernel;
 pub mod bundled;
 pub mod camera_head;
 pub mod config;
