@@ -151,16 +151,5 @@ fn main() -> candle_core::Result<()> {
     time("conv3x3 1024->1024 stride 2 at 37^2 (ours)", 3, || {
         down.forward_stride2(&x)
     });
-    // A whole DPT head (VGGT-1B's depth head, zero weights: the time does not depend on the
-    // values) on one 518x518 frame's aggregator levels.
-    let cfg = ModelConfig::from_name_or_path("vggt-1b").map_err(candle_core::Error::wrap)?;
-    let head = DptHead::new(vb.pp("depth_head"), &cfg, 2, Activation::Exp)?;
-    let mut levels: Vec<Option<Tensor>> = vec![None; cfg.aggregator.depth];
-    for i in cfg.needed_layers() {
-        levels[i] = Some(Tensor::randn(0f32, 1.0, (1, 1, n, 2 * c), &dev)?);
-    }
-    time("dpt head (depth), one 518x518 frame", 3, || {
-        Ok(head.forward(&levels, 5, (518, 518), 1, 1)?.values)
-    });
     Ok(())
 }

@@ -241,12 +241,17 @@ const TILE_FLOATS: usize = 1 << 18;
 
 thread_local! {
     /// The padded input planes, kept by the calling thread between convolutions: a fresh
-    /// buffer of this size (up to ~140 MB at 518 x 518) spent more time in page faults than
-    /// the fill itself.
+    /// buffer for every convolution spent more time in page faults than the fill itself.
     static PADDED: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
     /// One column tile's outputs, per worker thread.
     static TILE: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
 }
+
+/// Largest scratch buffer a thread keeps (32 MiB: the padded input of the DPT layers up to
+/// 148 x 148, which most of its convolutions run at). The few larger ones (296 x 296 and
+/// 518 x 518) are allocated per call: keeping a 140 MB buffer raised the 2-frame VGGT-1B
+/// peak RSS from 6100 to 6299 MiB, past the 6.5 GB goal.
+const RETAIN_MAX_FLOATS: usize = 8 << 20;
 
 /// `f` on `len` floats of the thread's `key` buffer (grown as needed, contents arbitrary), or
 /// on a fresh buffer if this thread is already using it (a nested call).
@@ -255,6 +260,9 @@ fn with_scratch<R>(
     len: usize,
     f: impl FnOnce(&mut [f32]) -> R,
 ) -> R {
+    if len > RETAIN_MAX_FLOATS {
+        return f(&mut huge_vec(len));
+    }
     key.with(|cell| match cell.try_borrow_mut() {
         Ok(mut buf) => {
             if buf.len() < len {
