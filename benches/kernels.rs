@@ -7,11 +7,9 @@
 use candle_core::{DType, Device, Module, Tensor};
 use dept3r::model::attention::{blocked_attention, fused_self_attention, QkNormHost};
 use dept3r::model::conv::Conv3x3;
-use dept3r::model::dpt::{Activation, DptHead};
 use dept3r::model::kernels;
 use dept3r::model::layers::{Block, BlockSpec, LayerNorm};
 use dept3r::model::rope::{frame_positions, RopeTables};
-use dept3r::model::ModelConfig;
 use std::time::Instant;
 
 fn time(name: &str, runs: usize, mut f: impl FnMut() -> candle_core::Result<Tensor>) {
