@@ -5,7 +5,9 @@
 //! "wide" output grid of H x (W+2) (two throw-away columns per row), the window of every
 //! kernel tap is then one contiguous run of each padded channel plane, so each of the 9 taps is
 //! a single GEMM `[Cout, Cin] x [Cin, H*(W+2)]` accumulated in place. Same maths, full GEMM
-//! speed, and only the padded copy as extra memory.
+//! speed, and only the padded copy as extra memory. On AVX-512 CPUs the inference pass runs
+//! the same wide-grid layout through the register-blocked microkernel of `conv_kernel.rs`
+//! instead of gemm (output channels a multiple of 8: every DPT layer).
 //!
 //! The backward pass uses the same trick: the input gradient is this convolution of the output
 //! gradient with the flipped, transposed kernel, and the kernel gradient is, per tap, one GEMM
@@ -17,6 +19,7 @@
 use super::conv_kernel;
 use super::kernels::{chunks_for_each, f32_contiguous, for_each_index};
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Module, Result, Shape, Tensor};
+use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
 use std::cell::RefCell;
 
 /// The forward pass's input layout for stride `st` (1 or 2): `st * st` phase planes per
@@ -123,22 +126,6 @@ fn reorder_taps(src: &[f32], cout: usize, cin: usize, to_taps: bool) -> Vec<f32>
     dst
 }
 
-/// Row by row, the ranges of `c` dense `h x w` planes and of the same rows on the wide grid
-/// (row stride `w + 2`, whose two spare columns per row these ranges leave out).
-fn wide_rows(
-    c: usize,
-    h: usize,
-    w: usize,
-) -> impl Iterator<Item = (std::ops::Range<usize>, std::ops::Range<usize>)> {
-    let (pw, plane) = (w + 2, h * (w + 2));
-    (0..c).flat_map(move |ch| {
-        (0..h).map(move |y| {
-            let (d, wd) = ((ch * h + y) * w, ch * plane + y * pw);
-            (d..d + w, wd..wd + w)
-        })
-    })
-}
-
 /// `[Cout, Cin, 3, 3]` -> `[Cin, Cout, 3, 3]` with the taps reversed: the kernel whose "same"
 /// convolution of the output gradient is the input gradient.
 fn flipped_transposed(w: &Tensor) -> Result<Tensor> {
@@ -196,8 +183,11 @@ impl CustomOp2 for Conv3x3KernelGrad {
                 &mut padded,
             );
             let gb = &g[b * cout * h * wd..(b + 1) * cout * h * wd];
-            for (dense, wide_row) in wide_rows(cout, h, wd) {
-                gwide[wide_row].copy_from_slice(&gb[dense]);
+            for (plane_g, plane_w) in gb.chunks_exact(h * wd).zip(gwide.chunks_exact_mut(wide)) {
+                for (j, len) in grid.valid_runs(0, wide) {
+                    let (y, xx) = (j / pw, j % pw);
+                    plane_w[j..j + len].copy_from_slice(&plane_g[y * wd + xx..][..len]);
+                }
             }
             for t in 0..9 {
                 let offset = (t / 3) * pw + t % 3;
@@ -233,8 +223,6 @@ impl CustomOp2 for Conv3x3KernelGrad {
         Ok((CpuStorage::F32(out), Shape::from((cout, cin, 3, 3))))
     }
 }
-use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
-
 /// Floats of one column tile's working set (accumulator plus the three kernel rows' input
 /// runs), 1 MiB: 1 MiB and 4 MiB tiles timed the same within noise.
 const TILE_FLOATS: usize = 1 << 18;
@@ -266,6 +254,7 @@ fn with_scratch<R>(
     key.with(|cell| match cell.try_borrow_mut() {
         Ok(mut buf) => {
             if buf.len() < len {
+                // Free the old buffer before the larger one is allocated.
                 *buf = Vec::new();
                 *buf = huge_vec(len);
             }
@@ -369,8 +358,8 @@ fn gemm_tile(
 /// Columns per tile of the microkernel path for a wide grid of `wide` columns whose taps reach
 /// `reach` columns past a tile. Its outputs live in registers, so the budget is the input run
 /// of one channel block, `CI_BLOCK x (tile + reach)` floats, in a quarter of L2 (a half and
-/// an eighth timed the same or slower). Tiles come in a
-/// multiple of the thread count, so no thread waits for a last odd tile.
+/// an eighth timed the same or slower). Tiles come in a multiple of the thread count, so no
+/// thread waits for a last odd tile.
 fn direct_tile(wide: usize, reach: usize) -> usize {
     use conv_kernel::{CI_BLOCK, COLS};
     let max = (TILE_FLOATS / 4 / CI_BLOCK).saturating_sub(reach).max(COLS);
@@ -737,9 +726,24 @@ mod tests {
     use super::*;
     use candle_core::Device;
 
+    /// Random input `[n, cin, h, w]`, kernel and bias, and the conv that holds the two.
+    fn random_conv(
+        n: usize,
+        cin: usize,
+        cout: usize,
+        h: usize,
+        w: usize,
+    ) -> (Tensor, Tensor, Tensor, Conv3x3) {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 1.0, (n, cin, h, w), &dev).unwrap();
+        let k = Tensor::randn(0f32, 1.0, (cout, cin, 3, 3), &dev).unwrap();
+        let b = Tensor::randn(0f32, 1.0, cout, &dev).unwrap();
+        let conv = Conv3x3::from_tensors(k.clone(), Some(b.clone()));
+        (x, k, b, conv)
+    }
+
     #[test]
     fn matches_candle_conv2d() {
-        let dev = Device::Cpu;
         // Output channels that are a multiple of 8 take the AVX-512 microkernel (where the CPU
         // has it), the others the gemm path. The shapes run one after another on this thread,
         // smaller after larger, so the reused padding buffer holds stale values each time.
@@ -754,10 +758,7 @@ mod tests {
             (1, 130, 16, 20, 30),
             (1, 2, 8, 3, 4),
         ] {
-            let x = Tensor::randn(0f32, 1.0, (n, cin, h, w), &dev).unwrap();
-            let k = Tensor::randn(0f32, 1.0, (cout, cin, 3, 3), &dev).unwrap();
-            let b = Tensor::randn(0f32, 1.0, cout, &dev).unwrap();
-            let conv = Conv3x3::from_tensors(k.clone(), Some(b.clone()));
+            let (x, _, _, conv) = random_conv(n, cin, cout, h, w);
             assert!(conv.use_fast_path(&x));
             let ours = conv.forward(&x).unwrap();
             let theirs = conv.fallback.forward(&x).unwrap();
@@ -770,12 +771,8 @@ mod tests {
 
     #[test]
     fn fused_relu_matches_conv_then_relu() {
-        let dev = Device::Cpu;
         for (cin, cout) in [(12, 16), (7, 5)] {
-            let x = Tensor::randn(0f32, 1.0, (2, cin, 9, 13), &dev).unwrap();
-            let k = Tensor::randn(0f32, 1.0, (cout, cin, 3, 3), &dev).unwrap();
-            let b = Tensor::randn(0f32, 1.0, cout, &dev).unwrap();
-            let conv = Conv3x3::from_tensors(k, Some(b));
+            let (x, _, _, conv) = random_conv(2, cin, cout, 9, 13);
             let ours = conv.forward_relu(&x).unwrap();
             let theirs = conv.fallback.forward(&x).unwrap().relu().unwrap();
             let d = crate::model::max_abs_diff(&ours, &theirs);
@@ -804,7 +801,6 @@ mod tests {
 
     #[test]
     fn stride2_matches_candle_conv2d() {
-        let dev = Device::Cpu;
         // Odd and even sides (the padded row is rounded up to an even length), one pixel, and
         // several column tiles.
         for (n, cin, cout, h, w) in [
@@ -814,10 +810,7 @@ mod tests {
             (1, 5, 2, 2, 7),
             (1, 40, 8, 75, 93),
         ] {
-            let x = Tensor::randn(0f32, 1.0, (n, cin, h, w), &dev).unwrap();
-            let k = Tensor::randn(0f32, 1.0, (cout, cin, 3, 3), &dev).unwrap();
-            let b = Tensor::randn(0f32, 1.0, cout, &dev).unwrap();
-            let conv = Conv3x3::from_tensors(k.clone(), Some(b.clone()));
+            let (x, k, b, conv) = random_conv(n, cin, cout, h, w);
             let ours = conv.forward_stride2(&x).unwrap();
             let theirs = x
                 .conv2d(&k, 1, 2, 1, 1)

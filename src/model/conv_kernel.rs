@@ -4,10 +4,10 @@
 //! product, and gemm packs both operands again for each of the 9 taps of every column tile:
 //! the DPT heads' convolutions ran at 110-230 GFLOP/s against ~300 for large GEMMs. Here the
 //! weights are packed once per call as `[Cout/8][Cin][9 taps][8]`, and each microkernel call
-//! keeps an 8-channel x 48-column block of outputs in 24 zmm registers while it runs over all
-//! `Cin x 9` products, reading the input straight from the padded planes (one unaligned load
-//! per 16 columns; the 3 taps of a kernel row read the same cache lines). No packing of the
-//! input, and each output is written once.
+//! keeps an 8-channel x 48-column block of outputs in 24 zmm registers while it runs over the
+//! 9 taps of a block of 64 input channels, reading the input straight from the padded planes
+//! (one unaligned load per 16 columns; the 3 taps of a kernel row read the same cache lines).
+//! No packing of the input; each output is loaded and stored once per channel block.
 
 use super::kernels::chunks_for_each;
 
@@ -20,7 +20,7 @@ pub(super) const COLS: usize = 48;
 pub(super) fn available(cout: usize) -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        cout.is_multiple_of(CO_BLOCK) && std::is_x86_feature_detected!("avx512f")
+        cout > 0 && cout.is_multiple_of(CO_BLOCK) && std::is_x86_feature_detected!("avx512f")
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
