@@ -100,6 +100,24 @@ fn main() -> candle_core::Result<()> {
     time("linear + gelu 1374x1024 -> 4096: fused kernel", 5, || {
         kernels::linear(&x, &w, Some(&b), true)
     });
+    if dept3r::model::amx::available() {
+        use dept3r::model::amx::PackedLinear;
+        let host = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
+        let (xh, wh) = (host(&x)?, host(&w)?);
+        let fc1 = PackedLinear::new(&wh, 4 * c, c, Some(vec![0.0; 4 * c]));
+        time("linear 1374x1024 -> 4096: AMX bf16", 9, || {
+            Tensor::from_vec(fc1.forward(&xh, n, false), (n, 4 * c), &dev)
+        });
+        time("linear + gelu 1374x1024 -> 4096: AMX bf16", 9, || {
+            Tensor::from_vec(fc1.forward(&xh, n, true), (n, 4 * c), &dev)
+        });
+        let hh = host(&h)?;
+        let wt2 = host(&w.t()?.contiguous()?)?;
+        let fc2 = PackedLinear::new(&wt2, c, 4 * c, None);
+        time("linear 1374x4096 -> 1024: AMX bf16", 9, || {
+            Tensor::from_vec(fc2.forward(&hh, n, false), (n, c), &dev)
+        });
+    }
     let wt = w.t()?.contiguous()?;
     let x2 = x.reshape((n, c))?;
     time("matmul 1374x1024 x [1024,4096] contiguous", 5, || {

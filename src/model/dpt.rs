@@ -405,7 +405,7 @@ impl DptHead {
                 .reshape((n, hp * wp, c))?;
             let t = self.norm.forward(&t)?;
             let proj = &self.projects[k];
-            let oc = proj.weight().dim(0)?;
+            let oc = proj.out_dim()?;
             let t = proj
                 .forward(&t)?
                 .transpose(1, 2)?

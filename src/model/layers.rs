@@ -8,9 +8,12 @@
 //! differentiable path when its weights are training variables (`Tensor::is_variable`), so a
 //! model built from a `VarMap` trains and a model built from a checkpoint runs fast.
 
-use candle_core::{DType, Module, Result, Tensor, D};
+use std::sync::Arc;
+
+use candle_core::{CpuStorage, CustomOp1, DType, Layout, Module, Result, Shape, Tensor, D};
 use candle_nn::{Linear, VarBuilder};
 
+use super::amx;
 use super::attention::{fused_self_attention, QkNormHost};
 use super::kernels;
 use super::rope::RopeTables;
@@ -118,8 +121,9 @@ pub fn softmax_last_dim(x: &Tensor, differentiable: bool) -> Result<Tensor> {
 
 /// The precision of the transformer blocks' matrix products (qkv, attention, projection, MLP),
 /// as upstream runs them under `torch.autocast`: the residual stream, LayerNorms, RoPE, softmax
-/// and the heads stay f32. `F32` everywhere is the CPU default (candle's CPU bf16/f16 matmuls are
-/// slower than its f32 ones); bf16 is the GPU default.
+/// and the heads stay f32. `F32` everywhere is the CPU default (the parity reference); bf16 is the
+/// GPU default. On a CPU with AMX, bf16 runs the projections and MLPs on AMX tiles (much faster
+/// than f32); elsewhere candle's CPU bf16/f16 matmuls are slower than its f32 ones.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum MatmulPrecision {
@@ -173,40 +177,70 @@ impl std::fmt::Display for MatmulPrecision {
 }
 
 /// A linear layer whose product may run in a lower precision than its input: the input is cast
-/// to the weights' dtype and the result back to the input's.
+/// to the weights' dtype and the result back to the input's. On a CPU with AMX, bf16 instead
+/// packs the weights into AMX tiles once ([`amx::PackedLinear`], the f32 copy is dropped) and
+/// runs the products there, with f32 inputs, outputs, bias and GELU.
 #[derive(Clone, Debug)]
 pub struct CastLinear {
-    inner: Linear,
+    inner: LinearWeights,
+}
+
+#[derive(Clone, Debug)]
+enum LinearWeights {
+    Candle(Linear),
+    Amx(Arc<amx::PackedLinear>),
 }
 
 impl CastLinear {
     pub fn new(inner: Linear) -> Self {
-        Self { inner }
+        Self {
+            inner: LinearWeights::Candle(inner),
+        }
     }
 
-    pub fn weight(&self) -> &Tensor {
-        self.inner.weight()
+    /// The output width (the weight's rows).
+    pub fn out_dim(&self) -> Result<usize> {
+        match &self.inner {
+            LinearWeights::Candle(inner) => inner.weight().dim(0),
+            LinearWeights::Amx(packed) => Ok(packed.out_dim()),
+        }
     }
 
     /// Re-stores the weights in `dtype` (inference only: the copies are not training variables).
     pub fn set_dtype(&mut self, dtype: DType) -> Result<()> {
-        let w = self.inner.weight();
+        let LinearWeights::Candle(inner) = &self.inner else {
+            if dtype == DType::BF16 {
+                return Ok(());
+            }
+            candle_core::bail!("a linear layer packed for AMX bf16 cannot change to {dtype:?}");
+        };
+        let w = inner.weight();
         if w.is_variable() {
             candle_core::bail!("a matmul precision other than f32 is for inference, not training");
+        }
+        if dtype == DType::BF16 && w.device().is_cpu() && amx::available() {
+            let (n, k) = w.dims2()?;
+            let host = w.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+            let bias = match inner.bias() {
+                Some(b) => Some(b.to_dtype(DType::F32)?.to_vec1::<f32>()?),
+                None => None,
+            };
+            self.inner = LinearWeights::Amx(Arc::new(amx::PackedLinear::new(&host, n, k, bias)));
+            return Ok(());
         }
         if w.dtype() == dtype {
             return Ok(());
         }
-        let b = self.inner.bias().map(|b| b.to_dtype(dtype)).transpose()?;
-        self.inner = Linear::new(w.to_dtype(dtype)?, b);
+        let b = inner.bias().map(|b| b.to_dtype(dtype)).transpose()?;
+        self.inner = LinearWeights::Candle(Linear::new(w.to_dtype(dtype)?, b));
         Ok(())
     }
 
     /// f32 inference on the CPU runs the fused kernels of `kernels.rs`. They have no backward
     /// pass, so anything that carries a gradient (a training variable, or an input computed
     /// from one: a reshaped weight is no longer `is_variable`) takes candle's ops.
-    fn fused_cpu_path(&self, x: &Tensor) -> bool {
-        let w = self.inner.weight();
+    fn fused_cpu_path(inner: &Linear, x: &Tensor) -> bool {
+        let w = inner.weight();
         !w.track_op()
             && !x.track_op()
             && w.dtype() == DType::F32
@@ -214,26 +248,70 @@ impl CastLinear {
             && x.device().is_cpu()
     }
 
-    /// `gelu(x W^T + b)` (the MLP's first layer), fused on the CPU inference path.
-    pub fn forward_gelu(&self, x: &Tensor) -> Result<Tensor> {
-        if self.fused_cpu_path(x) {
-            return kernels::linear(x, self.inner.weight(), self.inner.bias(), true);
+    fn run(&self, x: &Tensor, gelu: bool) -> Result<Tensor> {
+        match &self.inner {
+            LinearWeights::Amx(packed) => amx_linear(x, packed, gelu),
+            LinearWeights::Candle(inner) if Self::fused_cpu_path(inner, x) => {
+                kernels::linear(x, inner.weight(), inner.bias(), gelu)
+            }
+            LinearWeights::Candle(inner) => {
+                let dtype = inner.weight().dtype();
+                let y = if x.dtype() == dtype {
+                    inner.forward(x)?
+                } else {
+                    inner.forward(&x.to_dtype(dtype)?)?.to_dtype(x.dtype())?
+                };
+                if gelu {
+                    y.gelu_erf()
+                } else {
+                    Ok(y)
+                }
+            }
         }
-        self.forward(x)?.gelu_erf()
+    }
+
+    /// `gelu(x W^T + b)` (the MLP's first layer), fused on the CPU inference paths.
+    pub fn forward_gelu(&self, x: &Tensor) -> Result<Tensor> {
+        self.run(x, true)
     }
 }
 
 impl Module for CastLinear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if self.fused_cpu_path(x) {
-            return kernels::linear(x, self.inner.weight(), self.inner.bias(), false);
-        }
-        let dtype = self.inner.weight().dtype();
-        if x.dtype() == dtype {
-            return self.inner.forward(x);
-        }
-        self.inner.forward(&x.to_dtype(dtype)?)?.to_dtype(x.dtype())
+        self.run(x, false)
     }
+}
+
+/// The AMX product as a candle op on an f32 CPU tensor `[.., k]` (inference only).
+struct AmxLinearOp<'a> {
+    packed: &'a amx::PackedLinear,
+    gelu: bool,
+}
+
+impl CustomOp1 for AmxLinearOp<'_> {
+    fn name(&self) -> &'static str {
+        "amx-linear"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = kernels::f32_contiguous(s, l, "AMX linear: input")?;
+        let dims = l.shape().dims();
+        let (k, n) = (self.packed.in_dim(), self.packed.out_dim());
+        if dims.last() != Some(&k) {
+            candle_core::bail!("AMX linear: input {:?} does not end in {k}", l.shape());
+        }
+        let m = x.len() / k;
+        let mut shape = dims.to_vec();
+        *shape.last_mut().expect("checked above") = n;
+        let y = self.packed.forward(x, m, self.gelu);
+        Ok((CpuStorage::F32(y), Shape::from(shape)))
+    }
+}
+
+fn amx_linear(x: &Tensor, packed: &amx::PackedLinear, gelu: bool) -> Result<Tensor> {
+    let x32 = x.to_dtype(DType::F32)?.contiguous()?;
+    x32.apply_op1_no_bwd(&AmxLinearOp { packed, gelu })?
+        .to_dtype(x.dtype())
 }
 
 /// fc1 -> exact (erf) GELU -> fc2. (candle's `gelu()` is the tanh approximation, which moves
@@ -280,6 +358,7 @@ pub struct Attention {
     attention_dtype: DType,
     /// The qk-norm parameters on the host, for the fused CPU inference path.
     qk_norm_host: Option<QkNormHost>,
+    on_cpu: bool,
 }
 
 impl Attention {
@@ -290,6 +369,7 @@ impl Attention {
         let head_dim = dim / num_heads;
         let qkv = linear(vb.pp("qkv"), dim, 3 * dim, true)?;
         let differentiable = qkv.weight().is_variable();
+        let on_cpu = qkv.weight().device().is_cpu();
         let (q_norm, k_norm) = if qk_norm {
             (
                 Some(LayerNorm::new(vb.pp("q_norm"), head_dim, 1e-5)?),
@@ -322,13 +402,18 @@ impl Attention {
             differentiable,
             attention_dtype: DType::F32,
             qk_norm_host,
+            on_cpu,
         })
     }
 
     pub fn set_matmul_precision(&mut self, p: MatmulPrecision) -> Result<()> {
         self.qkv.set_dtype(p.dtype())?;
         self.proj.set_dtype(p.dtype())?;
-        self.attention_dtype = p.dtype();
+        // On an AMX CPU the projections run in bf16 on tiles; the attention products stay in
+        // the fused f32 kernel (they are ~20% of a block's work, and candle's CPU bf16 matmul
+        // is slower than its f32 one).
+        let amx_cpu = p == MatmulPrecision::Bf16 && self.on_cpu && amx::available();
+        self.attention_dtype = if amx_cpu { DType::F32 } else { p.dtype() };
         Ok(())
     }
 

@@ -14,6 +14,7 @@
 //! ```
 
 pub mod aggregator;
+pub mod amx;
 pub mod attention;
 pub mod bundled;
 pub mod camera_head;
