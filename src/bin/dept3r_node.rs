@@ -22,6 +22,7 @@ ROS_LOCALHOST_ONLY. Parameters (ros2 param list /dept3r for all):
 
 fn main() {
     dept3r::model::tune_allocator();
+    dept3r::model::pin_thread_count();
     std::process::exit(match real_main() {
         Ok(()) => 0,
         Err(e) => {

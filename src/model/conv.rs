@@ -17,7 +17,7 @@
 //! Non-CPU devices and other dtypes use candle's conv2d.
 
 use super::conv_kernel;
-use super::kernels::{chunks_for_each, f32_contiguous, for_each_index};
+use super::kernels::{self, chunks_for_each, f32_contiguous, for_each_index};
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Module, Result, Shape, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
 use std::cell::RefCell;
@@ -173,7 +173,7 @@ impl CustomOp2 for Conv3x3KernelGrad {
         // throw-away outputs of the forward pass contribute nothing.
         let mut gwide = vec![0f32; cout * wide];
         let mut taps = vec![0f32; 9 * cout * cin]; // [9][Cout][Cin]
-        let par = gemm::Parallelism::Rayon(candle_core::utils::get_num_threads());
+        let par = gemm::Parallelism::Rayon(kernels::num_threads());
         for b in 0..n {
             grid.fill(
                 &x[b * cin * h * wd..(b + 1) * cin * h * wd],
@@ -363,7 +363,7 @@ fn gemm_tile(
 fn direct_tile(wide: usize, reach: usize) -> usize {
     use conv_kernel::{CI_BLOCK, COLS};
     let max = (TILE_FLOATS / 4 / CI_BLOCK).saturating_sub(reach).max(COLS);
-    let threads = candle_core::utils::get_num_threads().max(1);
+    let threads = kernels::num_threads();
     let tiles = wide.div_ceil(max).div_ceil(threads) * threads;
     wide.div_ceil(tiles).div_ceil(COLS) * COLS
 }

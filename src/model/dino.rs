@@ -120,8 +120,10 @@ impl DinoVit {
             .register_tokens
             .broadcast_as((n, self.num_registers, self.embed_dim))?;
         let mut x = Tensor::cat(&[&x.narrow(1, 0, 1)?, &regs, &x.narrow(1, 1, hp * wp)?], 1)?;
-        for block in &self.blocks {
+        for (i, block) in self.blocks.iter().enumerate() {
+            let t = std::time::Instant::now();
             x = block.forward(&x, None)?;
+            tracing::trace!("ViT block {i}: {:.2?}", t.elapsed());
         }
         // The final norm is per token, so dropping cls and registers first is exact.
         self.norm

@@ -29,10 +29,30 @@ pub(crate) fn threaded(work: usize) -> bool {
     work >= PAR_MIN_WORK && rayon::current_num_threads() > 1
 }
 
+/// Runs `f` on one of rayon's pool threads (at once when already on one, or when the pool has
+/// one thread). A forward called from outside the pool hands each parallel op to the pool and
+/// sleeps until it is done, so every op pays a wake-up of the caller, and with as many pool
+/// threads as cores the woken caller competes with the still-spinning workers. Called from a
+/// worker, the op's first half runs on the caller itself.
+pub(crate) fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    if rayon::current_thread_index().is_some() || rayon::current_num_threads() <= 1 {
+        f()
+    } else {
+        rayon::scope(|_| f())
+    }
+}
+
+/// The threads that share a parallel op: rayon's pool size. (candle's `get_num_threads` reads
+/// /proc/cpuinfo on every call unless RAYON_NUM_THREADS is set, ~25 us each, which the tiny
+/// model's forward paid ~70 times.)
+pub(crate) fn num_threads() -> usize {
+    rayon::current_num_threads().max(1)
+}
+
 /// gemm's parallelism for a product of `madds` multiply-adds.
 pub(crate) fn gemm_parallelism(madds: usize) -> gemm::Parallelism {
     if threaded(madds >> 4) {
-        gemm::Parallelism::Rayon(candle_core::utils::get_num_threads())
+        gemm::Parallelism::Rayon(num_threads())
     } else {
         gemm::Parallelism::None
     }

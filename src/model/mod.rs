@@ -288,6 +288,22 @@ impl Dept3r {
         intrinsics: Option<&Tensor>,
         opts: &ForwardOptions,
     ) -> anyhow::Result<Predictions> {
+        // The CPU kernels split their work over rayon's pool; the forward runs on a pool thread
+        // so that each op does not wake the caller ([`kernels::on_pool`]). CUDA stays on the
+        // caller's thread (its context is bound there).
+        if self.device.is_cpu() {
+            kernels::on_pool(|| self.forward_here(images, intrinsics, opts))
+        } else {
+            self.forward_here(images, intrinsics, opts)
+        }
+    }
+
+    fn forward_here(
+        &self,
+        images: &Tensor,
+        intrinsics: Option<&Tensor>,
+        opts: &ForwardOptions,
+    ) -> anyhow::Result<Predictions> {
         let images = self.check_images(images)?;
         let (b, s, _c, h, w) = images.dims5()?;
         if opts.query >= s {
@@ -536,6 +552,19 @@ pub fn tune_allocator() {
     unsafe {
         libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
         libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+    }
+}
+
+/// Sets RAYON_NUM_THREADS to rayon's own default (the available parallelism) when it is not
+/// set. candle 0.11 asks for its thread count on every matmul and, without that variable,
+/// counts physical cores by reading /proc/cpuinfo each time (~30 us a call, ~17 calls per
+/// tiny-model forward). rayon's pool size does not change. Binaries call this once at
+/// start-up, before any other thread runs (setting a variable races with threads that read
+/// the environment).
+pub fn pin_thread_count() {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        let n = std::thread::available_parallelism().map_or(1, |n| n.get());
+        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
     }
 }
 

@@ -42,6 +42,7 @@ enum Command {
 
 fn main() -> anyhow::Result<()> {
     dept3r::model::tune_allocator();
+    dept3r::model::pin_thread_count();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
