@@ -109,23 +109,33 @@ impl PackedLinear {
         let k_tiles = k.div_ceil(TILE_K);
         let n_groups = n.div_ceil(BLOCK) * (BLOCK / TILE_N);
         let mut tiles = vec![0u16; n_groups * k_tiles * B_TILE];
-        tiles
-            .par_chunks_mut(k_tiles * B_TILE)
-            .enumerate()
-            .for_each(|(g, group)| {
-                for c in 0..TILE_N {
-                    let col = g * TILE_N + c;
-                    if col >= n {
-                        break;
-                    }
-                    let row = &w[col * k..(col + 1) * k];
-                    for (kk, &v) in row.iter().enumerate() {
-                        let (kt, within) = (kk / TILE_K, kk % TILE_K);
-                        let (r, e) = (within / 2, within % 2);
-                        group[kt * B_TILE + r * 2 * TILE_N + c * 2 + e] = bf16_bits(v);
-                    }
+        let pack = |(g, group): (usize, &mut [u16])| {
+            for c in 0..TILE_N {
+                let col = g * TILE_N + c;
+                if col >= n {
+                    break;
                 }
-            });
+                let row = &w[col * k..(col + 1) * k];
+                for (kk, &v) in row.iter().enumerate() {
+                    let (kt, within) = (kk / TILE_K, kk % TILE_K);
+                    let (r, e) = (within / 2, within % 2);
+                    group[kt * B_TILE + r * 2 * TILE_N + c * 2 + e] = bf16_bits(v);
+                }
+            }
+        };
+        // Small matrices (an attention head's keys, packed inside a per-head task) stay on
+        // the calling thread.
+        if threaded(n * k) {
+            tiles
+                .par_chunks_mut(k_tiles * B_TILE)
+                .enumerate()
+                .for_each(pack);
+        } else {
+            tiles
+                .chunks_mut(k_tiles * B_TILE)
+                .enumerate()
+                .for_each(pack);
+        }
         Self {
             n,
             k,
@@ -146,10 +156,20 @@ impl PackedLinear {
     /// `x W^T + b` (then the exact GELU with `gelu`) for `x` [m, k] row-major; returns [m, n].
     /// Needs [`available`].
     pub fn forward(&self, x: &[f32], m: usize, gelu: bool) -> Vec<f32> {
+        self.product(x, m, gelu, threaded(m * self.n * self.k / 16))
+    }
+
+    /// [`forward`](Self::forward) on the calling thread only (for callers that already run
+    /// one task per core, such as attention heads).
+    pub fn forward_serial(&self, x: &[f32], m: usize, gelu: bool) -> Vec<f32> {
+        self.product(x, m, gelu, false)
+    }
+
+    fn product(&self, x: &[f32], m: usize, gelu: bool, parallel: bool) -> Vec<f32> {
         assert!(available(), "AMX is not available");
         assert_eq!(x.len(), m * self.k, "input size");
         let (n, k) = (self.n, self.k);
-        let a = pack_rows(x, m, k, self.k_tiles);
+        let a = pack_rows(x, m, k, self.k_tiles, parallel);
         let mut out = Vec::<f32>::with_capacity(m * n);
         let out_ptr = OutPtr(out.as_mut_ptr());
         let row_units = m.div_ceil(UNIT_ROWS);
@@ -162,7 +182,7 @@ impl PackedLinear {
             unsafe { self.run_unit(&a, rows, cols, m, gelu, out_ptr) };
         };
         let units = row_units * col_units;
-        if threaded(m * n * k / 16) {
+        if parallel {
             (0..units).into_par_iter().for_each(unit);
         } else {
             (0..units).for_each(unit);
@@ -231,7 +251,7 @@ impl PackedLinear {
 /// 1 KiB of contiguous memory (row-major bf16 with k = 4096 would put a tile's 16 rows 8 KiB
 /// apart, all in one L1 set). Rows are padded to whole 32-row blocks and k to whole tiles with
 /// zeros.
-fn pack_rows(x: &[f32], m: usize, k: usize, k_tiles: usize) -> Vec<u16> {
+fn pack_rows(x: &[f32], m: usize, k: usize, k_tiles: usize, parallel: bool) -> Vec<u16> {
     let groups = m.div_ceil(BLOCK) * (BLOCK / TILE_ROWS);
     let group_len = k_tiles * TILE_ROWS * TILE_K;
     let mut a = Vec::<u16>::with_capacity(groups * group_len);
@@ -257,7 +277,7 @@ fn pack_rows(x: &[f32], m: usize, k: usize, k_tiles: usize) -> Vec<u16> {
             }
         }
     };
-    if threaded(m * k) {
+    if parallel && threaded(m * k) {
         a.par_chunks_mut(group_len).enumerate().for_each(fill);
     } else {
         a.chunks_mut(group_len).enumerate().for_each(fill);

@@ -13,6 +13,7 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use super::amx;
 use super::kernels::{chunks_for_each, f32_contiguous, map_collect, threaded};
 use super::rope::RopeHost;
 
@@ -153,6 +154,35 @@ fn attend_head(q: &[f32], k: &[f32], v: &[f32], dims: HeadDims, scale: f32, out:
     }
 }
 
+/// [`attend_head`] with bf16 products on AMX tiles (f32 accumulation, f32 softmax): the keys
+/// (pre-scaled, so the scores come out scaled) and the transposed values are packed into tiles
+/// once per head, each block's queries and unnormalised probabilities are rounded to bf16 as
+/// they are packed. This is upstream's autocast attention (bf16 q, k, v and probabilities).
+fn attend_head_amx(q: &[f32], k: &[f32], v: &[f32], dims: HeadDims, scale: f32, out: &mut [f32]) {
+    let HeadDims { n, nk, d, dv } = dims;
+    let scaled: Vec<f32> = k.iter().map(|x| x * scale).collect();
+    let keys = amx::PackedLinear::new(&scaled, nk, d, None);
+    let mut transposed = vec![0f32; dv * nk];
+    for (j, row) in v.chunks_exact(dv).enumerate() {
+        for (c, &x) in row.iter().enumerate() {
+            transposed[c * nk + j] = x;
+        }
+    }
+    let values = amx::PackedLinear::new(&transposed, dv, nk, None);
+    for r0 in (0..n).step_by(QUERY_BLOCK) {
+        let rows = QUERY_BLOCK.min(n - r0);
+        let mut scores = keys.forward_serial(&q[r0 * d..(r0 + rows) * d], rows, false);
+        let inv_sums: Vec<f32> = scores.chunks_mut(nk).map(softmax_in_place).collect();
+        let block = values.forward_serial(&scores, rows, false);
+        let dst = &mut out[r0 * dv..(r0 + rows) * dv];
+        for ((dst_row, src_row), inv) in dst.chunks_mut(dv).zip(block.chunks(dv)).zip(&inv_sums) {
+            for (o, &x) in dst_row.iter_mut().zip(src_row) {
+                *o = x * inv;
+            }
+        }
+    }
+}
+
 /// VGGT's per-head LayerNorm of q and k, as host vectors of `head_dim` values.
 #[derive(Clone, Debug)]
 pub struct QkNormHost {
@@ -183,6 +213,8 @@ struct FusedSelfAttention<'a> {
     heads: usize,
     qk_norm: Option<&'a QkNormHost>,
     rope: Option<&'a RopeHost>,
+    /// bf16 products on AMX tiles ([`attend_head_amx`]) instead of f32.
+    amx: bool,
 }
 
 impl CustomOp1 for FusedSelfAttention<'_> {
@@ -242,7 +274,11 @@ impl CustomOp1 for FusedSelfAttention<'_> {
                 }
             }
             let mut out = vec![0f32; n * hd];
-            attend_head(&qh, &kh, &vh, dims, scale, &mut out);
+            if self.amx {
+                attend_head_amx(&qh, &kh, &vh, dims, scale, &mut out);
+            } else {
+                attend_head(&qh, &kh, &vh, dims, scale, &mut out);
+            }
             out
         });
         let mut out = vec![0f32; b * n * c];
@@ -268,6 +304,26 @@ pub fn fused_self_attention(
         heads,
         qk_norm,
         rope,
+        amx: false,
+    })
+}
+
+/// [`fused_self_attention`] with the two attention products in bf16 on AMX tiles (the
+/// `bf16` matmul precision on an AMX CPU). Needs [`amx::available`].
+pub fn fused_self_attention_amx(
+    qkv: &Tensor,
+    heads: usize,
+    qk_norm: Option<&QkNormHost>,
+    rope: Option<&RopeHost>,
+) -> Result<Tensor> {
+    if !amx::available() {
+        candle_core::bail!("AMX attention asked for on a CPU without AMX");
+    }
+    qkv.contiguous()?.apply_op1_no_bwd(&FusedSelfAttention {
+        heads,
+        qk_norm,
+        rope,
+        amx: true,
     })
 }
 
@@ -422,6 +478,43 @@ mod tests {
             let ours = blocked_attention(&q, &k, &v).unwrap();
             let diff = crate::model::max_abs_diff(&ours, &naive);
             assert!(diff < 1e-5, "{b} {h} {n} {nk} {d}: {diff}");
+        }
+    }
+
+    /// The AMX head against the f32 one: query blocks with a ragged end, key counts and widths
+    /// that are not tile multiples, a non-power-of-two scale. bf16 operands (8 mantissa bits)
+    /// put the outputs within ~4e-3 of f32 for unit-variance inputs (seen: 3.0-3.7e-3); a wrong tile layout
+    /// or a lost block would be off by O(1).
+    #[test]
+    fn amx_head_is_close_to_f32() {
+        if !amx::available() {
+            eprintln!("skipped: no AMX on this machine");
+            return;
+        }
+        let dev = Device::Cpu;
+        for (n, nk, d, dv) in [(5, 5, 8, 8), (130, 130, 64, 64), (300, 77, 40, 24)] {
+            let rand = |r, c| {
+                Tensor::randn(0f32, 1.0, (r, c), &dev)
+                    .and_then(|t| t.flatten_all())
+                    .and_then(|t| t.to_vec1::<f32>())
+                    .unwrap()
+            };
+            let (q, k, v) = (rand(n, d), rand(nk, d), rand(nk, dv));
+            let dims = HeadDims { n, nk, d, dv };
+            let scale = 1.0 / (d as f32).sqrt();
+            let (mut reference, mut ours) = (vec![0f32; n * dv], vec![0f32; n * dv]);
+            attend_head(&q, &k, &v, dims, scale, &mut reference);
+            attend_head_amx(&q, &k, &v, dims, scale, &mut ours);
+            let worst = reference
+                .iter()
+                .zip(&ours)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0f32, f32::max);
+            assert!(
+                worst < 1e-2,
+                "{n} {nk} {d} {dv}: AMX differs from f32 by {worst}"
+            );
+            assert!(worst > 0.0, "{n} {nk} {d} {dv}: no bf16 rounding seen");
         }
     }
 }

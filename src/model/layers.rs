@@ -14,7 +14,7 @@ use candle_core::{CpuStorage, CustomOp1, DType, Layout, Module, Result, Shape, T
 use candle_nn::{Linear, VarBuilder};
 
 use super::amx;
-use super::attention::{fused_self_attention, QkNormHost};
+use super::attention::{fused_self_attention, fused_self_attention_amx, QkNormHost};
 use super::kernels;
 use super::rope::RopeTables;
 
@@ -359,6 +359,8 @@ pub struct Attention {
     /// The qk-norm parameters on the host, for the fused CPU inference path.
     qk_norm_host: Option<QkNormHost>,
     on_cpu: bool,
+    /// The fused kernel's two attention products run in bf16 on AMX tiles.
+    amx_attention: bool,
 }
 
 impl Attention {
@@ -403,17 +405,19 @@ impl Attention {
             attention_dtype: DType::F32,
             qk_norm_host,
             on_cpu,
+            amx_attention: false,
         })
     }
 
     pub fn set_matmul_precision(&mut self, p: MatmulPrecision) -> Result<()> {
         self.qkv.set_dtype(p.dtype())?;
         self.proj.set_dtype(p.dtype())?;
-        // On an AMX CPU the projections run in bf16 on tiles; the attention products stay in
-        // the fused f32 kernel (they are ~20% of a block's work, and candle's CPU bf16 matmul
-        // is slower than its f32 one).
+        // On an AMX CPU the projections run in bf16 on tiles, and so do the attention products
+        // inside the fused kernel (whose f32 input and output keep qk-norm, RoPE and the
+        // softmax in f32); candle's CPU bf16 matmul would be slower than f32.
         let amx_cpu = p == MatmulPrecision::Bf16 && self.on_cpu && amx::available();
         self.attention_dtype = if amx_cpu { DType::F32 } else { p.dtype() };
+        self.amx_attention = amx_cpu;
         Ok(())
     }
 
@@ -432,7 +436,12 @@ impl Attention {
         let (b, n, c) = x.dims3()?;
         if self.fused_cpu_path(x) {
             let qkv = self.qkv.forward(x)?;
-            let out = fused_self_attention(
+            let attend = if self.amx_attention {
+                fused_self_attention_amx
+            } else {
+                fused_self_attention
+            };
+            let out = attend(
                 &qkv,
                 self.num_heads,
                 self.qk_norm_host.as_ref(),
