@@ -7,6 +7,7 @@
       weights: ""          # safetensors file; "" = the bundled default model
       config: ""           # tiny, vggt-1b, ... or a config JSON; "" = inferred from the weights
       input_width: 0       # model input width (multiple of 14); 0 = the model's own (518)
+      precision: ""        # f32, bf16, f16; "" = bf16 on CUDA, f32 on the CPU (bf16: ~1.8x faster on AMX CPUs)
     device: cpu            # cpu, cuda, cuda:N (cuda needs a build with --features cuda)
     window_size: 8         # frames per window; changes apply from the next window
     stride: 1              # run the model every `stride` frames

@@ -71,7 +71,11 @@ fn real_main() -> anyhow::Result<()> {
         }
     };
     let weights = s.model_weights.as_deref().map(std::path::Path::new);
-    let net = dept3r::model::load_for_cli(weights, s.model_config.as_deref(), &device)?;
+    let mut net = dept3r::model::load_for_cli(weights, s.model_config.as_deref(), &device)?;
+    let precision = s
+        .model_precision
+        .unwrap_or_else(|| dept3r::model::MatmulPrecision::default_for(&device));
+    net.set_matmul_precision(precision)?;
     let model = dept3r::pipeline::model::NetworkModel::new(net, s.model_input_width)?;
 
     let shutdown = Arc::new(AtomicBool::new(false));

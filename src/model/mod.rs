@@ -544,14 +544,19 @@ pub fn load_for_cli(
 /// Keeps large freed tensor buffers in the process heap instead of returning them to the
 /// kernel. glibc serves allocations above its mmap threshold (at most 32 MB) with fresh
 /// mappings, so every MLP activation or score block of VGGT-1B at 518² is page-faulted and
-/// zeroed anew on every layer (~15% of a forward pass in kernel time). Binaries call this once
-/// at start-up; it is a no-op on other C libraries.
+/// zeroed anew on every layer (~15% of a forward pass in kernel time). One arena: the forward
+/// runs on a rayon thread, and glibc's per-thread arenas are 64 MiB heaps that are unmapped
+/// whole when their last block is freed, so the 45 MB MLP activations of two frames were
+/// mapped and faulted in again on every layer (`perf stat -e page-faults` of the 2-frame
+/// VGGT-1B bench: 2.83 M faults, 1.84 M with one arena). Binaries call this once at start-up;
+/// it is a no-op on other C libraries.
 pub fn tune_allocator() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only changes allocator parameters; called before threads allocate.
     unsafe {
         libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
         libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_ARENA_MAX, 1);
     }
 }
 

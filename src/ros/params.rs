@@ -132,6 +132,21 @@ pub fn declarations() -> Vec<Decl> {
             },
         },
         Decl {
+            name: "model.precision",
+            default: P::String(String::new()),
+            change: Change::Startup,
+            description: "precision of the transformer's matrix products: f32, bf16 or f16; \
+                          empty: bf16 on CUDA, f32 on the CPU (bf16 is ~1.8x faster on CPUs with AMX)",
+            check: |v| match v {
+                P::String(p) if p.is_empty() => Ok(()),
+                P::String(p) => p
+                    .parse::<crate::model::MatmulPrecision>()
+                    .map(|_| ())
+                    .map_err(|e| e.to_string()),
+                _ => Ok(()),
+            },
+        },
+        Decl {
             name: "device",
             default: P::String("cpu".into()),
             change: Change::Startup,
@@ -418,6 +433,8 @@ pub struct Settings {
     pub model_weights: Option<String>,
     pub model_config: Option<String>,
     pub model_input_width: Option<usize>,
+    /// `None`: the device's default.
+    pub model_precision: Option<crate::model::MatmulPrecision>,
     pub device: String,
     pub window_size: usize,
     pub stride: usize,
@@ -481,6 +498,8 @@ impl Settings {
             model_weights: opt(s("model.weights")),
             model_config: opt(s("model.config")),
             model_input_width: Some(i("model.input_width")).filter(|w| *w > 0),
+            // Checked by the declaration, so a value that does not parse cannot get here.
+            model_precision: s("model.precision").parse().ok(),
             device: s("device"),
             window_size: i("window_size"),
             stride: i("stride"),
@@ -544,6 +563,21 @@ mod tests {
         assert_eq!(y("[1, 2.5]"), P::DoubleArray(vec![1.0, 2.5]));
         assert_eq!(y("[a, b]"), P::StringArray(vec!["a".into(), "b".into()]));
         assert!(from_yaml(&serde_yaml::from_str("[1, a]").unwrap()).is_err());
+    }
+
+    #[test]
+    fn model_precision_is_checked_and_typed() {
+        use crate::model::MatmulPrecision;
+        assert!(validate("model.precision", &P::String("bf16".into())).is_ok());
+        assert!(validate("model.precision", &P::String(String::new())).is_ok());
+        let e = validate("model.precision", &P::String("int8".into())).unwrap_err();
+        assert!(e.contains("model.precision") && e.contains("int8"), "{e}");
+        let settings = |v: &str| {
+            let values = BTreeMap::from([("model.precision".to_string(), P::String(v.into()))]);
+            Settings::from_values(&values).model_precision
+        };
+        assert_eq!(settings(""), None);
+        assert_eq!(settings("bf16"), Some(MatmulPrecision::Bf16));
     }
 
     #[test]

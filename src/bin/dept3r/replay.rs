@@ -37,6 +37,12 @@ pub struct Args {
     /// Model input width in pixels (a multiple of 14); default: the config's img_size.
     #[arg(long)]
     pub input_width: Option<usize>,
+    /// Precision of the transformer blocks' matrix products: f32 (default) or bf16, which on a
+    /// CPU with AMX (Sapphire Rapids and later) runs them on AMX tiles, ~1.8x faster for
+    /// VGGT-1B, with outputs that move by a few 1e-3 relative. f16, and bf16 without AMX, are
+    /// slower.
+    #[arg(long, default_value_t = dept3r::model::MatmulPrecision::F32)]
+    pub precision: dept3r::model::MatmulPrecision,
     /// Start this many seconds after the bag's first message.
     #[arg(long)]
     pub start: Option<f64>,
@@ -88,8 +94,10 @@ fn load_model(
     weights: Option<&Path>,
     config: Option<&str>,
     input_width: Option<usize>,
+    precision: dept3r::model::MatmulPrecision,
 ) -> anyhow::Result<Box<dyn WindowModel>> {
-    let model = dept3r::model::load_for_cli(weights, config, &candle_core::Device::Cpu)?;
+    let mut model = dept3r::model::load_for_cli(weights, config, &candle_core::Device::Cpu)?;
+    model.set_matmul_precision(precision)?;
     Ok(Box::new(NetworkModel::new(model, input_width)?))
 }
 
@@ -98,6 +106,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.weights.as_deref(),
         args.config.as_deref(),
         args.input_width,
+        args.precision,
     )?;
     let opts = ReplayOptions {
         image_topic: args.image_topic,
