@@ -43,7 +43,7 @@ pub(crate) fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
 }
 
 /// The threads that share a parallel op: rayon's pool size. (candle's `get_num_threads` reads
-/// /proc/cpuinfo on every call unless RAYON_NUM_THREADS is set, ~25 us each, which the tiny
+/// /proc/cpuinfo on every call unless RAYON_NUM_THREADS is set, ~30 us each, which the tiny
 /// model's forward paid ~70 times.)
 pub(crate) fn num_threads() -> usize {
     rayon::current_num_threads().max(1)
