@@ -152,10 +152,16 @@ impl Aggregator {
             .zip(&self.global_blocks)
             .enumerate()
         {
+            let t = std::time::Instant::now();
             tokens = fb.forward(&tokens, Some(&frame_rope))?;
             let frame_out = tokens.reshape((b, s, p, e))?;
+            let t_frame = t.elapsed();
             tokens = gb.forward(&tokens.reshape((b, s * p, e))?, Some(&global_rope))?;
             let global_out = tokens.reshape((b, s, p, e))?;
+            tracing::trace!(
+                "aggregator level {i}: frame block {t_frame:.2?}, global block {:.2?}",
+                t.elapsed() - t_frame
+            );
             tokens = tokens.reshape((b * s, p, e))?;
             levels.push(if keep.get(i).copied().unwrap_or(false) {
                 Some(Tensor::cat(&[&frame_out, &global_out], 3)?)
