@@ -120,6 +120,8 @@ def run_tiny(args):
         pl = torch.stack(out["pose_enc_list"]).float()
         d = (pl - ref["pose_enc_list"]).abs().max().item()
         print(f"check {'pose_enc_list':18s} shape={list(pl.shape)} max_abs_diff={d:.3e}")
+        if d > 1e-4:
+            ok = False
         if args.bf16:
             print("check: bf16 autocast run, not expected to match the float32 golden outputs (diffs informational)")
             ok = True

@@ -172,7 +172,10 @@ fn attend_head_amx(q: &[f32], k: &[f32], v: &[f32], dims: HeadDims, scale: f32, 
     for r0 in (0..n).step_by(QUERY_BLOCK) {
         let rows = QUERY_BLOCK.min(n - r0);
         let mut scores = keys.forward_serial(&q[r0 * d..(r0 + rows) * d], rows, false);
-        let inv_sums: Vec<f32> = scores.chunks_mut(nk).map(softmax_in_place).collect();
+        let mut inv_sums = [0f32; QUERY_BLOCK];
+        for (row, inv) in scores.chunks_mut(nk).zip(&mut inv_sums) {
+            *inv = softmax_in_place(row);
+        }
         let block = values.forward_serial(&scores, rows, false);
         let dst = &mut out[r0 * dv..(r0 + rows) * dv];
         for ((dst_row, src_row), inv) in dst.chunks_mut(dv).zip(block.chunks(dv)).zip(&inv_sums) {
@@ -483,8 +486,8 @@ mod tests {
 
     /// The AMX head against the f32 one: query blocks with a ragged end, key counts and widths
     /// that are not tile multiples, a non-power-of-two scale. bf16 operands (8 mantissa bits)
-    /// put the outputs within ~4e-3 of f32 for unit-variance inputs (seen: 3.0-3.7e-3); a wrong tile layout
-    /// or a lost block would be off by O(1).
+    /// put the outputs within ~4e-3 of f32 for unit-variance inputs (seen: 3.0-3.7e-3); a wrong
+    /// tile layout or a lost block would be off by O(1).
     #[test]
     fn amx_head_is_close_to_f32() {
         if !amx::available() {

@@ -122,8 +122,8 @@ pub fn softmax_last_dim(x: &Tensor, differentiable: bool) -> Result<Tensor> {
 /// The precision of the transformer blocks' matrix products (qkv, attention, projection, MLP),
 /// as upstream runs them under `torch.autocast`: the residual stream, LayerNorms, RoPE, softmax
 /// and the heads stay f32. `F32` everywhere is the CPU default (the parity reference); bf16 is the
-/// GPU default. On a CPU with AMX, bf16 runs the projections and MLPs on AMX tiles (much faster
-/// than f32); elsewhere candle's CPU bf16/f16 matmuls are slower than its f32 ones.
+/// GPU default. On a CPU with AMX, bf16 runs the projections, MLPs and attention products on AMX
+/// tiles (much faster than f32); elsewhere candle's CPU bf16/f16 matmuls are slower than f32.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum MatmulPrecision {
@@ -381,7 +381,7 @@ impl Attention {
             (None, None)
         };
         let qk_norm_host = match (&q_norm, &k_norm) {
-            (Some(qn), Some(kn)) if !differentiable && qkv.weight().device().is_cpu() => {
+            (Some(qn), Some(kn)) if !differentiable && on_cpu => {
                 let (q_weight, q_bias) = qn.host_params(head_dim)?;
                 let (k_weight, k_bias) = kn.host_params(head_dim)?;
                 Some(QkNormHost {

@@ -45,8 +45,8 @@ pub struct Args {
     device: String,
     /// Precision of the transformer blocks' matrix products: f32, bf16 or f16 (upstream's
     /// autocast; norms, softmax and heads stay f32). Default: bf16 on CUDA, f32 on the CPU.
-    /// On a CPU with AMX (Sapphire Rapids and later) bf16 runs the projections and MLPs on AMX
-    /// tiles, ~1.8x faster than f32 for VGGT-1B (outputs move by a few 1e-3 relative); without
+    /// On a CPU with AMX (Sapphire Rapids and later) bf16 runs the projections, MLPs and
+    /// attention products on AMX tiles, ~1.8x faster than f32 for VGGT-1B (outputs move by a few 1e-3 relative); without
     /// AMX, bf16 and f16 are slower than f32 on the CPU.
     #[arg(long)]
     precision: Option<dept3r::model::MatmulPrecision>,
