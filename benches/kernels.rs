@@ -69,9 +69,28 @@ fn main() -> candle_core::Result<()> {
         };
         time(name, 5, || block.forward(&x, tabs));
         time("layer norm 1374x1024", 9, || ln.forward(&x));
+        if qk_norm {
+            // The aggregator's two blocks at two frames: frame attention over each frame's
+            // tokens, global attention over both frames' tokens.
+            let x2 = Tensor::randn(0f32, 1.0, (2, n, c), &dev)?;
+            time("block 2x1374x1024 (frame, 2 frames)", 3, || {
+                block.forward(&x2, Some(&rope))
+            });
+            let global = [frame_positions(5, 37, 37), frame_positions(5, 37, 37)].concat();
+            let rope2 = RopeTables::new(&global, hd, 100.0, &dev)?;
+            let x2 = x2.reshape((1, 2 * n, c))?;
+            time("block 1x2748x1024 (global, 2 frames)", 3, || {
+                block.forward(&x2, Some(&rope2))
+            });
+        }
     }
     time("attention: fused (qk-norm + RoPE)", 7, || {
         fused_self_attention(&qkv, heads, Some(&norm), Some(rope.host()))
+    });
+    // Global attention over two frames: 4x the products of one frame.
+    let qkv2 = Tensor::randn(0f32, 1.0, (1, 2 * n, 3 * c), &dev)?;
+    time("attention: fused, 2 frames (2748 tokens)", 5, || {
+        fused_self_attention(&qkv2, heads, None, None)
     });
     time("attention: composed + blocked (qk-norm + RoPE)", 7, || {
         let t = qkv

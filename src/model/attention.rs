@@ -14,6 +14,8 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tenso
 use rayon::prelude::*;
 
 use super::amx;
+#[cfg(target_arch = "x86_64")]
+use super::attention_kernel;
 use super::kernels::{chunks_for_each, f32_contiguous, map_collect, threaded};
 use super::rope::RopeHost;
 
@@ -86,8 +88,20 @@ struct HeadDims {
 }
 
 /// `out = softmax(scale * q k^T) v` for one head: q [n, d], k [nk, d], v [nk, dv] and out
-/// [n, dv], all contiguous, in blocks of `QUERY_BLOCK` queries against every key.
+/// [n, dv], all contiguous. Heads of width 64 on an AVX-512 CPU go to the flash-style kernel
+/// of `attention_kernel`, the others to [`attend_head_gemm`].
 fn attend_head(q: &[f32], k: &[f32], v: &[f32], dims: HeadDims, scale: f32, out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if attention_kernel::available(dims.d, dims.dv) {
+        attention_kernel::attend_head(q, k, v, dims.n, dims.nk, scale, out);
+        return;
+    }
+    attend_head_gemm(q, k, v, dims, scale, out);
+}
+
+/// [`attend_head`] on gemm, in blocks of `QUERY_BLOCK` queries against every key: two
+/// products per block, with the exact softmax of each full score row between them.
+fn attend_head_gemm(q: &[f32], k: &[f32], v: &[f32], dims: HeadDims, scale: f32, out: &mut [f32]) {
     let HeadDims { n, nk, d, dv } = dims;
     let mut scores = vec![0f32; QUERY_BLOCK.min(n) * nk];
     let mut inv_sums = [0f32; QUERY_BLOCK];

@@ -160,10 +160,88 @@ fn gelu_slice(v: &mut [f32]) {
     }
 }
 
+/// e^x for x <= 0, 16 lanes: the same range reduction and degree-6 Taylor polynomial as
+/// [`exp_nonpositive`](super::attention::exp_nonpositive), with FMAs and `vscalefps` for the 2^n (which underflows to 0 by
+/// itself, so no mask: inputs below -104 are clamped there, where 2^n is already 0).
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma,avx512f")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+pub(crate) unsafe fn exp_nonpositive_x16(
+    x: std::arch::x86_64::__m512,
+) -> std::arch::x86_64::__m512 {
+    use std::arch::x86_64::*;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    let x = _mm512_max_ps(x, _mm512_set1_ps(-104.0));
+    let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
+        _mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E)),
+    );
+    let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(LN2_HI), x);
+    let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(LN2_LO), r);
+    let mut p = _mm512_set1_ps(0.001_388_889);
+    for c in [0.008_333_334, 0.041_666_668, 0.166_666_67, 0.5, 1.0, 1.0] {
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
+    }
+    _mm512_scalef_ps(p, n)
+}
+
+/// [`gelu`] of 16 lanes: the same erf formula with FMAs, a Newton-refined reciprocal (rel.
+/// error ~1e-8 against ~1.5e-7 of the formula itself) instead of a division, and
+/// [`exp_nonpositive_x16`]. The auto-vectorised [`gelu`] ran at ~90 cycles a vector (its
+/// division and unfused multiply-adds): the MLP's GELU took 10-17 ms per 2-frame block.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn gelu_x16(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
+    use std::arch::x86_64::*;
+    const P: f32 = 0.327_591_1;
+    const A: [f32; 5] = [
+        0.254_829_6,
+        -0.284_496_74,
+        1.421_413_8,
+        -1.453_152_1,
+        1.061_405_4,
+    ];
+    let one = _mm512_set1_ps(1.0);
+    let z = _mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::FRAC_1_SQRT_2));
+    let sign = _mm512_set1_epi32(i32::MIN);
+    let a = _mm512_castsi512_ps(_mm512_andnot_si512(sign, _mm512_castps_si512(z)));
+    let d = _mm512_fmadd_ps(_mm512_set1_ps(P), a, one);
+    let r = _mm512_rcp14_ps(d);
+    let t = _mm512_mul_ps(r, _mm512_fnmadd_ps(d, r, _mm512_set1_ps(2.0)));
+    let mut poly = _mm512_set1_ps(A[4]);
+    for c in [A[3], A[2], A[1], A[0]] {
+        poly = _mm512_fmadd_ps(poly, t, _mm512_set1_ps(c));
+    }
+    poly = _mm512_mul_ps(poly, t);
+    let e = exp_nonpositive_x16(_mm512_sub_ps(_mm512_setzero_ps(), _mm512_mul_ps(a, a)));
+    // erf(|z|) >= 0, so its sign is z's.
+    let erf_abs = _mm512_fnmadd_ps(poly, e, one);
+    let erf = _mm512_castsi512_ps(_mm512_or_si512(
+        _mm512_castps_si512(erf_abs),
+        _mm512_and_si512(sign, _mm512_castps_si512(z)),
+    ));
+    _mm512_mul_ps(
+        _mm512_mul_ps(_mm512_set1_ps(0.5), x),
+        _mm512_add_ps(one, erf),
+    )
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
 unsafe fn gelu_avx512(v: &mut [f32]) {
-    gelu_slice(v)
+    use std::arch::x86_64::*;
+    let mut chunks = v.chunks_exact_mut(16);
+    for c in &mut chunks {
+        let p = c.as_mut_ptr();
+        _mm512_storeu_ps(p, gelu_x16(_mm512_loadu_ps(p)));
+    }
+    let tail = chunks.into_remainder();
+    if !tail.is_empty() {
+        let mask: __mmask16 = ((1u32 << tail.len()) - 1) as __mmask16;
+        let p = tail.as_mut_ptr();
+        _mm512_mask_storeu_ps(p, mask, gelu_x16(_mm512_maskz_loadu_ps(mask, p)));
+    }
 }
 
 #[cfg(target_arch = "x86_64")]

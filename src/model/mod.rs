@@ -16,6 +16,8 @@
 pub mod aggregator;
 pub mod amx;
 pub mod attention;
+#[cfg(target_arch = "x86_64")]
+mod attention_kernel;
 pub mod bundled;
 pub mod camera_head;
 pub mod config;
