@@ -5,7 +5,9 @@
 //! Run with `cargo bench --bench kernels [-- FILTER]`.
 
 use candle_core::{DType, Device, Module, Tensor};
-use dept3r::model::attention::{blocked_attention, fused_self_attention, QkNormHost};
+use dept3r::model::attention::{
+    blocked_attention, force_gemm_attention, fused_self_attention, QkNormHost,
+};
 use dept3r::model::conv::Conv3x3;
 use dept3r::model::kernels;
 use dept3r::model::layers::{Block, BlockSpec, LayerNorm};
@@ -82,6 +84,32 @@ fn main() -> candle_core::Result<()> {
             time("block 1x2748x1024 (global, 2 frames)", 3, || {
                 block.forward(&x2, Some(&rope2))
             });
+            // The same block with the gemm attention path and the flash-style kernel,
+            // interleaved call by call (this machine's speed swings between runs).
+            if std::env::args()
+                .nth(1)
+                .is_some_and(|f| "block A/B".contains(&f))
+            {
+                let (mut best_gemm, mut best_flash) = (f64::INFINITY, f64::INFINITY);
+                for _ in 0..6 {
+                    for gemm in [true, false] {
+                        force_gemm_attention(gemm);
+                        let s = Instant::now();
+                        std::hint::black_box(block.forward(&x2, Some(&rope2))?);
+                        let ms = s.elapsed().as_secs_f64() * 1e3;
+                        let best = if gemm {
+                            &mut best_gemm
+                        } else {
+                            &mut best_flash
+                        };
+                        *best = best.min(ms);
+                    }
+                }
+                force_gemm_attention(false);
+                println!(
+                    "block A/B, global 2 frames: gemm attention best {best_gemm:.1} ms, flash-style kernel best {best_flash:.1} ms"
+                );
+            }
         }
     }
     time("attention: fused (qk-norm + RoPE)", 7, || {

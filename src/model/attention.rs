@@ -92,11 +92,21 @@ struct HeadDims {
 /// of `attention_kernel`, the others to [`attend_head_gemm`].
 fn attend_head(q: &[f32], k: &[f32], v: &[f32], dims: HeadDims, scale: f32, out: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
-    if attention_kernel::available(dims.d, dims.dv) {
+    if attention_kernel::available(dims.d, dims.dv)
+        && !GEMM_ATTENTION.load(std::sync::atomic::Ordering::Relaxed)
+    {
         attention_kernel::attend_head(q, k, v, dims.n, dims.nk, scale, out);
         return;
     }
     attend_head_gemm(q, k, v, dims, scale, out);
+}
+
+static GEMM_ATTENTION: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Sends every head to the gemm path (`true`) or back to the flash-style kernel where it
+/// applies (`false`, the default): for benchmarks that interleave the two in one process.
+pub fn force_gemm_attention(on: bool) {
+    GEMM_ATTENTION.store(on, std::sync::atomic::Ordering::Relaxed);
 }
 
 /// [`attend_head`] on gemm, in blocks of `QUERY_BLOCK` queries against every key: two
@@ -481,7 +491,13 @@ mod tests {
     #[test]
     fn matches_naive_attention() {
         let dev = Device::Cpu;
-        for (b, h, n, nk, d) in [(1, 2, 5, 5, 8), (2, 3, 130, 130, 16), (1, 1, 64, 200, 4)] {
+        // Width 64 takes the flash-style kernel on AVX-512 CPUs, the others the gemm path.
+        for (b, h, n, nk, d) in [
+            (1, 2, 5, 5, 8),
+            (2, 3, 130, 130, 16),
+            (1, 1, 64, 200, 4),
+            (1, 2, 130, 200, 64),
+        ] {
             let q = Tensor::randn(0f32, 1.0, (b, h, n, d), &dev).unwrap();
             let k = Tensor::randn(0f32, 1.0, (b, h, nk, d), &dev).unwrap();
             let v = Tensor::randn(0f32, 1.0, (b, h, nk, d), &dev).unwrap();

@@ -550,14 +550,16 @@ pub fn load_for_cli(
 /// runs on a rayon thread, and glibc's per-thread arenas are 64 MiB heaps that are unmapped
 /// whole when their last block is freed, so the 45 MB MLP activations of two frames were
 /// mapped and faulted in again on every layer (`perf stat -e page-faults` of the 2-frame
-/// VGGT-1B bench: 2.83 M faults, 1.84 M with one arena). Binaries call this once at start-up;
+/// VGGT-1B bench: 2.83 M faults, 1.84 M with one arena). No trimming at all (-1, mallopt(3)):
+/// with a 1 GiB trim threshold, the DPT heads of two frames freed more than that at the heap's
+/// top and faulted 2.4 GB back in (0.6 M page faults). Binaries call this once at start-up;
 /// it is a no-op on other C libraries.
 pub fn tune_allocator() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only changes allocator parameters; called before threads allocate.
     unsafe {
         libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
-        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, -1);
         libc::mallopt(libc::M_ARENA_MAX, 1);
     }
 }
