@@ -112,22 +112,24 @@ pub(crate) fn f32_contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> R
     }
 }
 
+/// Abramowitz & Stegun 7.1.26: erf(x) = 1 - t (A0 + t (A1 + ...)) e^(-x²), t = 1 / (1 + P x).
+const ERF_P: f32 = 0.327_591_1;
+const ERF_A: [f32; 5] = [
+    0.254_829_6,
+    -0.284_496_74,
+    1.421_413_8,
+    -1.453_152_1,
+    1.061_405_4,
+];
+
 /// erf(x) by Abramowitz & Stegun 7.1.26 (absolute error 1.5e-7 in exact arithmetic, ~5e-7 in
 /// f32; the test bounds it by 1e-6), branch-free so that loops over it vectorise; libm's scalar
 /// `erff` made candle's `gelu_erf` cost ~4 ns a value.
 #[inline(always)]
 pub fn erf(x: f32) -> f32 {
-    const P: f32 = 0.327_591_1;
-    const A: [f32; 5] = [
-        0.254_829_6,
-        -0.284_496_74,
-        1.421_413_8,
-        -1.453_152_1,
-        1.061_405_4,
-    ];
     let a = x.abs();
-    let t = 1.0 / (1.0 + P * a);
-    let poly = t * (A[0] + t * (A[1] + t * (A[2] + t * (A[3] + t * A[4]))));
+    let t = 1.0 / (1.0 + ERF_P * a);
+    let poly = t * (ERF_A[0] + t * (ERF_A[1] + t * (ERF_A[2] + t * (ERF_A[3] + t * ERF_A[4]))));
     let y = 1.0 - poly * exp_nonpositive(-a * a);
     y.copysign(x)
 }
@@ -187,30 +189,22 @@ pub(crate) unsafe fn exp_nonpositive_x16(
 
 /// [`gelu`] of 16 lanes: the same erf formula with FMAs, a Newton-refined reciprocal (rel.
 /// error ~1e-8 against ~1.5e-7 of the formula itself) instead of a division, and
-/// [`exp_nonpositive_x16`]. The auto-vectorised [`gelu`] ran at ~90 cycles a vector (its
-/// division and unfused multiply-adds): the MLP's GELU took 10-17 ms per 2-frame block.
+/// [`exp_nonpositive_x16`]: the auto-vectorised [`gelu`] keeps a vector division and unfused
+/// multiply-adds (Rust does not contract them). 1374x4096 took 5.6 ms before, 4.3-4.7 after.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]
 unsafe fn gelu_x16(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
     use std::arch::x86_64::*;
-    const P: f32 = 0.327_591_1;
-    const A: [f32; 5] = [
-        0.254_829_6,
-        -0.284_496_74,
-        1.421_413_8,
-        -1.453_152_1,
-        1.061_405_4,
-    ];
     let one = _mm512_set1_ps(1.0);
     let z = _mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::FRAC_1_SQRT_2));
     let sign = _mm512_set1_epi32(i32::MIN);
     let a = _mm512_castsi512_ps(_mm512_andnot_si512(sign, _mm512_castps_si512(z)));
-    let d = _mm512_fmadd_ps(_mm512_set1_ps(P), a, one);
+    let d = _mm512_fmadd_ps(_mm512_set1_ps(ERF_P), a, one);
     let r = _mm512_rcp14_ps(d);
     let t = _mm512_mul_ps(r, _mm512_fnmadd_ps(d, r, _mm512_set1_ps(2.0)));
-    let mut poly = _mm512_set1_ps(A[4]);
-    for c in [A[3], A[2], A[1], A[0]] {
+    let mut poly = _mm512_set1_ps(ERF_A[4]);
+    for c in [ERF_A[3], ERF_A[2], ERF_A[1], ERF_A[0]] {
         poly = _mm512_fmadd_ps(poly, t, _mm512_set1_ps(c));
     }
     poly = _mm512_mul_ps(poly, t);
