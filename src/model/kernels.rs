@@ -199,7 +199,12 @@ unsafe fn gelu_x16(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
     let one = _mm512_set1_ps(1.0);
     let z = _mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::FRAC_1_SQRT_2));
     let sign = _mm512_set1_epi32(i32::MIN);
-    let a = _mm512_castsi512_ps(_mm512_andnot_si512(sign, _mm512_castps_si512(z)));
+    // |z| capped at 10, where erf is 1 in f32: the Newton step below would turn an infinite
+    // |z| into NaN (0 x inf). A NaN z still gives NaN, through the final product with x.
+    let a = _mm512_min_ps(
+        _mm512_castsi512_ps(_mm512_andnot_si512(sign, _mm512_castps_si512(z))),
+        _mm512_set1_ps(10.0),
+    );
     let d = _mm512_fmadd_ps(_mm512_set1_ps(ERF_P), a, one);
     let r = _mm512_rcp14_ps(d);
     let t = _mm512_mul_ps(r, _mm512_fnmadd_ps(d, r, _mm512_set1_ps(2.0)));
@@ -515,6 +520,40 @@ mod tests {
         assert!(erf(0.0).abs() < 1e-7);
         assert_eq!(erf(f32::INFINITY), 1.0);
         assert_eq!(erf(f32::NEG_INFINITY), -1.0);
+    }
+
+    /// The vector GELU at the edges, against the scalar one: infinities, NaN, and values far
+    /// out in the tails (15 of them, so they go through the masked tail too).
+    #[test]
+    fn gelu_edge_values() {
+        let xs = [
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+            50.0,
+            -50.0,
+            9.0,
+            -9.0,
+            1e-30,
+            -1e-30,
+            0.0,
+            3.0e38,
+            -3.0e38,
+            14.5,
+            -14.5,
+            1.0,
+        ];
+        let mut v = xs.to_vec();
+        gelu_in_place(&mut v);
+        for (&x, &y) in xs.iter().zip(&v) {
+            let want = gelu(x);
+            let same = y == want
+                || (want.is_nan() && y.is_nan())
+                || (y - want).abs() <= 1e-6 * want.abs().max(1.0);
+            assert!(same, "gelu({x}) = {y}, scalar {want}");
+        }
+        assert_eq!(v[0], f32::INFINITY);
+        assert!(v[2].is_nan());
     }
 
     #[test]

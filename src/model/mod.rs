@@ -551,8 +551,9 @@ pub fn load_for_cli(
 /// whole when their last block is freed, so the 45 MB MLP activations of two frames were
 /// mapped and faulted in again on every layer (`perf stat -e page-faults` of the 2-frame
 /// VGGT-1B bench: 2.83 M faults, 1.84 M with one arena). No trimming at all (-1, mallopt(3)):
-/// with a 1 GiB trim threshold, the DPT heads of two frames freed more than that at the heap's
-/// top and faulted 2.4 GB back in (0.6 M page faults). Binaries call this once at start-up;
+/// the DPT heads of two frames took 0.6 M of those faults, and with the 1 GiB trim threshold
+/// part of what they freed went back to the kernel (1.56 M faults without trimming, the same
+/// peak RSS). Binaries call this once at start-up;
 /// it is a no-op on other C libraries.
 pub fn tune_allocator() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
