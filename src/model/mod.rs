@@ -605,12 +605,28 @@ mod tests {
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
         let cfg = ModelConfig::tiny();
         let model = Dept3r::new(vb, &cfg).unwrap();
-        // A VarMap starts at zero, where most gradients vanish: random weights instead.
-        for var in varmap.all_vars() {
-            let r = Tensor::randn(0f32, 0.2, var.shape(), &dev).unwrap();
-            var.set(&r).unwrap();
+        // A VarMap starts at zero, where most gradients vanish: random weights instead, from a
+        // seeded generator in name order: candle's CPU generator cannot be seeded, and one
+        // run with unseeded draws found no gradient anywhere in the depth head.
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let mut uniform = |shape: &candle_core::Shape, lo: f32, hi: f32| {
+            let v: Vec<f32> = (0..shape.elem_count())
+                .map(|_| rng.gen_range(lo..hi))
+                .collect();
+            Tensor::from_vec(v, shape.clone(), &dev).unwrap()
+        };
+        {
+            let data = varmap.data().lock().unwrap();
+            let mut names: Vec<&String> = data.keys().collect();
+            names.sort();
+            for name in names {
+                let var = &data[name];
+                // Uniform in ±0.35: standard deviation 0.2.
+                var.set(&uniform(var.shape(), -0.35, 0.35)).unwrap();
+            }
         }
-        let images = Tensor::rand(0f32, 1.0, (1, 2, 3, 28, 42), &dev).unwrap();
+        let images = uniform(&candle_core::Shape::from((1, 2, 3, 28, 42)), 0.0, 1.0);
         let out = model.forward(&images, None, 0).unwrap();
         let loss = (out.depth.sum_all().unwrap()
             + out.world_points.sum_all().unwrap()
