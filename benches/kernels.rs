@@ -120,6 +120,15 @@ fn main() -> candle_core::Result<()> {
     time("attention: fused, 2 frames (2748 tokens)", 5, || {
         fused_self_attention(&qkv2, heads, None, None)
     });
+    // One head alone runs on one thread (one task): the kernel's single-core speed.
+    let head = |seed: f32| Tensor::randn(seed, 1.0, (1, 1, 2 * n, hd), &dev);
+    let (q1, k1, v1) = (head(0.0)?, head(0.1)?, head(0.2)?);
+    let gflop = 4.0 * (2 * n * 2 * n * hd) as f64 / 1e9;
+    time(
+        &format!("attention: one head, 2748 tokens, 1 thread ({gflop:.2} GFLOP)"),
+        7,
+        || blocked_attention(&q1, &k1, &v1),
+    );
     time("attention: composed + blocked (qk-norm + RoPE)", 7, || {
         let t = qkv
             .reshape((1, n, 3, heads, hd))?

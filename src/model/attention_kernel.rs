@@ -26,7 +26,7 @@ const KEY_PANEL: usize = 32;
 const QK_ROWS: usize = 12;
 /// Query rows per output microkernel call (6 x 4 accumulators).
 const PV_ROWS: usize = 6;
-/// Queries per block: the block's scaled queries and running outputs (24 KiB each) stay in L1.
+/// Queries per block: the block's scaled queries and running outputs are 24 KiB each.
 const QUERY_BLOCK: usize = 96;
 /// Keys per block: a 96 x 128 score tile is 48 KiB.
 const KEY_BLOCK: usize = 128;
@@ -373,69 +373,5 @@ mod tests {
                 .fold(0f64, f64::max);
             assert!(worst < 1e-5, "n {n} nk {nk}: worst difference {worst}");
         }
-    }
-}
-
-#[cfg(test)]
-mod timing {
-    use super::*;
-    use std::time::Instant;
-
-    /// Single-thread timing of one head at two frames' tokens, and of its phases alone
-    /// (`cargo test --release --lib attention_kernel::timing -- --ignored --nocapture`).
-    #[test]
-    #[ignore]
-    fn time_one_head() {
-        if !available(HEAD_DIM, HEAD_DIM) {
-            return;
-        }
-        let (n, nk) = (2748usize, 2748usize);
-        let gen = |len: usize, seed: usize| -> Vec<f32> {
-            (0..len)
-                .map(|i| ((i * 7919 + seed * 104_729) % 2003) as f32 / 1001.5 - 1.0)
-                .collect()
-        };
-        let (q, k, v) = (
-            gen(n * HEAD_DIM, 1),
-            gen(nk * HEAD_DIM, 2),
-            gen(nk * HEAD_DIM, 3),
-        );
-        let mut out = vec![0f32; n * HEAD_DIM];
-        let gflop = 4.0 * (n * nk * HEAD_DIM) as f64 / 1e9;
-        let best = |f: &mut dyn FnMut()| {
-            (0..7)
-                .map(|_| {
-                    let t = Instant::now();
-                    f();
-                    t.elapsed().as_secs_f64() * 1e3
-                })
-                .fold(f64::INFINITY, f64::min)
-        };
-        let full = best(&mut || attend_head(&q, &k, &v, n, nk, 0.125, &mut out));
-        let keys = pack_keys(&k, nk);
-        let mut block = QueryBlock::new();
-        block.start(&q, QUERY_BLOCK, 0.125);
-        let sweep = |block: &mut QueryBlock,
-                     phase: &mut dyn FnMut(&mut QueryBlock, usize, usize)| {
-            for _ in (0..n).step_by(QUERY_BLOCK) {
-                for k0 in (0..nk).step_by(KEY_BLOCK) {
-                    phase(block, k0, KEY_BLOCK.min(nk - k0));
-                }
-            }
-        };
-        let qk = best(&mut || sweep(&mut block, &mut |b, k0, kc| b.score(&keys, k0, kc)));
-        let sm = best(&mut || sweep(&mut block, &mut |b, _, kc| b.softmax(kc)));
-        let pv = best(&mut || {
-            sweep(&mut block, &mut |b, k0, kc| {
-                b.accumulate(&v[k0 * HEAD_DIM..], kc)
-            })
-        });
-        eprintln!(
-            "one head {n}x{nk}: {full:.2} ms ({:.1} GFLOP/s); q k^T {qk:.2} ms ({:.1}), softmax {sm:.2} ms, p v {pv:.2} ms ({:.1}), rest {:.2} ms",
-            gflop / full * 1e3,
-            gflop / 2.0 / qk * 1e3,
-            gflop / 2.0 / pv * 1e3,
-            full - qk - sm - pv
-        );
     }
 }
