@@ -9,7 +9,7 @@ whose folder is on PYTHONPATH; this project ships none of its code.
 
   PYTHONPATH=UPSTREAM python3 benches/pytorch_reference.py --case tiny [--threads 2]
   PYTHONPATH=UPSTREAM python3 benches/pytorch_reference.py --case 1b --frames S \
-      [--threads 2] [--warmup 1] [--runs 2] [--bf16] [--stages]
+      [--threads 2] [--warmup 1] [--runs 2] [--bf16] [--stages] [--device cuda]
 
 --case tiny rebuilds the tiny_a model as tests/fixtures/vggt_tiny_a/README.md describes, checks
 its outputs against the fixture and times 50 calls; --case 1b times VGGT() with random weights
@@ -86,10 +86,15 @@ def build_tiny():
     return model
 
 
-def autocast_ctx(bf16):
+def autocast_ctx(bf16, device="cpu"):
     if bf16:
-        return torch.autocast("cpu", dtype=torch.bfloat16)
+        return torch.autocast(device, dtype=torch.bfloat16)
     return contextlib.nullcontext()
+
+
+def synchronize(device):
+    if device == "cuda":
+        torch.cuda.synchronize()
 
 
 def run_tiny(args):
@@ -156,18 +161,26 @@ def run_1b(args):
     t0 = time.perf_counter()
     model = VGGT()
     model.eval()
+    dev = args.device
+    model.to(dev)
     nparams = sum(p.numel() for p in model.parameters())
     print(f"1b: built VGGT() with {nparams} parameters in {time.perf_counter() - t0:.1f} s")
 
     g = torch.Generator().manual_seed(1234)
-    images = torch.rand(args.frames, 3, 518, 518, generator=g)
+    images = torch.rand(args.frames, 3, 518, 518, generator=g).to(dev)
     stages = {}
     if args.stages:
         def start(name):
-            return lambda module, inputs: stages.__setitem__(name, -time.perf_counter())
+            def hook(module, inputs):
+                synchronize(dev)
+                stages[name] = -time.perf_counter()
+            return hook
 
         def stop(name):
-            return lambda module, inputs, output: stages.__setitem__(name, stages[name] + time.perf_counter())
+            def hook(module, inputs, output):
+                synchronize(dev)
+                stages[name] += time.perf_counter()
+            return hook
 
         parts = {"vit": model.aggregator.patch_embed, "aggregator": model.aggregator,
                  "camera_head": model.camera_head, "depth_head": model.depth_head,
@@ -184,15 +197,17 @@ def run_1b(args):
     with torch.no_grad():
         for i in range(args.warmup if args.warmup is not None else 1):
             t0 = time.perf_counter()
-            with autocast_ctx(args.bf16):
+            with autocast_ctx(args.bf16, dev):
                 out = model(images)
+            synchronize(dev)
             print(f"warmup {i}: {time.perf_counter() - t0:.3f} s", flush=True)
             report_stages()
             del out
         for i in range(args.runs if args.runs is not None else 2):
             t0 = time.perf_counter()
-            with autocast_ctx(args.bf16):
+            with autocast_ctx(args.bf16, dev):
                 out = model(images)
+            synchronize(dev)
             dt = time.perf_counter() - t0
             times.append(dt)
             print(f"run {i}: {dt:.3f} s", flush=True)
@@ -201,8 +216,11 @@ def run_1b(args):
 
     med = statistics.median(times) if times else float("nan")
     rss = peak_rss_mib()
-    print(f"1b: frames={args.frames} median {med:.3f} s, peak RSS {rss:.1f} MiB, current RSS {cur_rss_mib():.1f} MiB")
-    print(f"RESULT case=1b frames={args.frames} threads={args.threads} bf16={int(args.bf16)} "
+    gpu = ""
+    if dev == "cuda":
+        gpu = f", peak GPU memory {torch.cuda.max_memory_allocated() / 2**20:.0f} MiB"
+    print(f"1b: frames={args.frames} median {med:.3f} s, peak RSS {rss:.1f} MiB, current RSS {cur_rss_mib():.1f} MiB{gpu}")
+    print(f"RESULT case=1b device={dev} frames={args.frames} threads={args.threads} bf16={int(args.bf16)} "
           f"median_s={med:.4f} runs_s=[{','.join(f'{t:.4f}' for t in times)}] peak_rss_mib={rss:.1f}")
     return 0
 
@@ -214,7 +232,8 @@ def main():
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--warmup", type=int, default=None, help="warm-up calls (default: tiny 3, 1b 1)")
     p.add_argument("--runs", type=int, default=None, help="timed calls (default: tiny 50, 1b 2)")
-    p.add_argument("--bf16", action="store_true", help='wrap the forward in torch.autocast("cpu", bfloat16)')
+    p.add_argument("--bf16", action="store_true", help="wrap the forward in torch.autocast(DEVICE, bfloat16)")
+    p.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="1b case: where the model runs")
     p.add_argument("--stages", action="store_true", help="1b case: per-stage times of each call")
     args = p.parse_args()
 

@@ -58,18 +58,7 @@ fn real_main() -> anyhow::Result<()> {
     let env = DdsEnv::from_env()?;
     let launch = node::Launch::new(ros)?;
     let s = &launch.settings;
-    let device = match s.device.as_str() {
-        "cpu" => candle_core::Device::Cpu,
-        d => {
-            let n = d
-                .strip_prefix("cuda:")
-                .map(str::parse::<usize>)
-                .transpose()?
-                .unwrap_or(0);
-            candle_core::Device::new_cuda(n)
-                .map_err(|e| anyhow::anyhow!("device {d:?} is not available: {e}"))?
-        }
-    };
+    let device = dept3r::model::device_from_name(&s.device)?;
     let weights = s.model_weights.as_deref().map(std::path::Path::new);
     let mut net = dept3r::model::load_for_cli(weights, s.model_config.as_deref(), &device)?;
     let precision = s

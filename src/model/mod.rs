@@ -516,7 +516,7 @@ pub fn device_from_name(name: &str) -> anyhow::Result<Device> {
             if !cfg!(feature = "cuda") {
                 bail!("device {n:?} needs a build with `--features cuda`; this binary is CPU-only");
             }
-            Ok(Device::new_cuda(ordinal)?)
+            Device::new_cuda(ordinal).with_context(|| format!("device {n:?} is not available"))
         }
         other => bail!("unknown device {other:?}: use cpu, cuda or cuda:N"),
     }
