@@ -70,6 +70,12 @@ fn main() -> candle_core::Result<()> {
             "block 1374x1024 (ViT)"
         };
         time(name, 5, || block.forward(&x, tabs));
+        if !qk_norm {
+            let x2 = Tensor::randn(0f32, 1.0, (2, n, c), &dev)?;
+            time("block 2x1374x1024 (ViT, 2 frames)", 3, || {
+                block.forward(&x2, None)
+            });
+        }
         time("layer norm 1374x1024", 9, || ln.forward(&x));
         if qk_norm {
             // The aggregator's two blocks at two frames: frame attention over each frame's
@@ -156,6 +162,33 @@ fn main() -> candle_core::Result<()> {
     time("linear + gelu 1374x1024 -> 4096: fused kernel", 5, || {
         kernels::linear(&x, &w, Some(&b), true)
     });
+    // One frame's rows against two frames' (the aggregator's shapes at S = 1 and S = 2),
+    // interleaved call by call, as GFLOP/s: whether the products slow down per row when their
+    // operands outgrow the caches.
+    if std::env::args()
+        .nth(1)
+        .is_some_and(|f| "linear rows A/B".contains(&f))
+    {
+        let x2 = Tensor::randn(0f32, 1.0, (1, 2 * n, c), &dev)?;
+        for gelu in [false, true] {
+            let mut best = [0f64; 2];
+            for _ in 0..6 {
+                for (i, xi) in [&x, &x2].into_iter().enumerate() {
+                    let rows = xi.dim(1)?;
+                    let s = Instant::now();
+                    std::hint::black_box(kernels::linear(xi, &w, Some(&b), gelu)?);
+                    let gflops = 2.0 * (rows * c * 4 * c) as f64 / s.elapsed().as_secs_f64() / 1e9;
+                    best[i] = best[i].max(gflops);
+                }
+            }
+            println!(
+                "linear rows A/B, 1024 -> 4096{}: 1374 rows best {:.0} GFLOP/s, 2748 rows best {:.0} GFLOP/s",
+                if gelu { " + gelu" } else { "" },
+                best[0],
+                best[1]
+            );
+        }
+    }
     if dept3r::model::amx::available() {
         use dept3r::model::amx::PackedLinear;
         let host = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();

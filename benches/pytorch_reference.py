@@ -8,6 +8,7 @@ github.com/facebookresearch/vggt (the fixture's commit 44b3afbd1869d8bde4894dd8e
 whose folder is on PYTHONPATH; this project ships none of its code.
 
   PYTHONPATH=UPSTREAM python3 benches/pytorch_reference.py --case tiny [--threads 2]
+  PYTHONPATH=UPSTREAM python3 benches/pytorch_reference.py --case block [--runs 5]
   PYTHONPATH=UPSTREAM python3 benches/pytorch_reference.py --case 1b --frames S \
       [--threads 2] [--warmup 1] [--runs 2] [--bf16] [--stages] [--device cuda]
 
@@ -225,9 +226,52 @@ def run_1b(args):
     return 0
 
 
+def run_block(args):
+    """One transformer block of VGGT-1B's shapes (width 1024, 16 heads, MLP 4096) at one and two
+    518x518 frames (1374 tokens each): the ViT's block, and the aggregator's with qk-norm and
+    RoPE, frame and global attention. Comparable with `cargo bench --bench kernels block`."""
+    from vggt.layers import NestedTensorBlock, MemEffAttention
+    from vggt.layers.block import Block
+    from vggt.layers.rope import RotaryPositionEmbedding2D, PositionGetter
+
+    torch.manual_seed(0)
+    vit = NestedTensorBlock(dim=1024, num_heads=16, mlp_ratio=4, qkv_bias=True, proj_bias=True,
+                            ffn_bias=True, init_values=1.0, attn_class=MemEffAttention).eval()
+    rope = RotaryPositionEmbedding2D(frequency=100)
+    agg = Block(dim=1024, num_heads=16, mlp_ratio=4.0, qkv_bias=True, proj_bias=True, ffn_bias=True,
+                init_values=0.01, qk_norm=True, rope=rope).eval()
+    n = 1374
+
+    def positions(b):
+        pos = PositionGetter()(b, 37, 37, device="cpu") + 1
+        return torch.cat([torch.zeros(b, 5, 2, dtype=pos.dtype), pos], dim=1)
+
+    x1, x2 = torch.randn(1, n, 1024), torch.randn(2, n, 1024)
+    cases = [
+        ("block 1374x1024 (ViT)", lambda: vit(x1)),
+        ("block 2x1374x1024 (ViT, 2 frames)", lambda: vit(x2)),
+        ("block 1374x1024 (aggregator: qk-norm, RoPE)", lambda p=positions(1): agg(x1, pos=p)),
+        ("block 2x1374x1024 (frame, 2 frames)", lambda p=positions(2): agg(x2, pos=p)),
+        ("block 1x2748x1024 (global, 2 frames)",
+         lambda p=positions(2).reshape(1, 2 * n, 2), xg=x2.reshape(1, 2 * n, 1024): agg(xg, pos=p)),
+    ]
+    runs = args.runs if args.runs is not None else 5
+    with torch.no_grad():
+        for name, f in cases:
+            f()
+            times = []
+            for _ in range(runs):
+                t0 = time.perf_counter()
+                f()
+                times.append((time.perf_counter() - t0) * 1e3)
+            times.sort()
+            print(f"{name:<44} best {times[0]:9.3f} ms   median {times[len(times) // 2]:9.3f} ms", flush=True)
+    return 0
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--case", choices=["tiny", "1b"], required=True)
+    p.add_argument("--case", choices=["tiny", "1b", "block"], required=True)
     p.add_argument("--frames", type=int, default=1, help="number of frames S (1b case)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--warmup", type=int, default=None, help="warm-up calls (default: tiny 3, 1b 1)")
@@ -243,6 +287,8 @@ def main():
           f"bf16={args.bf16}, python {sys.version.split()[0]}", flush=True)
     if args.case == "tiny":
         return run_tiny(args)
+    if args.case == "block":
+        return run_block(args)
     return run_1b(args)
 
 

@@ -308,13 +308,21 @@ impl CustomOp1 for FusedSelfAttention<'_> {
             }
             out
         });
-        let mut out = vec![0f32; b * n * c];
-        chunks_for_each(&mut out, c, b * n * c, |row, dst| {
+        // Heads side by side; not zeroed first (every element is written).
+        let mut out: Vec<f32> = Vec::with_capacity(b * n * c);
+        let spare = &mut out.spare_capacity_mut()[..b * n * c];
+        chunks_for_each(spare, c, b * n * c, |row, dst| {
             let (bi, t) = (row / n, row % n);
             for (h, part) in dst.chunks_exact_mut(hd).enumerate() {
-                part.copy_from_slice(&heads[bi * self.heads + h][t * hd..(t + 1) * hd]);
+                let src = &heads[bi * self.heads + h][t * hd..(t + 1) * hd];
+                for (o, &v) in part.iter_mut().zip(src) {
+                    o.write(v);
+                }
             }
         });
+        // SAFETY: each of the b * n rows holds `heads` chunks of hd = c / heads values, all
+        // written above.
+        unsafe { out.set_len(b * n * c) };
         Ok((CpuStorage::F32(out), Shape::from((b, n, c))))
     }
 }
@@ -466,6 +474,18 @@ pub fn blocked_attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
 mod tests {
     use super::*;
     use candle_core::Device;
+
+    /// The heads are merged into an uninitialised output; every element must be written.
+    #[test]
+    fn fused_attention_writes_every_output_element() {
+        use crate::model::kernels::{all_finite, poison_heap};
+        let (b, n, heads, hd) = (2usize, 37usize, 3usize, 64usize);
+        let qkv = Tensor::randn(0f32, 1.0, (b, n, 3 * heads * hd), &Device::Cpu).unwrap();
+        poison_heap(b * n * heads * hd);
+        let y = fused_self_attention(&qkv, heads, None, None).unwrap();
+        assert_eq!(y.dims3().unwrap(), (b, n, heads * hd));
+        assert!(all_finite(&y));
+    }
 
     #[test]
     fn fast_exp_is_accurate() {

@@ -439,7 +439,11 @@ impl CustomOp2 for Conv3x3Same {
         } else {
             reorder_taps(w, cout, cin, true)
         };
-        let mut out = vec![0f32; n * cout * ho * wo];
+        // Not zeroed: the tiles below write every output element (they partition the wide
+        // grid, and its valid runs cover each output row), and a calloc of reused heap memory
+        // is a memset on one thread while the others wait (90 MB for a 296 x 296 layer).
+        let out_len = n * cout * ho * wo;
+        let mut out: Vec<f32> = Vec::with_capacity(out_len);
         let offsets: [usize; 9] = std::array::from_fn(|t| grid.tap_offset(t, cin));
         // The microkernel's last column block may read up to COLS - 1 floats past the grid.
         let padded_len = st * st * cin * grid.plane + conv_kernel::COLS;
@@ -453,7 +457,8 @@ impl CustomOp2 for Conv3x3Same {
                     padded,
                 );
                 let padded = &*padded;
-                let image_out = OutPtr(out[b * cout * ho * wo..].as_mut_ptr());
+                // SAFETY: image b's [cout, ho, wo] block lies inside out's capacity.
+                let image_out = OutPtr(unsafe { out.as_mut_ptr().add(b * cout * ho * wo) });
                 for_each_index(tiles, 9 * cout * cin * wide, |ti| {
                     let j0 = ti * tile;
                     let cols = tile.min(wide - j0);
@@ -507,6 +512,8 @@ impl CustomOp2 for Conv3x3Same {
                 });
             }
         });
+        // SAFETY: the loop above wrote all out_len elements (see the allocation).
+        unsafe { out.set_len(out_len) };
         Ok((CpuStorage::F32(out), Shape::from((n, cout, ho, wo))))
     }
 
@@ -766,6 +773,26 @@ mod tests {
             // Sums of 9 * cin products of unit-variance terms, in another order than candle's.
             let tol = 1e-4 * ((9 * cin) as f32 / 100.0).sqrt().max(1.0);
             assert!(d < tol, "{n} {cin} {cout} {h} {w}: {d}");
+        }
+    }
+
+    /// The output starts uninitialised: every element must be written, on both paths, at
+    /// stride 1 and 2, with several column tiles and an odd last one.
+    #[test]
+    fn every_output_element_is_written() {
+        use crate::model::kernels::{all_finite, poison_heap};
+        for (n, cin, cout, h, w) in [(2, 5, 6, 9, 11), (1, 40, 8, 37, 61), (2, 16, 16, 13, 7)] {
+            let (x, _, _, conv) = random_conv(n, cin, cout, h, w);
+            poison_heap(n * cout * h * w);
+            assert!(
+                all_finite(&conv.forward(&x).unwrap()),
+                "{n} {cin} {cout} {h} {w}"
+            );
+            let (ho, wo) = (h.div_ceil(2), w.div_ceil(2));
+            poison_heap(n * cout * ho * wo);
+            let y = conv.forward_stride2(&x).unwrap();
+            assert_eq!(y.dims4().unwrap(), (n, cout, ho, wo));
+            assert!(all_finite(&y), "stride 2: {n} {cin} {cout} {h} {w}");
         }
     }
 

@@ -102,13 +102,14 @@ impl DinoVit {
             .reshape((n, hp * wp, self.embed_dim))
     }
 
-    /// `images` [N, 3, H, W] (ImageNet-normalised) -> normalised patch tokens [N, Np, E].
+    /// The precision of every block's matrix products (see [`MatmulPrecision`]).
     pub fn set_matmul_precision(&mut self, p: MatmulPrecision) -> Result<()> {
         self.blocks
             .iter_mut()
             .try_for_each(|b| b.set_matmul_precision(p))
     }
 
+    /// `images` [N, 3, H, W] (ImageNet-normalised) -> normalised patch tokens [N, Np, E].
     pub fn forward(&self, images: &Tensor) -> Result<Tensor> {
         let (n, _, h, w) = images.dims4()?;
         let (hp, wp) = (h / self.patch, w / self.patch);

@@ -392,18 +392,28 @@ impl FusedLinear {
                 gelu_in_place(&mut out);
             }
         } else {
-            out = vec![0f32; m * n];
+            // Not zeroed first: a calloc of reused heap memory is a memset on this one thread
+            // while the others wait (tens of MB for the MLPs of two frames). Every element is
+            // written below, by the bias rows or by the product itself.
+            out = Vec::with_capacity(m * n);
+            let dst = &mut out.spare_capacity_mut()[..m * n];
             if let Some(b) = b {
-                chunks_for_each(&mut out, n, m * n, |_, row| row.copy_from_slice(b));
+                chunks_for_each(dst, n, m * n, |_, row| {
+                    for (o, &bi) in row.iter_mut().zip(b) {
+                        o.write(bi);
+                    }
+                });
             }
             // SAFETY: dst is m x n row-major, lhs m x k row-major, rhs (k x n) is W^T: element
-            // (kk, j) = w[j * k + kk]. All are live buffers of exactly these sizes.
+            // (kk, j) = w[j * k + kk]. All are live buffers of exactly these sizes. gemm reads
+            // dst only when it holds the bias (read_dst), and writes all of it, so the length
+            // can be set afterwards.
             unsafe {
                 gemm::gemm(
                     m,
                     n,
                     k,
-                    out.as_mut_ptr(),
+                    dst.as_mut_ptr().cast::<f32>(),
                     1,
                     n as isize,
                     b.is_some(),
@@ -420,6 +430,7 @@ impl FusedLinear {
                     false,
                     gemm_parallelism(m * n * k),
                 );
+                out.set_len(m * n);
             }
             if self.gelu {
                 gelu_par(&mut out);
@@ -502,10 +513,45 @@ pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
     x.contiguous()?.apply_op1_no_bwd(&Gelu)
 }
 
+/// Frees a NaN-filled buffer of `len` floats, so that the next allocation of that size (which
+/// glibc's single arena hands back from its free lists) starts out as NaN: a kernel that leaves
+/// part of an uninitialised output unwritten then shows NaN. Tests only.
+#[cfg(test)]
+pub(crate) fn poison_heap(len: usize) {
+    std::hint::black_box(vec![f32::NAN; len]);
+}
+
+/// Whether every element of a tensor is finite (a NaN left by [`poison_heap`] fails it).
+#[cfg(test)]
+pub(crate) fn all_finite(t: &Tensor) -> bool {
+    t.flatten_all()
+        .and_then(|t| t.to_vec1::<f32>())
+        .is_ok_and(|v| v.iter().all(|x| x.is_finite()))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use candle_core::{Device, Module};
+
+    /// The products write every element of their uninitialised outputs, with and without bias
+    /// and GELU, on the skinny and the gemm paths.
+    #[test]
+    fn linear_writes_every_output_element() {
+        let dev = Device::Cpu;
+        for (m, k, n) in [(3usize, 40usize, 24usize), (300, 64, 136)] {
+            let x = Tensor::randn(0f32, 1.0, (m, k), &dev).unwrap();
+            let w = Tensor::randn(0f32, 0.2, (n, k), &dev).unwrap();
+            let b = Tensor::randn(0f32, 1.0, n, &dev).unwrap();
+            for bias in [true, false] {
+                for gelu in [false, true] {
+                    poison_heap(m * n);
+                    let y = linear(&x, &w, bias.then_some(&b), gelu).unwrap();
+                    assert!(all_finite(&y), "{m}x{k} -> {n}, bias {bias}, gelu {gelu}");
+                }
+            }
+        }
+    }
 
     #[test]
     fn erf_matches_libm() {

@@ -207,9 +207,12 @@ impl candle_core::CustomOp1 for BilinearTaps {
         let (oh, ow) = (self.out_h, self.out_w);
         let rows = bilinear_taps(h, oh);
         let cols = bilinear_taps(w, ow);
-        let mut out = vec![0f32; n * c * oh * ow];
-        let len = out.len();
-        super::kernels::chunks_for_each(&mut out, oh * ow, len, |i, dst| {
+        // Not zeroed first (a calloc of reused heap memory is a memset on one thread, 137 MB
+        // for the heads' last upsampling): every element is written below.
+        let len = n * c * oh * ow;
+        let mut out: Vec<f32> = Vec::with_capacity(len);
+        let spare = &mut out.spare_capacity_mut()[..len];
+        super::kernels::chunks_for_each(spare, oh * ow, len, |i, dst| {
             let src = &x[i * h * w..(i + 1) * h * w];
             let mut tmp = vec![0f32; w];
             for (y, &(y0, y1, ly)) in rows.iter().enumerate() {
@@ -219,10 +222,12 @@ impl candle_core::CustomOp1 for BilinearTaps {
                 }
                 let drow = &mut dst[y * ow..(y + 1) * ow];
                 for (d, &(x0, x1, lx)) in drow.iter_mut().zip(&cols) {
-                    *d = tmp[x0] + (tmp[x1] - tmp[x0]) * lx;
+                    d.write(tmp[x0] + (tmp[x1] - tmp[x0]) * lx);
                 }
             }
         });
+        // SAFETY: each chunk is one output plane, and its oh rows of ow columns were written.
+        unsafe { out.set_len(len) };
         Ok((
             candle_core::CpuStorage::F32(out),
             candle_core::Shape::from((n, c, oh, ow)),
@@ -252,6 +257,18 @@ pub fn resize_bilinear(x: &Tensor, out_h: usize, out_w: usize) -> Result<Tensor>
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The CPU resize's output starts uninitialised; every element must be written.
+    #[test]
+    fn bilinear_writes_every_output_element() {
+        use crate::model::kernels::{all_finite, poison_heap};
+        let x = Tensor::randn(0f32, 1.0, (2, 3, 5, 7), &Device::Cpu).unwrap();
+        for (oh, ow) in [(10, 14), (9, 13), (3, 4)] {
+            poison_heap(2 * 3 * oh * ow);
+            let y = resize_bilinear(&x, oh, ow).unwrap();
+            assert!(all_finite(&y), "{oh}x{ow}");
+        }
+    }
 
     #[test]
     fn bicubic_identity_when_sizes_match() {
