@@ -596,6 +596,21 @@ mod tests {
     use super::*;
     use candle_nn::VarMap;
 
+    /// Device names: the CPU, and errors that quote what was given.
+    #[test]
+    fn device_names_parse_or_say_what_is_wrong() {
+        assert!(device_from_name("cpu").unwrap().is_cpu());
+        let err = format!("{:#}", device_from_name("tpu").unwrap_err());
+        assert!(err.contains("\"tpu\"") && err.contains("cuda:N"), "{err}");
+        let err = format!("{:#}", device_from_name("cuda:x").unwrap_err());
+        assert!(err.contains("bad CUDA device index"), "{err}");
+        #[cfg(not(feature = "cuda"))]
+        {
+            let err = format!("{:#}", device_from_name("cuda:1").unwrap_err());
+            assert!(err.contains("--features cuda"), "{err}");
+        }
+    }
+
     /// The fused inference kernels have no backward pass, so a model built from a `VarMap`
     /// must not take them: every weight of the heads and of the aggregator gets a gradient.
     #[test]
