@@ -35,6 +35,14 @@ fn time(name: &str, runs: usize, mut f: impl FnMut() -> candle_core::Result<Tens
     );
 }
 
+/// Whether the command line asks for a row that only runs when named (the interleaved A/B
+/// rows, which take longer): its filter is part of the row's name.
+fn asked_for(row: &str) -> bool {
+    std::env::args()
+        .nth(1)
+        .is_some_and(|f| !f.starts_with('-') && row.contains(&f))
+}
+
 fn main() -> candle_core::Result<()> {
     let dev = Device::Cpu;
     println!("threads: {}", candle_core::utils::get_num_threads());
@@ -92,10 +100,7 @@ fn main() -> candle_core::Result<()> {
             });
             // The same block with the gemm attention path and the flash-style kernel,
             // interleaved call by call (this machine's speed swings between runs).
-            if std::env::args()
-                .nth(1)
-                .is_some_and(|f| "block A/B".contains(&f))
-            {
+            if asked_for("block A/B") {
                 let (mut best_gemm, mut best_flash) = (f64::INFINITY, f64::INFINITY);
                 for _ in 0..6 {
                     for gemm in [true, false] {
@@ -165,10 +170,7 @@ fn main() -> candle_core::Result<()> {
     // One frame's rows against two frames' (the aggregator's shapes at S = 1 and S = 2),
     // interleaved call by call, as GFLOP/s: whether the products slow down per row when their
     // operands outgrow the caches.
-    if std::env::args()
-        .nth(1)
-        .is_some_and(|f| "linear rows A/B".contains(&f))
-    {
+    if asked_for("linear rows A/B") {
         let x2 = Tensor::randn(0f32, 1.0, (1, 2 * n, c), &dev)?;
         for gelu in [false, true] {
             let mut best = [0f64; 2];
