@@ -2,97 +2,21 @@
 //! output of the unmodified upstream code): each output within 1e-4 absolute, on the inference
 //! path (fused kernels) and on the differentiable path that training uses.
 
-use std::collections::HashMap;
 use std::path::PathBuf;
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
-use dept3r::model::{Dept3r, ForwardOptions, LoadOptions, ModelConfig, Predictions};
+use dept3r::model::{Dept3r, LoadOptions, MatmulPrecision, ModelConfig};
 
 #[path = "support/tensors.rs"]
 mod tensors;
-use tensors::{max_abs, max_abs_diff};
-
-const TOL: f32 = 1e-4;
-
-fn fixture(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/vggt_tiny_a")
-        .join(name)
-}
-
-fn load_all(name: &str) -> HashMap<String, Tensor> {
-    candle_core::safetensors::load(fixture(name), &Device::Cpu).unwrap()
-}
-
-fn run(model: &Dept3r) -> Predictions {
-    let images = &load_all("input.safetensors")["images"];
-    model
-        .forward_with(
-            images,
-            None,
-            &ForwardOptions {
-                query: 0,
-                keep_all_levels: true,
-                keep_vit_tokens: true,
-                dpt_frames_chunk: None,
-            },
-        )
-        .unwrap()
-}
-
-fn compare(model: &Dept3r, out: &Predictions, label: &str) {
-    let golden = load_all("output.safetensors");
-    let mut checks: Vec<(String, Tensor)> = vec![
-        ("pose_enc".into(), out.pose_enc.clone()),
-        (
-            "pose_enc_list".into(),
-            Tensor::stack(&out.pose_enc_list, 0).unwrap(),
-        ),
-        ("depth".into(), out.depth.clone()),
-        ("depth_conf".into(), out.depth_conf.clone()),
-        ("world_points".into(), out.world_points.clone()),
-        ("world_points_conf".into(), out.world_points_conf.clone()),
-        (
-            "debug.patch_embed.x_norm_patchtokens".into(),
-            out.vit_tokens.clone().unwrap(),
-        ),
-        (
-            "debug.patch_embed.interpolated_pos_embed".into(),
-            model.vit_pos_embed(4, 5).unwrap(),
-        ),
-    ];
-    for (i, level) in out.aggregated_tokens.iter().enumerate() {
-        checks.push((
-            format!("aggregated_tokens_list.{i}"),
-            level.clone().unwrap(),
-        ));
-    }
-    let mut report = Vec::new();
-    for (name, ours) in &checks {
-        let reference = golden
-            .get(name)
-            .unwrap_or_else(|| panic!("fixture lacks {name}"));
-        let d = max_abs_diff(ours, reference);
-        report.push(format!("{name}: {d:.2e}"));
-        assert!(
-            d < TOL,
-            "[{label}] {name} differs from PyTorch by {d} (> {TOL})\n{}",
-            report.join("\n")
-        );
-    }
-    eprintln!("[{label}] max abs diffs:\n  {}", report.join("\n  "));
-}
+#[path = "support/tiny_a.rs"]
+mod tiny_a;
+use tiny_a::{assert_low_precision_close, compare, fixture, load_model, run};
 
 #[test]
 fn tiny_a_matches_pytorch_inference_path() {
-    let model = Dept3r::load(
-        &fixture("weights.safetensors"),
-        Some(ModelConfig::tiny()),
-        &LoadOptions::default(),
-        &Device::Cpu,
-    )
-    .unwrap();
+    let model = load_model();
     let out = run(&model);
     compare(&model, &out, "inference");
     // The extrinsics follow the pose encoding (one conversion, in geometry).
@@ -174,45 +98,6 @@ fn tiny_a_from_pytorch_pt_file() {
 /// f32) stays close to the f32 reference, and really changes the products.
 #[test]
 fn tiny_a_low_precision_matmuls_stay_close() {
-    use dept3r::model::MatmulPrecision;
-    let golden = load_all("output.safetensors");
-    let rel = |ours: &Tensor, name: &str| {
-        let r = &golden[name];
-        max_abs_diff(ours, r) / max_abs(r).max(1e-6)
-    };
-    for (p, tol) in [
-        (MatmulPrecision::Bf16, 2e-2f32),
-        (MatmulPrecision::F16, 3e-3),
-    ] {
-        let mut model = Dept3r::load(
-            &fixture("weights.safetensors"),
-            Some(ModelConfig::tiny()),
-            &LoadOptions::default(),
-            &Device::Cpu,
-        )
-        .unwrap();
-        model.set_matmul_precision(p).unwrap();
-        assert_eq!(model.matmul_precision(), p);
-        let out = run(&model);
-        let checks = [
-            ("pose_enc", out.pose_enc.clone()),
-            ("depth", out.depth.clone()),
-            ("world_points", out.world_points.clone()),
-            (
-                "aggregated_tokens_list.1",
-                out.aggregated_tokens[1].clone().unwrap(),
-            ),
-        ];
-        let mut worst = 0f32;
-        for (name, t) in &checks {
-            let e = rel(t, name);
-            eprintln!("[{p}] {name}: relative max error {e:.2e}");
-            assert!(e < tol, "[{p}] {name}: relative max error {e} > {tol}");
-            worst = worst.max(e);
-        }
-        assert!(
-            worst > 1e-6,
-            "[{p}] outputs equal f32's: the precision was not applied"
-        );
-    }
+    assert_low_precision_close(MatmulPrecision::Bf16, 2e-2);
+    assert_low_precision_close(MatmulPrecision::F16, 3e-3);
 }

@@ -609,7 +609,8 @@ impl candle_core::CustomOp1 for ChannelSum {
 /// the DPT heads. Elsewhere it is `broadcast_add`.
 pub fn add_channel_bias(x: &Tensor, b: &Tensor) -> Result<Tensor> {
     let c = b.dim(0)?;
-    if !(x.device().is_cpu() && x.dtype() == DType::F32 && b.dtype() == DType::F32) || x.rank() != 4
+    if !(kernels::host_kernels(x.device()) && x.dtype() == DType::F32 && b.dtype() == DType::F32)
+        || x.rank() != 4
     {
         return x.broadcast_add(&b.reshape((1, c, 1, 1))?);
     }
@@ -663,7 +664,9 @@ impl Conv3x3 {
     }
 
     fn use_fast_path(&self, x: &Tensor) -> bool {
-        x.device().is_cpu() && x.dtype() == DType::F32 && self.weight.dtype() == DType::F32
+        kernels::host_kernels(x.device())
+            && x.dtype() == DType::F32
+            && self.weight.dtype() == DType::F32
     }
 }
 

@@ -12,8 +12,39 @@
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::OnceLock;
 
 use super::attention::exp_nonpositive;
+
+/// Set by [`use_portable_ops`]; `DEPT3R_PORTABLE_OPS=1` sets it at the first query.
+static PORTABLE_OPS: AtomicBool = AtomicBool::new(false);
+static PORTABLE_FROM_ENV: OnceLock<()> = OnceLock::new();
+
+/// From now on, in this process, the model takes the path of a non-CPU device on the CPU too:
+/// candle's own ops (its layer norm, softmax, RoPE, conv2d and matmuls, the interpolation-matrix
+/// resizes and the query-chunked attention) instead of this crate's CPU kernels (fused linear
+/// layers, flash-style attention, the direct 3x3 convolution, the two-tap resize, AMX). That is
+/// the path `--device cuda` runs, so a machine without a GPU can check its numerics; it is much
+/// slower. Applies to models built or re-precisioned after the call.
+pub fn use_portable_ops() {
+    PORTABLE_OPS.store(true, Ordering::Relaxed);
+}
+
+/// Whether this crate's CPU kernels may run on `device`: never on a non-CPU device, and not on
+/// the CPU after [`use_portable_ops`] (or with `DEPT3R_PORTABLE_OPS=1` in the environment).
+pub fn host_kernels(device: &candle_core::Device) -> bool {
+    PORTABLE_FROM_ENV.get_or_init(|| {
+        let on = std::env::var("DEPT3R_PORTABLE_OPS").is_ok_and(|v| !v.is_empty() && v != "0");
+        if on {
+            tracing::info!(
+                "DEPT3R_PORTABLE_OPS: running candle's portable ops, not the CPU kernels"
+            );
+            use_portable_ops();
+        }
+    });
+    device.is_cpu() && !PORTABLE_OPS.load(Ordering::Relaxed)
+}
 
 /// Inputs with at most this many rows use the dot-product path.
 const SKINNY_ROWS: usize = 8;

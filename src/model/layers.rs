@@ -218,7 +218,7 @@ impl CastLinear {
         if w.is_variable() {
             candle_core::bail!("a matmul precision other than f32 is for inference, not training");
         }
-        if dtype == DType::BF16 && w.device().is_cpu() && amx::available() {
+        if dtype == DType::BF16 && kernels::host_kernels(w.device()) && amx::available() {
             let (n, k) = w.dims2()?;
             let host = w.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
             let bias = match inner.bias() {
@@ -245,7 +245,7 @@ impl CastLinear {
             && !x.track_op()
             && w.dtype() == DType::F32
             && x.dtype() == DType::F32
-            && x.device().is_cpu()
+            && kernels::host_kernels(x.device())
     }
 
     fn run(&self, x: &Tensor, gelu: bool) -> Result<Tensor> {
@@ -256,8 +256,11 @@ impl CastLinear {
             }
             LinearWeights::Candle(inner) => {
                 let dtype = inner.weight().dtype();
+                // cuBLAS takes only row- or column-major operands: a broadcast or narrowed
+                // input (the camera head's pose token, expanded over the frames) must be
+                // copied first; candle's CPU matmul accepts any strides, so only CUDA fails.
                 let y = if x.dtype() == dtype {
-                    inner.forward(x)?
+                    inner.forward(&x.contiguous()?)?
                 } else {
                     inner.forward(&x.to_dtype(dtype)?)?.to_dtype(x.dtype())?
                 };
@@ -371,7 +374,7 @@ impl Attention {
         let head_dim = dim / num_heads;
         let qkv = linear(vb.pp("qkv"), dim, 3 * dim, true)?;
         let differentiable = qkv.weight().is_variable();
-        let on_cpu = qkv.weight().device().is_cpu();
+        let on_cpu = kernels::host_kernels(qkv.weight().device());
         let (q_norm, k_norm) = if qk_norm {
             (
                 Some(LayerNorm::new(vb.pp("q_norm"), head_dim, 1e-5)?),
@@ -425,7 +428,7 @@ impl Attention {
     fn fused_cpu_path(&self, x: &Tensor) -> bool {
         !self.differentiable
             && !x.track_op()
-            && x.device().is_cpu()
+            && kernels::host_kernels(x.device())
             && x.dtype() == DType::F32
             && self.attention_dtype == DType::F32
             && (self.q_norm.is_none() || self.qk_norm_host.is_some())
@@ -486,7 +489,8 @@ pub fn scaled_dot_product_attention(
     v: &Tensor,
     differentiable: bool,
 ) -> Result<Tensor> {
-    if !differentiable && q.device().is_cpu() && q.dtype() == candle_core::DType::F32 {
+    if !differentiable && kernels::host_kernels(q.device()) && q.dtype() == candle_core::DType::F32
+    {
         return super::attention::blocked_attention(q, k, v);
     }
     let (b, h, n, hd) = q.dims4()?;

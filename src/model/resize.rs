@@ -242,7 +242,7 @@ pub fn resize_bilinear(x: &Tensor, out_h: usize, out_w: usize) -> Result<Tensor>
     if (h, w) == (out_h, out_w) {
         return Ok(x.clone());
     }
-    if x.device().is_cpu()
+    if super::kernels::host_kernels(x.device())
         && x.dtype() == candle_core::DType::F32
         && !x.is_variable()
         && !x.track_op()
