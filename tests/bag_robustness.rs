@@ -371,4 +371,29 @@ fn cli_replays_a_bag_with_the_network() {
         err.contains("/nonexistent/w.safetensors") && !err.contains("panicked"),
         "{err}"
     );
+    // So is a device this binary cannot use (a CPU-only build, or an unknown name).
+    let device_error = |device: &str| {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_dept3r"))
+            .args(["replay".as_ref(), p.as_os_str()])
+            .args(["--out".as_ref(), out.as_os_str()])
+            .args(["--weights".as_ref(), weights.as_os_str()])
+            .args(["--config", "tiny", "--device", device])
+            .env("RUST_BACKTRACE", "0")
+            .output()
+            .unwrap();
+        assert!(!o.status.success(), "--device {device} succeeded");
+        String::from_utf8_lossy(&o.stderr).into_owned()
+    };
+    let err = device_error("tpu");
+    assert!(
+        err.contains("unknown device \"tpu\"") && !err.contains("panicked"),
+        "{err}"
+    );
+    if !cfg!(feature = "cuda") {
+        let err = device_error("cuda");
+        assert!(
+            err.contains("--features cuda") && !err.contains("panicked"),
+            "{err}"
+        );
+    }
 }

@@ -80,6 +80,15 @@ fn eval_without_motion_and_eval_errors() {
     let out = eval(&["--predictor", "oracle", "--data", "kitti:x"]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("unknown dataset kind"));
+
+    // The network's device is parsed before anything loads.
+    let out = eval(&["--data", "synth:1", "--device", "tpu"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("unknown device \"tpu\"") && !err.contains("panicked"),
+        "{err}"
+    );
 }
 
 /// The real network (the tiny fixture checkpoint: VGGT layout, no motion head) end to end:

@@ -28,6 +28,10 @@ pub struct Args {
     /// checkpoints that carry their config.
     #[arg(long)]
     pub config: Option<String>,
+    /// Where the network runs: cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
+    /// The products stay f32 on every device: the tables are the model's own accuracy.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
     /// synth:N[:seed] | synthdir:DIR | tapvid3d:DIR | tum:DIR | pointodyssey:DIR
     #[arg(long)]
     pub data: DataSpec,
@@ -63,8 +67,10 @@ pub struct Args {
 fn load_predictor(
     weights: Option<&Path>,
     config: Option<&str>,
+    device: &str,
 ) -> anyhow::Result<Box<dyn Predictor>> {
-    let model = dept3r::model::load_for_cli(weights, config, &candle_core::Device::Cpu)?;
+    let device = dept3r::model::device_from_name(device)?;
+    let model = dept3r::model::load_for_cli(weights, config, &device)?;
     Ok(Box::new(model))
 }
 
@@ -81,6 +87,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         PredictorKind::Model => Some(load_predictor(
             args.weights.as_deref(),
             args.config.as_deref(),
+            &args.device,
         )?),
         _ => None,
     };

@@ -37,12 +37,15 @@ pub struct Args {
     /// Model input width in pixels (a multiple of 14); default: the config's img_size.
     #[arg(long)]
     pub input_width: Option<usize>,
-    /// Precision of the transformer blocks' matrix products: f32 (default) or bf16, which on a
-    /// CPU with AMX (Sapphire Rapids and later) runs them on AMX tiles, ~1.8x faster for
-    /// VGGT-1B, with outputs that move by a few 1e-3 relative. f16, and bf16 without AMX, are
-    /// slower.
-    #[arg(long, default_value_t = dept3r::model::MatmulPrecision::F32)]
-    pub precision: dept3r::model::MatmulPrecision,
+    /// Where the network runs: cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Precision of the transformer blocks' matrix products: f32, bf16 or f16. Default: bf16 on
+    /// CUDA (upstream's autocast), f32 on the CPU. On a CPU with AMX (Sapphire Rapids and
+    /// later) bf16 runs them on AMX tiles, ~1.8x faster for VGGT-1B, with outputs that move by
+    /// a few 1e-3 relative; f16, and bf16 without AMX, are slower there.
+    #[arg(long)]
+    pub precision: Option<dept3r::model::MatmulPrecision>,
     /// Start this many seconds after the bag's first message.
     #[arg(long)]
     pub start: Option<f64>,
@@ -94,10 +97,14 @@ fn load_model(
     weights: Option<&Path>,
     config: Option<&str>,
     input_width: Option<usize>,
-    precision: dept3r::model::MatmulPrecision,
+    device: &str,
+    precision: Option<dept3r::model::MatmulPrecision>,
 ) -> anyhow::Result<Box<dyn WindowModel>> {
-    let mut model = dept3r::model::load_for_cli(weights, config, &candle_core::Device::Cpu)?;
-    model.set_matmul_precision(precision)?;
+    let device = dept3r::model::device_from_name(device)?;
+    let mut model = dept3r::model::load_for_cli(weights, config, &device)?;
+    model.set_matmul_precision(
+        precision.unwrap_or_else(|| dept3r::model::MatmulPrecision::default_for(&device)),
+    )?;
     Ok(Box::new(NetworkModel::new(model, input_width)?))
 }
 
@@ -106,6 +113,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.weights.as_deref(),
         args.config.as_deref(),
         args.input_width,
+        &args.device,
         args.precision,
     )?;
     let opts = ReplayOptions {
