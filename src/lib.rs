@@ -9,10 +9,13 @@
 pub mod bag;
 pub mod eval;
 pub mod geometry;
+#[cfg(feature = "ipc")]
 pub mod ipc;
 pub mod model;
 pub mod msgs;
 pub mod pipeline;
+#[cfg(feature = "ros")]
 pub mod ros;
 pub mod synth;
+#[cfg(feature = "train")]
 pub mod train;

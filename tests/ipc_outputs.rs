@@ -3,6 +3,7 @@
 //! cases (killed consumer, killed publisher, stale resources, mismatched types) behave.
 //!
 //! Every test uses its own service prefix; every child process is bounded in time.
+#![cfg(feature = "ipc")]
 
 #[path = "support/ipc.rs"]
 mod support;

@@ -1,5 +1,6 @@
 //! `replay` with `ipc` set publishes every output set over iceoryx2 while writing the bag: a
 //! `dept3r listen` sibling receives clouds bit-identical to the PointCloud2 messages in the bag.
+#![cfg(feature = "ipc")]
 
 #[path = "python/pyrun.rs"]
 mod pyrun;

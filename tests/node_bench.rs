@@ -7,6 +7,7 @@
 //!
 //! cargo test --test node_bench -- --ignored --nocapture --exact node_overhead_benchmark
 //! (DEPT3R_BENCH_SECONDS=120 by default; DEPT3R_BENCH_WINDOW / _STRIDE / _WIDTH to vary.)
+#![cfg(feature = "ros")]
 
 #[path = "node_common/mod.rs"]
 mod common;

@@ -2,6 +2,7 @@
 //! process; `tests/python/node_cyclone.py` (PyPI cyclonedds, no ROS) publishes Image +
 //! CameraInfo under the ROS type names and checks the node's outputs. Cyclone matches by type
 //! name, which RustDDS-only tests cannot check. Inside a private network namespace.
+#![cfg(feature = "ros")]
 
 #[path = "node_common/mod.rs"]
 mod common;

@@ -3,6 +3,7 @@
 //! rely on: the ament index marker, `lib/dept3r/dept3r_node` (executable), and share/dept3r/
 //! with package.xml, the launch files and the parameters file. Also checks package.xml and the
 //! parameters file against the node's own declarations. No network.
+#![cfg(feature = "ros")]
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

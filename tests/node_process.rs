@@ -7,6 +7,7 @@
 //! (d) bad input: wrong step, short data, unknown encoding, zero size, NaN in K, a resolution
 //!     change mid-stream, images before any CameraInfo. The node keeps publishing, logs each
 //!     cause once, and /diagnostics counts every cause.
+#![cfg(feature = "ros")]
 
 #[path = "node_common/mod.rs"]
 mod common;

@@ -1,6 +1,7 @@
 //! Issue 5 test (a): the node in-process with the deterministic test model; a second
 //! participant streams synthetic Image + CameraInfo and checks every output topic's type,
 //! frame_id, stamp (equal to an input stamp) and size. Runs in a private network namespace.
+#![cfg(feature = "ros")]
 
 #[path = "node_common/mod.rs"]
 mod common;

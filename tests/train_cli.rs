@@ -1,4 +1,5 @@
 //! `dept3r train` end to end on the tiny fixture, and the bundled default model.
+#![cfg(feature = "train")]
 
 use std::process::Command;
 

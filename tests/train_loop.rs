@@ -1,4 +1,5 @@
 //! The training loop on tiny shapes: exact resume, the VGGT initialisation, phases and groups.
+#![cfg(feature = "train")]
 
 use std::path::PathBuf;
 

@@ -4,9 +4,11 @@
 mod bench;
 mod eval;
 mod infer;
+#[cfg(feature = "ipc")]
 mod listen;
 mod replay;
 mod synth;
+#[cfg(feature = "train")]
 mod train;
 
 use clap::{Parser, Subcommand};
@@ -34,8 +36,10 @@ enum Command {
     Synth(synth::Args),
     /// Evaluate a model: 3D tracking and reconstruction tables (APD, EPE) with baselines.
     Eval(eval::Args),
+    #[cfg(feature = "ipc")]
     /// Subscribe to a zero-copy output (iceoryx2) and print one line per sample.
     Listen(listen::Args),
+    #[cfg(feature = "train")]
     /// Train on synthetic scenes (the paper's two phases and losses).
     Train(train::Args),
 }
@@ -57,7 +61,9 @@ fn main() -> anyhow::Result<()> {
         Command::Replay(args) => replay::run(args),
         Command::Synth(a) => synth::run(a),
         Command::Eval(a) => eval::run(a),
+        #[cfg(feature = "ipc")]
         Command::Listen(a) => listen::run(a),
+        #[cfg(feature = "train")]
         Command::Train(a) => train::run(a),
     }
 }
