@@ -5,11 +5,10 @@
 //! Run with `cargo bench --bench kernels [-- FILTER]`.
 
 use candle_core::{DType, Device, Module, Tensor};
-use dept3r::model::attention::{
-    blocked_attention, force_gemm_attention, fused_self_attention, QkNormHost,
+use dept3r::kernels::{
+    self, blocked_attention, fused_self_attention, Backend, HeadKernel, HostKernels, QkNormHost,
 };
 use dept3r::model::conv::Conv3x3;
-use dept3r::model::kernels;
 use dept3r::model::layers::{Block, BlockSpec, LayerNorm};
 use dept3r::model::rope::{frame_positions, RopeTables};
 use std::time::Instant;
@@ -46,6 +45,15 @@ fn asked_for(row: &str) -> bool {
 fn main() -> candle_core::Result<()> {
     let dev = Device::Cpu;
     println!("threads: {}", candle_core::utils::get_num_threads());
+    let backend = Backend::select(&dev, false);
+    let host = backend
+        .host()
+        .expect("the CPU kernels (unset DEPT3R_PORTABLE_OPS)");
+    // The same kernels with every attention head on the gemm path (the block A/B row).
+    let gemm_backend = Backend::Host(HostKernels {
+        gemm_attention: true,
+        ..host
+    });
     let (n, c, heads) = (1374usize, 1024usize, 16usize);
     let hd = c / heads;
     let qkv = Tensor::randn(0f32, 1.0, (1, n, 3 * c), &dev)?;
@@ -60,16 +68,14 @@ fn main() -> candle_core::Result<()> {
     let ln = LayerNorm::no_affine(1e-5);
     let vb = candle_nn::VarBuilder::zeros(DType::F32, &dev);
     for qk_norm in [false, true] {
-        let block = Block::new(
-            vb.clone(),
-            BlockSpec {
-                dim: c,
-                num_heads: heads,
-                mlp_ratio: 4.0,
-                norm_eps: 1e-6,
-                qk_norm,
-            },
-        )?;
+        let spec = BlockSpec {
+            dim: c,
+            num_heads: heads,
+            mlp_ratio: 4.0,
+            norm_eps: 1e-6,
+            qk_norm,
+        };
+        let block = Block::new(vb.clone(), spec, backend)?;
         let x = Tensor::randn(0f32, 1.0, (1, n, c), &dev)?;
         let tabs = qk_norm.then_some(&rope);
         let name = if qk_norm {
@@ -101,12 +107,13 @@ fn main() -> candle_core::Result<()> {
             // The same block with the gemm attention path and the flash-style kernel,
             // interleaved call by call (this machine's speed swings between runs).
             if asked_for("block A/B") {
+                let gemm_block = Block::new(vb.clone(), spec, gemm_backend)?;
                 let (mut best_gemm, mut best_flash) = (f64::INFINITY, f64::INFINITY);
                 for _ in 0..6 {
                     for gemm in [true, false] {
-                        force_gemm_attention(gemm);
+                        let b = if gemm { &gemm_block } else { &block };
                         let s = Instant::now();
-                        std::hint::black_box(block.forward(&x2, Some(&rope2))?);
+                        std::hint::black_box(b.forward(&x2, Some(&rope2))?);
                         let ms = s.elapsed().as_secs_f64() * 1e3;
                         let best = if gemm {
                             &mut best_gemm
@@ -116,7 +123,6 @@ fn main() -> candle_core::Result<()> {
                         *best = best.min(ms);
                     }
                 }
-                force_gemm_attention(false);
                 println!(
                     "block A/B, global 2 frames: gemm attention best {best_gemm:.1} ms, flash-style kernel best {best_flash:.1} ms"
                 );
@@ -124,12 +130,12 @@ fn main() -> candle_core::Result<()> {
         }
     }
     time("attention: fused (qk-norm + RoPE)", 7, || {
-        fused_self_attention(&qkv, heads, Some(&norm), Some(rope.host()))
+        fused_self_attention(&qkv, heads, Some(&norm), Some(rope.host()), HeadKernel::F32)
     });
     // Global attention over two frames: 4x the products of one frame.
     let qkv2 = Tensor::randn(0f32, 1.0, (1, 2 * n, 3 * c), &dev)?;
     time("attention: fused, 2 frames (2748 tokens)", 5, || {
-        fused_self_attention(&qkv2, heads, None, None)
+        fused_self_attention(&qkv2, heads, None, None, HeadKernel::F32)
     });
     // One head alone runs on one thread (one task): the kernel's single-core speed.
     let head = |seed: f32| Tensor::randn(seed, 1.0, (1, 1, 2 * n, hd), &dev);
@@ -138,7 +144,7 @@ fn main() -> candle_core::Result<()> {
     time(
         &format!("attention: one head, 2748 tokens, 1 thread ({gflop:.2} GFLOP)"),
         7,
-        || blocked_attention(&q1, &k1, &v1),
+        || blocked_attention(&q1, &k1, &v1, HeadKernel::F32),
     );
     time("attention: composed + blocked (qk-norm + RoPE)", 7, || {
         let t = qkv
@@ -147,7 +153,7 @@ fn main() -> candle_core::Result<()> {
         let q = rope.apply(&ln.forward(&t.get(0)?.contiguous()?)?, false)?;
         let k = rope.apply(&ln.forward(&t.get(1)?.contiguous()?)?, false)?;
         let v = t.get(2)?.contiguous()?;
-        blocked_attention(&q, &k, &v)?
+        blocked_attention(&q, &k, &v, HeadKernel::F32)?
             .transpose(1, 2)?
             .reshape((1, n, c))
     });
@@ -191,8 +197,8 @@ fn main() -> candle_core::Result<()> {
             );
         }
     }
-    if dept3r::model::amx::available() {
-        use dept3r::model::amx::PackedLinear;
+    if host.amx {
+        use dept3r::kernels::PackedLinear;
         let host = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
         let (xh, wh) = (host(&x)?, host(&w)?);
         let fc1 = PackedLinear::new(&wh, 4 * c, c, Some(vec![0.0; 4 * c]));
@@ -236,7 +242,8 @@ fn main() -> candle_core::Result<()> {
     ] {
         let x = Tensor::randn(0f32, 1.0, (1, cin, side, side), &dev)?;
         let w = Tensor::randn(0f32, 0.02, (cout, cin, 3, 3), &dev)?;
-        let conv = Conv3x3::from_tensors(w, Some(Tensor::zeros(cout, DType::F32, &dev)?));
+        let bias = Tensor::zeros(cout, DType::F32, &dev)?;
+        let conv = Conv3x3::from_tensors(w, Some(bias), backend)?;
         let gflop = 2.0 * (side * side * cin * cout * 9) as f64 / 1e9;
         time(
             &format!("conv3x3 {cin}->{cout} at {side}^2 ({gflop:.1} GFLOP)"),
@@ -254,7 +261,7 @@ fn main() -> candle_core::Result<()> {
     time("conv2d 1024->1024 stride 2 at 37^2 (candle)", 3, || {
         x.conv2d(&w, cfg.padding, cfg.stride, 1, 1)
     });
-    let down = Conv3x3::from_tensors(w.clone(), None);
+    let down = Conv3x3::from_tensors(w.clone(), None, backend)?;
     time("conv3x3 1024->1024 stride 2 at 37^2 (ours)", 3, || {
         down.forward_stride2(&x)
     });

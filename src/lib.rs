@@ -10,6 +10,7 @@ pub mod bag;
 pub mod eval;
 pub mod geometry;
 pub mod ipc;
+pub mod kernels;
 pub mod model;
 pub mod msgs;
 pub mod pipeline;

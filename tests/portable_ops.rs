@@ -11,7 +11,7 @@ mod tensors;
 #[path = "support/tiny_a.rs"]
 mod tiny_a;
 
-use dept3r::model::kernels::{host_kernels, use_portable_ops};
+use dept3r::kernels::{host_kernels, use_portable_ops};
 use dept3r::model::MatmulPrecision;
 use tiny_a::{assert_low_precision_close, compare, load_model, run};
 

@@ -14,6 +14,7 @@ use super::dino::DinoVit;
 use super::embeddings::{IntrinsicEmbed, QueryEmbed};
 use super::layers::{Block, BlockSpec, MatmulPrecision};
 use super::rope::{frame_positions, RopeTables};
+use crate::kernels::Backend;
 
 /// ImageNet statistics (upstream's non-persistent `_resnet_mean` / `_resnet_std` buffers: in no
 /// checkpoint, so they are constants here).
@@ -45,7 +46,7 @@ pub struct AggregatorOutput {
 }
 
 impl Aggregator {
-    pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+    pub fn new(vb: VarBuilder, cfg: &ModelConfig, backend: Backend) -> Result<Self> {
         let e = cfg.embed_dim;
         let r = cfg.num_register_tokens;
         let spec = BlockSpec {
@@ -57,11 +58,11 @@ impl Aggregator {
         };
         let blocks = |name: &str| {
             (0..cfg.aggregator.depth)
-                .map(|i| Block::new(vb.pp(format!("{name}.{i}")), spec))
+                .map(|i| Block::new(vb.pp(format!("{name}.{i}")), spec, backend))
                 .collect::<Result<Vec<_>>>()
         };
         Ok(Self {
-            patch_embed: DinoVit::new(vb.pp("patch_embed"), cfg)?,
+            patch_embed: DinoVit::new(vb.pp("patch_embed"), cfg, backend)?,
             camera_token: vb.get((1, 2, 1, e), "camera_token")?,
             register_token: vb.get((1, 2, r, e), "register_token")?,
             frame_blocks: blocks("frame_blocks")?,

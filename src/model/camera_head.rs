@@ -12,6 +12,7 @@ use candle_nn::VarBuilder;
 
 use super::config::ModelConfig;
 use super::layers::{linear, Block, BlockSpec, CastLinear, LayerNorm, MatmulPrecision, Mlp};
+use crate::kernels::Backend;
 
 #[derive(Clone, Debug)]
 pub struct CameraHead {
@@ -27,7 +28,7 @@ pub struct CameraHead {
 }
 
 impl CameraHead {
-    pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+    pub fn new(vb: VarBuilder, cfg: &ModelConfig, backend: Backend) -> Result<Self> {
         let d = cfg.head_dim_in();
         let spec = BlockSpec {
             dim: d,
@@ -37,22 +38,20 @@ impl CameraHead {
             qk_norm: false,
         };
         let trunk = (0..cfg.camera_head.trunk_depth)
-            .map(|i| Block::new(vb.pp(format!("trunk.{i}")), spec))
+            .map(|i| Block::new(vb.pp(format!("trunk.{i}")), spec, backend))
             .collect::<Result<Vec<_>>>()?;
         Ok(Self {
-            token_norm: LayerNorm::new(vb.pp("token_norm"), d, 1e-5)?,
+            token_norm: LayerNorm::new(vb.pp("token_norm"), d, 1e-5, backend)?,
             trunk,
-            trunk_norm: LayerNorm::new(vb.pp("trunk_norm"), d, 1e-5)?,
+            trunk_norm: LayerNorm::new(vb.pp("trunk_norm"), d, 1e-5, backend)?,
             adaln_norm: LayerNorm::no_affine(1e-6),
-            embed_pose: CastLinear::new(linear(vb.pp("embed_pose"), 9, d, true)?),
+            embed_pose: CastLinear::new(linear(vb.pp("embed_pose"), 9, d, true)?, backend),
             // Index 0 of upstream's Sequential is the parameter-free SiLU.
-            pose_ln_modulation: CastLinear::new(linear(
-                vb.pp("poseLN_modulation.1"),
-                d,
-                3 * d,
-                true,
-            )?),
-            pose_branch: Mlp::new(vb.pp("pose_branch"), d, d / 2, 9)?,
+            pose_ln_modulation: CastLinear::new(
+                linear(vb.pp("poseLN_modulation.1"), d, 3 * d, true)?,
+                backend,
+            ),
+            pose_branch: Mlp::new(vb.pp("pose_branch"), d, d / 2, 9, backend)?,
             empty_pose_tokens: vb.get((1, 1, 9), "empty_pose_tokens")?,
             iterations: cfg.camera_head.iterations,
         })

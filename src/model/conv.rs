@@ -1,649 +1,59 @@
-//! 3x3 "same" convolutions for the DPT heads, without im2col.
-//!
-//! candle 0.11's CPU conv2d builds im2col tiles with scalar loops and scattered stores, which
-//! made the DPT heads ~6x slower than PyTorch. Here the input is zero-padded once; on a
-//! "wide" output grid of H x (W+2) (two throw-away columns per row), the window of every
-//! kernel tap is then one contiguous run of each padded channel plane, so each of the 9 taps is
-//! a single GEMM `[Cout, Cin] x [Cin, H*(W+2)]` accumulated in place. Same maths, full GEMM
-//! speed, and only the padded copy as extra memory. On AVX-512 CPUs the inference pass runs
-//! the same wide-grid layout through the register-blocked microkernel of `conv_kernel.rs`
-//! instead of gemm (output channels a multiple of 8: every DPT layer).
-//!
-//! The backward pass uses the same trick: the input gradient is this convolution of the output
-//! gradient with the flipped, transposed kernel, and the kernel gradient is, per tap, one GEMM
-//! `[Cout, H*(W+2)] x [H*(W+2), Cin]` of the output gradient (zero in the spare columns) with
-//! the shifted padded input. candle's own conv2d backward (conv_transpose2d and a
-//! whole-image-kernel conv) ran on scalar dot products and took about half of a training step.
-//! Non-CPU devices and other dtypes use candle's conv2d.
+//! The DPT heads' 3x3 convolution module and per-channel bias, dispatched on the model's
+//! [`Backend`]: the CPU kernels of [`crate::kernels`] (inference, or the ones with a backward
+//! pass for training) or candle's conv2d and `broadcast_add`.
 
-use super::conv_kernel;
-use super::kernels::{self, chunks_for_each, f32_contiguous, for_each_index};
-use candle_core::{CpuStorage, CustomOp2, DType, Layout, Module, Result, Shape, Tensor};
+use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
-use std::cell::RefCell;
 
-/// The forward pass's input layout for stride `st` (1 or 2): `st * st` phase planes per
-/// channel, `Q_ab[r][c] = x[st r + a - 1][st c + b - 1]` (zero outside the image). Output
-/// (oy, ox) sits at wide position `j = oy * qw + ox`, and its tap (ky, kx) reads phase
-/// `(ky % st, kx % st)` at `j + (ky / st) * qw + kx / st`: every tap is one GEMM with unit
-/// column stride. For stride 1 this is the single zero-padded plane of `(h+2) x (w+2)` (plus
-/// two spare elements) that the backward pass uses too.
-struct PhaseGrid {
-    st: usize,
-    ho: usize,
-    wo: usize,
-    qh: usize,
-    qw: usize,
-    /// Elements per phase plane (two spare ones keep the last tap's run in bounds).
-    plane: usize,
-}
+use crate::kernels::{self, Backend};
 
-impl PhaseGrid {
-    fn new(h: usize, w: usize, st: usize) -> Self {
-        let (ho, wo) = ((h - 1) / st + 1, (w - 1) / st + 1);
-        let (qh, qw) = (ho + 2 / st, wo + 2 / st);
-        Self {
-            st,
-            ho,
-            wo,
-            qh,
-            qw,
-            plane: qh * qw + 2,
-        }
-    }
-
-    fn wide(&self) -> usize {
-        self.ho * self.qw
-    }
-
-    /// The runs of real outputs among wide columns `[j0, j0 + cols)`: `(start, len)` pairs
-    /// that skip the spare columns at the end of each grid row.
-    fn valid_runs(&self, j0: usize, cols: usize) -> impl Iterator<Item = (usize, usize)> + '_ {
-        let end = j0 + cols;
-        let first_row = j0 / self.qw;
-        (first_row..end.div_ceil(self.qw)).filter_map(move |oy| {
-            let start = j0.max(oy * self.qw);
-            let stop = end.min(oy * self.qw + self.wo);
-            (start < stop).then(|| (start, stop - start))
-        })
-    }
-
-    /// Offset of tap t's run inside the `[phase][Cin][plane]` buffer of `cin` channels.
-    fn tap_offset(&self, t: usize, cin: usize) -> usize {
-        let (ky, kx, st) = (t / 3, t % 3, self.st);
-        ((ky % st) * st + kx % st) * cin * self.plane + (ky / st) * self.qw + kx / st
-    }
-
-    /// Fills the first `st * st * cin * plane` elements of `dst` from one image `[cin, h, w]`,
-    /// padding included: every element is written, so `dst` may hold anything before (a
-    /// reused scratch buffer).
-    fn fill(&self, img: &[f32], cin: usize, h: usize, w: usize, dst: &mut [f32]) {
-        let st = self.st;
-        let planes = &mut dst[..st * st * cin * self.plane];
-        chunks_for_each(planes, self.plane, planes.len(), |i, q| {
-            let (phase, ci) = (i / cin, i % cin);
-            let (a, bb) = (phase / st, phase % st);
-            let (rows, spare) = q.split_at_mut(self.qh * self.qw);
-            spare.fill(0.0);
-            for (r, row) in rows.chunks_mut(self.qw).enumerate() {
-                let Some(y) = (st * r + a).checked_sub(1).filter(|&y| y < h) else {
-                    row.fill(0.0);
-                    continue;
-                };
-                let src = &img[(ci * h + y) * w..(ci * h + y + 1) * w];
-                if st == 1 {
-                    row[0] = 0.0;
-                    row[1..1 + w].copy_from_slice(src);
-                    row[1 + w..].fill(0.0);
-                    continue;
-                }
-                for (c, v) in row.iter_mut().enumerate() {
-                    *v = match (st * c + bb).checked_sub(1).filter(|&xx| xx < w) {
-                        Some(xx) => src[xx],
-                        None => 0.0,
-                    };
-                }
-            }
-        });
-    }
-}
-
-/// `[Cout][Cin][3x3]` kernel -> `[9][Cout][Cin]` per-tap matrices (`to_taps`), or back.
-fn reorder_taps(src: &[f32], cout: usize, cin: usize, to_taps: bool) -> Vec<f32> {
-    let mut dst = vec![0f32; 9 * cout * cin];
-    for co in 0..cout {
-        for ci in 0..cin {
-            for t in 0..9 {
-                let (kernel, tap) = ((co * cin + ci) * 9 + t, (t * cout + co) * cin + ci);
-                if to_taps {
-                    dst[tap] = src[kernel];
-                } else {
-                    dst[kernel] = src[tap];
-                }
-            }
-        }
-    }
-    dst
-}
-
-/// `[Cout, Cin, 3, 3]` -> `[Cin, Cout, 3, 3]` with the taps reversed: the kernel whose "same"
-/// convolution of the output gradient is the input gradient.
-fn flipped_transposed(w: &Tensor) -> Result<Tensor> {
-    let (cout, cin, _, _) = w.dims4()?;
-    let rev: Vec<u32> = (0..9u32).rev().collect();
-    let rev = Tensor::new(rev.as_slice(), w.device())?;
-    w.detach()
-        .transpose(0, 1)?
-        .contiguous()?
-        .reshape((cin, cout, 9))?
-        .index_select(&rev, 2)?
-        .reshape((cin, cout, 3, 3))
-}
-
-/// The kernel gradient: inputs x `[N, Cin, H, W]` and the output gradient `[N, Cout, H, W]`.
-struct Conv3x3KernelGrad;
-
-impl CustomOp2 for Conv3x3KernelGrad {
-    fn name(&self) -> &'static str {
-        "conv3x3-same-kernel-grad"
-    }
-
-    fn cpu_fwd(
-        &self,
-        xs: &CpuStorage,
-        xl: &Layout,
-        gs: &CpuStorage,
-        gl: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let x = f32_contiguous(xs, xl, "conv3x3: input")?;
-        let g = f32_contiguous(gs, gl, "conv3x3: output gradient")?;
-        let (n, cin, h, wd) = xl.shape().dims4()?;
-        let (gn, cout, gh, gw) = gl.shape().dims4()?;
-        if (gn, gh, gw) != (n, h, wd) {
-            candle_core::bail!(
-                "conv3x3 backward: gradient {:?} does not fit input {:?}",
-                gl.shape(),
-                xl.shape()
-            );
-        }
-        let grid = PhaseGrid::new(h, wd, 1);
-        let (pw, plane, wide) = (grid.qw, grid.plane, grid.wide());
-        let mut padded = vec![0f32; cin * plane];
-        // The output gradient on the wide grid; the spare columns stay zero so the
-        // throw-away outputs of the forward pass contribute nothing.
-        let mut gwide = vec![0f32; cout * wide];
-        let mut taps = vec![0f32; 9 * cout * cin]; // [9][Cout][Cin]
-        let par = gemm::Parallelism::Rayon(kernels::num_threads());
-        for b in 0..n {
-            grid.fill(
-                &x[b * cin * h * wd..(b + 1) * cin * h * wd],
-                cin,
-                h,
-                wd,
-                &mut padded,
-            );
-            let gb = &g[b * cout * h * wd..(b + 1) * cout * h * wd];
-            for (plane_g, plane_w) in gb.chunks_exact(h * wd).zip(gwide.chunks_exact_mut(wide)) {
-                for (j, len) in grid.valid_runs(0, wide) {
-                    let (y, xx) = (j / pw, j % pw);
-                    plane_w[j..j + len].copy_from_slice(&plane_g[y * wd + xx..][..len]);
-                }
-            }
-            for t in 0..9 {
-                let offset = (t / 3) * pw + t % 3;
-                // SAFETY: dst is the [Cout, Cin] block of tap t inside `taps`; lhs is gwide,
-                // cout x wide row-major; rhs element (j, ci) is padded[ci * plane + offset + j]
-                // with offset + j < (h+2) * pw + 2 = plane. All are live Vecs of these sizes.
-                unsafe {
-                    gemm::gemm(
-                        cout,
-                        cin,
-                        wide,
-                        taps.as_mut_ptr().add(t * cout * cin),
-                        1,
-                        cin as isize,
-                        b > 0,
-                        gwide.as_ptr(),
-                        1,
-                        wide as isize,
-                        padded.as_ptr().add(offset),
-                        plane as isize,
-                        1,
-                        1.0,
-                        1.0,
-                        false,
-                        false,
-                        false,
-                        par,
-                    );
-                }
-            }
-        }
-        let out = reorder_taps(&taps, cout, cin, false);
-        Ok((CpuStorage::F32(out), Shape::from((cout, cin, 3, 3))))
-    }
-}
-/// Floats of one column tile's working set (accumulator plus the three kernel rows' input
-/// runs), 1 MiB: 1 MiB and 4 MiB tiles timed the same within noise.
-const TILE_FLOATS: usize = 1 << 18;
-
-thread_local! {
-    /// The padded input planes, kept by the calling thread between convolutions: a fresh
-    /// buffer for every convolution spent more time in page faults than the fill itself.
-    static PADDED: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
-    /// One column tile's outputs, per worker thread.
-    static TILE: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
-}
-
-/// Largest scratch buffer a thread keeps (32 MiB: the padded input of the DPT layers up to
-/// 148 x 148, which most of its convolutions run at). The few larger ones (296 x 296 and
-/// 518 x 518) are allocated per call: keeping a 140 MB buffer raised the 2-frame VGGT-1B
-/// peak RSS from 6100 to 6299 MiB, past the 6.5 GB goal.
-const RETAIN_MAX_FLOATS: usize = 8 << 20;
-
-/// `f` on `len` floats of the thread's `key` buffer (grown as needed, contents arbitrary), or
-/// on a fresh buffer if this thread is already using it (a nested call).
-fn with_scratch<R>(
-    key: &'static std::thread::LocalKey<RefCell<Vec<f32>>>,
-    len: usize,
-    f: impl FnOnce(&mut [f32]) -> R,
-) -> R {
-    if len > RETAIN_MAX_FLOATS {
-        return f(&mut huge_vec(len));
-    }
-    key.with(|cell| match cell.try_borrow_mut() {
-        Ok(mut buf) => {
-            if buf.len() < len {
-                // Free the old buffer before the larger one is allocated.
-                *buf = Vec::new();
-                *buf = huge_vec(len);
-            }
-            f(&mut buf[..len])
-        }
-        Err(_) => f(&mut vec![0f32; len]),
-    })
-}
-
-/// `len` zeros in memory the kernel is asked to back with transparent huge pages (where THP is
-/// in `madvise` mode): the microkernel reads 64 channel planes at once, one 4 KiB page each,
-/// more than the L1 TLB holds.
-fn huge_vec(len: usize) -> Vec<f32> {
-    let mut v: Vec<f32> = Vec::with_capacity(len);
-    #[cfg(target_os = "linux")]
-    {
-        const HUGE: usize = 2 << 20;
-        let start = v.as_ptr() as usize;
-        let (lo, hi) = (start.div_ceil(HUGE) * HUGE, (start + len * 4) / HUGE * HUGE);
-        if hi > lo {
-            // SAFETY: [lo, hi) lies inside the Vec's allocation; MADV_HUGEPAGE only changes
-            // how the kernel backs it. A failure (THP off) leaves ordinary pages.
-            unsafe {
-                libc::madvise(lo as *mut libc::c_void, hi - lo, libc::MADV_HUGEPAGE);
-            }
-        }
-    }
-    v.resize(len, 0.0);
-    v
-}
-
-/// The output buffer, shared by the tiles, which write disjoint elements of it.
-#[derive(Clone, Copy)]
-struct OutPtr(*mut f32);
-// SAFETY: the pointer is only written through at elements that exactly one tile owns (see the
-// forward pass), while the Vec it points into outlives the parallel loop.
-unsafe impl Send for OutPtr {}
-unsafe impl Sync for OutPtr {}
-
-impl OutPtr {
-    /// The address of element `i` (a method, so closures capture the Sync wrapper rather
-    /// than its raw-pointer field).
-    ///
-    /// # Safety
-    /// `i` must lie inside the buffer.
-    unsafe fn at(self, i: usize) -> *mut f32 {
-        self.0.add(i)
-    }
-}
-
-/// The shifted-GEMM path (CPUs without AVX-512, or `cout` not a multiple of 8): 9 gemm
-/// calls, one per tap, accumulate one tile's `cout x cols` outputs into `dst` (row stride
-/// `ld`).
-#[allow(clippy::too_many_arguments)]
-fn gemm_tile(
-    padded: &[f32],
-    taps: &[f32],
-    offsets: &[usize; 9],
-    plane: usize,
-    cin: usize,
-    cout: usize,
-    j0: usize,
-    cols: usize,
-    dst: &mut [f32],
-    ld: usize,
-) {
-    assert!(taps.len() == 9 * cout * cin && dst.len() >= (cout.max(1) - 1) * ld + cols);
-    assert!(
-        cin == 0 || (cin - 1) * plane + offsets.iter().max().unwrap() + j0 + cols <= padded.len()
-    );
-    for (t, &offset) in offsets.iter().enumerate() {
-        // SAFETY: dst is cout x cols (row stride ld, checked above); lhs is the tap's
-        // cout x cin block of `taps`; rhs reads, for channel ci, elements
-        // offset + j0 + ci * plane + c for c < cols, inside `padded` (checked above).
-        unsafe {
-            gemm::gemm(
-                cout,
-                cols,
-                cin,
-                dst.as_mut_ptr(),
-                1,
-                ld as isize,
-                t > 0,
-                taps.as_ptr().add(t * cout * cin),
-                1,
-                cin as isize,
-                padded.as_ptr().add(offset + j0),
-                1,
-                plane as isize,
-                1.0,
-                1.0,
-                false,
-                false,
-                false,
-                gemm::Parallelism::None,
-            );
-        }
-    }
-}
-
-/// Columns per tile of the microkernel path for a wide grid of `wide` columns whose taps reach
-/// `reach` columns past a tile. Its outputs live in registers, so the budget is the input run
-/// of one channel block, `CI_BLOCK x (tile + reach)` floats, in a quarter of L2 (a half and
-/// an eighth timed the same or slower). Tiles come in a multiple of the thread count, so no
-/// thread waits for a last odd tile.
-fn direct_tile(wide: usize, reach: usize) -> usize {
-    use conv_kernel::{CI_BLOCK, COLS};
-    let max = (TILE_FLOATS / 4 / CI_BLOCK).saturating_sub(reach).max(COLS);
-    let threads = kernels::num_threads();
-    let tiles = wide.div_ceil(max).div_ceil(threads) * threads;
-    wide.div_ceil(tiles).div_ceil(COLS) * COLS
-}
-
-struct Conv3x3Same {
-    stride: usize,
-    /// Inference only (the backward pass knows neither): a per-channel bias and an output
-    /// ReLU applied as the outputs are stored.
-    bias: Option<Vec<f32>>,
-    relu: bool,
-}
-
-impl Conv3x3Same {
-    fn plain(stride: usize) -> Self {
-        Self {
-            stride,
-            bias: None,
-            relu: false,
-        }
-    }
-}
-
-impl CustomOp2 for Conv3x3Same {
-    fn name(&self) -> &'static str {
-        "conv3x3-same-shifted-gemm"
-    }
-
-    fn cpu_fwd(
-        &self,
-        xs: &CpuStorage,
-        xl: &Layout,
-        ws: &CpuStorage,
-        wl: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let x = f32_contiguous(xs, xl, "conv3x3: input")?;
-        let w = f32_contiguous(ws, wl, "conv3x3: kernel")?;
-        let (n, cin, h, wd) = xl.shape().dims4()?;
-        let (cout, cin_w, kh, kw) = wl.shape().dims4()?;
-        if cin_w != cin || kh != 3 || kw != 3 {
-            candle_core::bail!(
-                "conv3x3: weight {:?} does not fit input {:?}",
-                wl.shape(),
-                xl.shape()
-            );
-        }
-        if let Some(b) = &self.bias {
-            if b.len() != cout {
-                candle_core::bail!("conv3x3: {} bias values for {cout} channels", b.len());
-            }
-        }
-        let st = self.stride;
-        if st == 0 || st > 2 {
-            candle_core::bail!("conv3x3: stride {st} is not 1 or 2");
-        }
-        let grid = PhaseGrid::new(h, wd, st);
-        let (ho, wo, qw, wide) = (grid.ho, grid.wo, grid.qw, grid.wide());
-        let direct = conv_kernel::available(cout);
-        // The wide grid in column tiles: a tile's outputs and the input runs its taps read
-        // stay in L2 across the 9 taps (one GEMM over the whole grid re-streamed both from
-        // memory 9 times: 66-130 GFLOP/s on the DPT heads' full-resolution layers), and the
-        // tiles give the threads independent work. The microkernel keeps its outputs in
-        // registers, so its tiles budget for the input run alone: the tile's columns plus the
-        // taps' reach (two grid rows at stride 1), for every input channel.
-        let tile = if direct {
-            direct_tile(wide, grid.tap_offset(8, 1) % grid.plane)
-        } else {
-            (TILE_FLOATS / (3 * cin + cout)).clamp(256, 8192).min(wide)
-        };
-        let tiles = wide.div_ceil(tile);
-        // Weights per tap, [9][Cout][Cin], for gemm; or in the microkernel's order.
-        let taps = if direct {
-            conv_kernel::pack_weights(w, cout, cin)
-        } else {
-            reorder_taps(w, cout, cin, true)
-        };
-        // Not zeroed: the tiles below write every output element (they partition the wide
-        // grid, and its valid runs cover each output row), and a calloc of reused heap memory
-        // is a memset on one thread while the others wait (90 MB for a 296 x 296 layer).
-        let out_len = n * cout * ho * wo;
-        let mut out: Vec<f32> = Vec::with_capacity(out_len);
-        let offsets: [usize; 9] = std::array::from_fn(|t| grid.tap_offset(t, cin));
-        // The microkernel's last column block may read up to COLS - 1 floats past the grid.
-        let padded_len = st * st * cin * grid.plane + conv_kernel::COLS;
-        with_scratch(&PADDED, padded_len, |padded| {
-            for b in 0..n {
-                grid.fill(
-                    &x[b * cin * h * wd..(b + 1) * cin * h * wd],
-                    cin,
-                    h,
-                    wd,
-                    padded,
-                );
-                let padded = &*padded;
-                // SAFETY: image b's [cout, ho, wo] block lies inside out's capacity.
-                let image_out = OutPtr(unsafe { out.as_mut_ptr().add(b * cout * ho * wo) });
-                for_each_index(tiles, 9 * cout * cin * wide, |ti| {
-                    let j0 = ti * tile;
-                    let cols = tile.min(wide - j0);
-                    with_scratch(&TILE, cout * tile, |dst| {
-                        if direct {
-                            let input = conv_kernel::TapInput {
-                                x: padded,
-                                offsets,
-                                plane: grid.plane,
-                                cin,
-                            };
-                            let bias = self.bias.as_deref();
-                            conv_kernel::conv_tile(
-                                &input, &taps, bias, self.relu, cout, j0, cols, dst, tile,
-                            );
-                        } else {
-                            gemm_tile(
-                                padded, &taps, &offsets, grid.plane, cin, cout, j0, cols, dst, tile,
-                            );
-                        }
-                        // The gemm path adds the bias and applies the ReLU as it copies out.
-                        let post = !direct && (self.bias.is_some() || self.relu);
-                        let (bias, relu) = (self.bias.as_deref(), self.relu);
-                        for (co, src) in dst.chunks(tile).enumerate() {
-                            let shift = bias.filter(|_| post).map_or(0.0, |b| b[co]);
-                            for (j, len) in grid.valid_runs(j0, cols) {
-                                let (oy, ox) = (j / qw, j % qw);
-                                let run = &src[j - j0..][..len];
-                                // SAFETY: (co, oy, ox..ox+len) lies inside this image's
-                                // [cout, ho, wo] block of `out` (valid_runs keeps ox + len
-                                // <= wo and oy < ho), and the tiles partition the wide
-                                // grid, so no two tiles write the same element.
-                                let row = unsafe {
-                                    std::slice::from_raw_parts_mut(
-                                        image_out.at((co * ho + oy) * wo + ox),
-                                        len,
-                                    )
-                                };
-                                row.copy_from_slice(run);
-                                if post {
-                                    for v in row.iter_mut() {
-                                        *v += shift;
-                                        if relu {
-                                            *v = v.max(0.0);
-                                        }
-                                    }
-                                }
-                            }
-                        }
-                    });
-                });
-            }
-        });
-        // SAFETY: the loop above wrote all out_len elements (see the allocation).
-        unsafe { out.set_len(out_len) };
-        Ok((CpuStorage::F32(out), Shape::from((n, cout, ho, wo))))
-    }
-
-    fn bwd(
-        &self,
-        x: &Tensor,
-        w: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        if self.stride != 1 {
-            candle_core::bail!("conv3x3: the backward pass is for stride 1 only");
-        }
-        let grad = grad.contiguous()?;
-        let grad_x = grad.apply_op2_no_bwd(&flipped_transposed(w)?, &Conv3x3Same::plain(1))?;
-        let grad_w = x
-            .detach()
-            .contiguous()?
-            .apply_op2_no_bwd(&grad, &Conv3x3KernelGrad)?;
-        Ok((Some(grad_x), Some(grad_w)))
-    }
-}
-
-/// `x + b` for `x` [N, C, H, W] and a per-channel bias `b` [C].
-struct ChannelBias;
-
-impl CustomOp2 for ChannelBias {
-    fn name(&self) -> &'static str {
-        "channel-bias-add"
-    }
-
-    fn cpu_fwd(
-        &self,
-        xs: &CpuStorage,
-        xl: &Layout,
-        bs: &CpuStorage,
-        bl: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let x = f32_contiguous(xs, xl, "channel bias: input")?;
-        let b = f32_contiguous(bs, bl, "channel bias: bias")?;
-        let (_, c, h, w) = xl.shape().dims4()?;
-        if b.len() != c {
-            candle_core::bail!(
-                "channel bias of {} values for input {:?}",
-                b.len(),
-                xl.shape()
-            );
-        }
-        let mut out = x.to_vec();
-        for (i, plane) in out.chunks_mut((h * w).max(1)).enumerate() {
-            let v = b[i % c];
-            plane.iter_mut().for_each(|p| *p += v);
-        }
-        Ok((CpuStorage::F32(out), xl.shape().clone()))
-    }
-
-    fn bwd(
-        &self,
-        _x: &Tensor,
-        _b: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let grad = grad.contiguous()?;
-        let grad_b = grad.apply_op1_no_bwd(&ChannelSum)?;
-        Ok((Some(grad), Some(grad_b)))
-    }
-}
-
-/// Per-channel sums of [N, C, H, W] -> [C] (the bias gradient), one contiguous pass.
-struct ChannelSum;
-
-impl candle_core::CustomOp1 for ChannelSum {
-    fn name(&self) -> &'static str {
-        "channel-sum"
-    }
-
-    fn cpu_fwd(&self, gs: &CpuStorage, gl: &Layout) -> Result<(CpuStorage, Shape)> {
-        let g = f32_contiguous(gs, gl, "channel bias: gradient")?;
-        let (_, c, h, w) = gl.shape().dims4()?;
-        let mut sums = vec![0f64; c];
-        for (i, plane) in g.chunks((h * w).max(1)).enumerate() {
-            sums[i % c] += plane.iter().map(|&v| v as f64).sum::<f64>();
-        }
-        let sums = sums.into_iter().map(|v| v as f32).collect();
-        Ok((CpuStorage::F32(sums), Shape::from(c)))
-    }
-}
-
-/// `x + b` with a per-channel bias `b` [C] over `x` [N, C, H, W]. On the CPU in f32 its
-/// backward sums the gradient per channel plane in one pass: candle's `broadcast_add`
-/// backward reduces over N, H and W with a strided loop, about a fifth of a training step in
-/// the DPT heads. Elsewhere it is `broadcast_add`.
-pub fn add_channel_bias(x: &Tensor, b: &Tensor) -> Result<Tensor> {
+/// `x + b` with a per-channel bias `b` [C] over `x` [N, C, H, W]: the CPU kernel (whose
+/// backward sums the gradient per channel plane in one pass) where the backend and the dtypes
+/// allow it, `broadcast_add` elsewhere.
+pub fn add_channel_bias(x: &Tensor, b: &Tensor, backend: Backend) -> Result<Tensor> {
     let c = b.dim(0)?;
-    if !(kernels::host_kernels(x.device()) && x.dtype() == DType::F32 && b.dtype() == DType::F32)
+    if !(backend.cpu_kernels() && x.dtype() == DType::F32 && b.dtype() == DType::F32)
         || x.rank() != 4
     {
         return x.broadcast_add(&b.reshape((1, c, 1, 1))?);
     }
-    let x = x.contiguous()?;
-    let b = b.contiguous()?;
-    if x.track_op() || b.track_op() {
-        x.apply_op2(&b, ChannelBias)
-    } else {
-        x.apply_op2_no_bwd(&b, &ChannelBias)
-    }
+    debug_assert!(
+        backend.is_differentiable() || !(x.track_op() || b.track_op()),
+        "an inference backend got a channel bias that needs a gradient"
+    );
+    kernels::channel_bias(x, b, backend.is_differentiable())
 }
 
-/// Conv2d(k=3, stride 1, padding 1) with the shifted-GEMM fast path on the CPU (inference and
+/// Conv2d(k=3, stride 1, padding 1) with the CPU kernels' fast paths (inference and
 /// training).
 #[derive(Clone, Debug)]
 pub struct Conv3x3 {
     weight: Tensor,
     bias: Option<Tensor>,
+    /// The bias on the host, for the inference kernel (which adds it as it stores).
+    bias_host: Option<Vec<f32>>,
     fallback: Conv2d,
+    backend: Backend,
 }
 
 impl Conv3x3 {
-    pub fn new(vb: VarBuilder, cin: usize, cout: usize, bias: bool) -> Result<Self> {
+    pub fn new(
+        vb: VarBuilder,
+        cin: usize,
+        cout: usize,
+        bias: bool,
+        backend: Backend,
+    ) -> Result<Self> {
         let weight = vb.get((cout, cin, 3, 3), "weight")?;
         let bias = if bias {
             Some(vb.get(cout, "bias")?)
         } else {
             None
         };
-        Ok(Self::from_tensors(weight, bias))
+        Self::from_tensors(weight, bias, backend)
     }
 
-    pub fn from_tensors(weight: Tensor, bias: Option<Tensor>) -> Self {
+    pub fn from_tensors(weight: Tensor, bias: Option<Tensor>, backend: Backend) -> Result<Self> {
         let fallback = Conv2d::new(
             weight.clone(),
             bias.clone(),
@@ -652,80 +62,76 @@ impl Conv3x3 {
                 ..Default::default()
             },
         );
-        Self {
+        let bias_host = match (&bias, backend) {
+            (Some(b), Backend::Host(_)) => Some(b.to_dtype(DType::F32)?.to_vec1::<f32>()?),
+            _ => None,
+        };
+        Ok(Self {
             weight,
             bias,
+            bias_host,
             fallback,
-        }
+            backend,
+        })
     }
 
     pub fn weight(&self) -> &Tensor {
         &self.weight
     }
 
-    fn use_fast_path(&self, x: &Tensor) -> bool {
-        kernels::host_kernels(x.device())
-            && x.dtype() == DType::F32
-            && self.weight.dtype() == DType::F32
-    }
-}
-
-impl Conv3x3 {
-    /// The inference op: bias (and optionally the ReLU that follows) folded into the store.
-    fn inference_op(&self, stride: usize, relu: bool) -> Result<Conv3x3Same> {
-        let bias = match &self.bias {
-            Some(b) => Some(b.to_dtype(DType::F32)?.to_vec1::<f32>()?),
-            None => None,
-        };
-        Ok(Conv3x3Same { stride, bias, relu })
+    /// Whether the CPU kernels take `x` (f32 input and weights on a backend that has them).
+    fn cpu_kernels(&self, x: &Tensor) -> bool {
+        self.backend.cpu_kernels() && x.dtype() == DType::F32 && self.weight.dtype() == DType::F32
     }
 
-    fn is_inference(&self, x: &Tensor) -> bool {
-        self.use_fast_path(x)
-            && !x.track_op()
-            && !self.weight.track_op()
-            && !self.bias.as_ref().is_some_and(|b| b.track_op())
+    /// Whether the inference kernel takes `x`.
+    fn inference_kernel(&self, x: &Tensor) -> bool {
+        let inference = self.cpu_kernels(x) && !self.backend.is_differentiable();
+        debug_assert!(
+            !inference || !(x.track_op() || self.weight.track_op()),
+            "an inference backend got a convolution that needs a gradient"
+        );
+        inference
     }
 
-    /// The same kernel at stride 2 (padding 1): inference only on the fast path (candle's
-    /// conv2d elsewhere), e.g. the DPT's downsampling layer.
+    /// The inference kernel: bias (and optionally the ReLU that follows) folded into the store.
+    fn run_inference(&self, x: &Tensor, stride: usize, relu: bool) -> Result<Tensor> {
+        kernels::conv3x3(x, &self.weight, stride, self.bias_host.as_deref(), relu)
+    }
+
+    /// The same convolution at stride 2 (padding 1), e.g. the DPT's downsampling layer: the
+    /// inference kernel, or candle's conv2d.
     pub fn forward_stride2(&self, x: &Tensor) -> Result<Tensor> {
-        if !self.is_inference(x) {
-            let y = x.conv2d(&self.weight, 1, 2, 1, 1)?;
-            return match &self.bias {
-                Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?),
-                None => Ok(y),
-            };
+        if self.inference_kernel(x) {
+            return self.run_inference(x, 2, false);
         }
-        x.contiguous()?
-            .apply_op2_no_bwd(&self.weight.contiguous()?, &self.inference_op(2, false)?)
+        let y = x.conv2d(&self.weight, 1, 2, 1, 1)?;
+        match &self.bias {
+            Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?),
+            None => Ok(y),
+        }
     }
 
     /// `relu(conv(x))`, with the ReLU applied as the outputs are stored in inference.
     pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
-        if !self.is_inference(x) {
-            return self.forward(x)?.relu();
+        if self.inference_kernel(x) {
+            return self.run_inference(x, 1, true);
         }
-        x.contiguous()?
-            .apply_op2_no_bwd(&self.weight.contiguous()?, &self.inference_op(1, true)?)
+        self.forward(x)?.relu()
     }
 }
 
 impl Module for Conv3x3 {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if !self.use_fast_path(x) {
+        if !self.cpu_kernels(x) {
             return self.fallback.forward(x);
         }
-        if self.is_inference(x) {
-            return x
-                .contiguous()?
-                .apply_op2_no_bwd(&self.weight.contiguous()?, &self.inference_op(1, false)?);
+        if self.inference_kernel(x) {
+            return self.run_inference(x, 1, false);
         }
-        let x = x.contiguous()?;
-        let w = self.weight.contiguous()?;
-        let y = x.apply_op2(&w, Conv3x3Same::plain(1))?;
+        let y = kernels::conv3x3_differentiable(x, &self.weight)?;
         match &self.bias {
-            Some(b) => add_channel_bias(&y, b),
+            Some(b) => add_channel_bias(&y, b, self.backend),
             None => Ok(y),
         }
     }
@@ -736,177 +142,51 @@ mod tests {
     use super::*;
     use candle_core::Device;
 
-    /// Random input `[n, cin, h, w]`, kernel and bias, and the conv that holds the two.
-    fn random_conv(
-        n: usize,
-        cin: usize,
-        cout: usize,
-        h: usize,
-        w: usize,
-    ) -> (Tensor, Tensor, Tensor, Conv3x3) {
+    fn backends() -> [Backend; 3] {
+        [
+            Backend::select(&Device::Cpu, false),
+            Backend::Differentiable { host_kernels: true },
+            Backend::Portable,
+        ]
+    }
+
+    /// Every backend's forward, stride-2 and fused-ReLU paths give candle's conv2d.
+    #[test]
+    fn every_backend_matches_candle_conv2d() {
         let dev = Device::Cpu;
-        let x = Tensor::randn(0f32, 1.0, (n, cin, h, w), &dev).unwrap();
-        let k = Tensor::randn(0f32, 1.0, (cout, cin, 3, 3), &dev).unwrap();
-        let b = Tensor::randn(0f32, 1.0, cout, &dev).unwrap();
-        let conv = Conv3x3::from_tensors(k.clone(), Some(b.clone()));
-        (x, k, b, conv)
-    }
-
-    #[test]
-    fn matches_candle_conv2d() {
-        // Output channels that are a multiple of 8 take the AVX-512 microkernel (where the CPU
-        // has it), the others the gemm path. The shapes run one after another on this thread,
-        // smaller after larger, so the reused padding buffer holds stale values each time.
-        for (n, cin, cout, h, w) in [
-            (2, 3, 5, 7, 9),
-            (1, 8, 4, 1, 1),
-            (1, 4, 6, 5, 1),
-            (3, 16, 16, 12, 10),
-            // Several column tiles, the last one partial.
-            (1, 40, 8, 37, 61),
-            // Three blocks of input channels, the last one partial.
-            (1, 130, 16, 20, 30),
-            (1, 2, 8, 3, 4),
-        ] {
-            let (x, _, _, conv) = random_conv(n, cin, cout, h, w);
-            assert!(conv.use_fast_path(&x));
-            let ours = conv.forward(&x).unwrap();
-            let theirs = conv.fallback.forward(&x).unwrap();
-            let d = crate::model::max_abs_diff(&ours, &theirs);
-            // Sums of 9 * cin products of unit-variance terms, in another order than candle's.
-            let tol = 1e-4 * ((9 * cin) as f32 / 100.0).sqrt().max(1.0);
-            assert!(d < tol, "{n} {cin} {cout} {h} {w}: {d}");
-        }
-    }
-
-    /// The output starts uninitialised: every element must be written, on both paths, at
-    /// stride 1 and 2, with several column tiles and an odd last one.
-    #[test]
-    fn every_output_element_is_written() {
-        use crate::model::kernels::{all_finite, poison_heap};
-        for (n, cin, cout, h, w) in [(2, 5, 6, 9, 11), (1, 40, 8, 37, 61), (2, 16, 16, 13, 7)] {
-            let (x, _, _, conv) = random_conv(n, cin, cout, h, w);
-            poison_heap(n * cout * h * w);
-            assert!(
-                all_finite(&conv.forward(&x).unwrap()),
-                "{n} {cin} {cout} {h} {w}"
-            );
-            let (ho, wo) = (h.div_ceil(2), w.div_ceil(2));
-            poison_heap(n * cout * ho * wo);
-            let y = conv.forward_stride2(&x).unwrap();
-            assert_eq!(y.dims4().unwrap(), (n, cout, ho, wo));
-            assert!(all_finite(&y), "stride 2: {n} {cin} {cout} {h} {w}");
-        }
-    }
-
-    #[test]
-    fn fused_relu_matches_conv_then_relu() {
-        for (cin, cout) in [(12, 16), (7, 5)] {
-            let (x, _, _, conv) = random_conv(2, cin, cout, 9, 13);
-            let ours = conv.forward_relu(&x).unwrap();
-            let theirs = conv.fallback.forward(&x).unwrap().relu().unwrap();
-            let d = crate::model::max_abs_diff(&ours, &theirs);
-            assert!(d < 1e-4, "{cin} -> {cout}: {d}");
-            assert!(
-                ours.flatten_all()
-                    .unwrap()
-                    .min(0)
-                    .unwrap()
-                    .to_scalar::<f32>()
-                    .unwrap()
-                    >= 0.0
-            );
-        }
-    }
-
-    #[test]
-    fn valid_runs_skip_the_spare_columns() {
-        // 3 x 4 outputs on a grid of rows of 6 (two spare columns each).
-        let grid = PhaseGrid::new(3, 4, 1);
-        assert_eq!(grid.qw, 6);
-        let runs: Vec<_> = grid.valid_runs(2, 12).collect();
-        assert_eq!(runs, vec![(2, 2), (6, 4), (12, 2)]);
-        assert_eq!(grid.valid_runs(4, 2).count(), 0);
-    }
-
-    #[test]
-    fn stride2_matches_candle_conv2d() {
-        // Odd and even sides (the padded row is rounded up to an even length), one pixel, and
-        // several column tiles.
-        for (n, cin, cout, h, w) in [
-            (2, 3, 5, 7, 9),
-            (1, 4, 6, 8, 6),
-            (1, 2, 3, 1, 1),
-            (1, 5, 2, 2, 7),
-            (1, 40, 8, 75, 93),
-        ] {
-            let (x, k, b, conv) = random_conv(n, cin, cout, h, w);
-            let ours = conv.forward_stride2(&x).unwrap();
-            let theirs = x
-                .conv2d(&k, 1, 2, 1, 1)
+        let x = Tensor::randn(0f32, 1.0, (2, 12, 9, 13), &dev).unwrap();
+        let k = Tensor::randn(0f32, 1.0, (16, 12, 3, 3), &dev).unwrap();
+        let b = Tensor::randn(0f32, 1.0, 16, &dev).unwrap();
+        let reference = |stride| {
+            x.conv2d(&k, 1, stride, 1, 1)
                 .unwrap()
-                .broadcast_add(&b.reshape((1, cout, 1, 1)).unwrap())
-                .unwrap();
-            assert_eq!(ours.dims(), theirs.dims(), "{n} {cin} {cout} {h} {w}");
-            let d = crate::model::max_abs_diff(&ours, &theirs);
-            assert!(d < 1e-4, "{n} {cin} {cout} {h} {w}: {d}");
-        }
-    }
-
-    #[test]
-    fn gradients_match_candle_conv2d() {
-        use candle_core::Var;
-        let dev = Device::Cpu;
-        for (n, cin, cout, h, w) in [(2, 3, 5, 7, 9), (1, 4, 6, 5, 1), (3, 8, 4, 6, 11)] {
-            let x = Var::randn(0f32, 1.0, (n, cin, h, w), &dev).unwrap();
-            let k = Var::randn(0f32, 1.0, (cout, cin, 3, 3), &dev).unwrap();
-            let b = Var::randn(0f32, 1.0, cout, &dev).unwrap();
-            // A fixed random weighting of the outputs, so every output element matters.
-            let r = Tensor::randn(0f32, 1.0, (n, cout, h, w), &dev).unwrap();
-            let conv = Conv3x3::from_tensors(k.as_tensor().clone(), Some(b.as_tensor().clone()));
-            assert!(conv.use_fast_path(&x));
-            let grads = |y: Tensor| {
-                let g = (y * &r).unwrap().sum_all().unwrap().backward().unwrap();
-                [x.as_tensor(), k.as_tensor(), b.as_tensor()]
-                    .map(|t| g.get(t).expect("gradient").clone())
-            };
-            let ours = grads(conv.forward(x.as_tensor()).unwrap());
-            let theirs = grads(conv.fallback.forward(x.as_tensor()).unwrap());
-            for (name, (a, b)) in ["input", "kernel", "bias"]
-                .iter()
-                .zip(ours.iter().zip(&theirs))
-            {
-                assert_eq!(a.dims(), b.dims(), "{name}");
-                let d = crate::model::max_abs_diff(a, b);
-                assert!(d < 1e-3, "{name} {n} {cin} {cout} {h} {w}: {d}");
-            }
-        }
-    }
-
-    #[test]
-    fn channel_bias_matches_broadcast_add_with_gradients() {
-        use candle_core::Var;
-        let dev = Device::Cpu;
-        let x = Var::randn(0f32, 1.0, (2, 5, 3, 4), &dev).unwrap();
-        let b = Var::randn(0f32, 1.0, 5, &dev).unwrap();
-        let r = Tensor::randn(0f32, 1.0, (2, 5, 3, 4), &dev).unwrap();
-        let run = |y: Tensor| {
-            let g = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
-            let gx = g.get(x.as_tensor()).unwrap().clone();
-            let gb = g.get(b.as_tensor()).unwrap().clone();
-            (y, gx, gb)
+                .broadcast_add(&b.reshape((1, 16, 1, 1)).unwrap())
+                .unwrap()
         };
-        let ours = run(add_channel_bias(x.as_tensor(), b.as_tensor()).unwrap());
-        let theirs = run(x
-            .as_tensor()
-            .broadcast_add(&b.as_tensor().reshape((1, 5, 1, 1)).unwrap())
-            .unwrap());
-        assert!(crate::model::max_abs_diff(&ours.0, &theirs.0) < 1e-6);
-        assert!(crate::model::max_abs_diff(&ours.1, &theirs.1) < 1e-6);
-        assert_eq!(ours.2.dims(), &[5]);
-        assert!(crate::model::max_abs_diff(&ours.2, &theirs.2) < 1e-4);
-        // A bias of the wrong length is an error, not a panic.
-        let bad = Tensor::zeros(4, DType::F32, &dev).unwrap();
-        assert!(add_channel_bias(x.as_tensor(), &bad).is_err());
+        for backend in backends() {
+            let conv = Conv3x3::from_tensors(k.clone(), Some(b.clone()), backend).unwrap();
+            let d = crate::model::max_abs_diff(&conv.forward(&x).unwrap(), &reference(1));
+            assert!(d < 1e-4, "{backend:?}: {d}");
+            let d = crate::model::max_abs_diff(&conv.forward_stride2(&x).unwrap(), &reference(2));
+            assert!(d < 1e-4, "{backend:?} stride 2: {d}");
+            let relu = reference(1).relu().unwrap();
+            let d = crate::model::max_abs_diff(&conv.forward_relu(&x).unwrap(), &relu);
+            assert!(d < 1e-4, "{backend:?} relu: {d}");
+        }
+    }
+
+    #[test]
+    fn channel_bias_is_broadcast_add_on_every_backend() {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 1.0, (2, 5, 3, 4), &dev).unwrap();
+        let b = Tensor::randn(0f32, 1.0, 5, &dev).unwrap();
+        let want = x.broadcast_add(&b.reshape((1, 5, 1, 1)).unwrap()).unwrap();
+        for backend in backends() {
+            let got = add_channel_bias(&x, &b, backend).unwrap();
+            assert!(
+                crate::model::max_abs_diff(&got, &want) < 1e-6,
+                "{backend:?}"
+            );
+        }
     }
 }

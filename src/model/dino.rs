@@ -11,6 +11,7 @@ use candle_nn::VarBuilder;
 use super::config::ModelConfig;
 use super::layers::{Block, BlockSpec, LayerNorm, MatmulPrecision};
 use super::resize::Resize2d;
+use crate::kernels::Backend;
 
 #[derive(Clone, Debug)]
 pub struct DinoVit {
@@ -28,7 +29,7 @@ pub struct DinoVit {
 }
 
 impl DinoVit {
-    pub fn new(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+    pub fn new(vb: VarBuilder, cfg: &ModelConfig, backend: Backend) -> Result<Self> {
         let e = cfg.embed_dim;
         let p = cfg.patch_size;
         let grid = cfg.img_size / p;
@@ -47,7 +48,7 @@ impl DinoVit {
             qk_norm: false,
         };
         let blocks = (0..cfg.patch_embed.depth)
-            .map(|i| Block::new(vb.pp(format!("blocks.{i}")), spec))
+            .map(|i| Block::new(vb.pp(format!("blocks.{i}")), spec, backend))
             .collect::<Result<Vec<_>>>()?;
         Ok(Self {
             proj_weight,
@@ -56,7 +57,7 @@ impl DinoVit {
             register_tokens: vb.get((1, cfg.num_register_tokens, e), "register_tokens")?,
             pos_embed: vb.get((1, 1 + grid * grid, e), "pos_embed")?,
             blocks,
-            norm: LayerNorm::new(vb.pp("norm"), e, 1e-6)?,
+            norm: LayerNorm::new(vb.pp("norm"), e, 1e-6, backend)?,
             patch: p,
             embed_dim: e,
             grid,

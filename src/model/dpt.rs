@@ -14,6 +14,7 @@ use super::config::ModelConfig;
 use super::conv::{add_channel_bias, Conv3x3};
 use super::layers::{CastLinear, LayerNorm};
 use super::resize::resize_bilinear;
+use crate::kernels::Backend;
 
 /// How the raw output channels become predictions.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -29,13 +30,15 @@ pub enum Activation {
 struct Conv1x1 {
     weight: Tensor, // [Cout, Cin]
     bias: Tensor,
+    backend: Backend,
 }
 
 impl Conv1x1 {
-    fn new(vb: VarBuilder, cin: usize, cout: usize) -> Result<Self> {
+    fn new(vb: VarBuilder, cin: usize, cout: usize, backend: Backend) -> Result<Self> {
         Ok(Self {
             weight: vb.get((cout, cin, 1, 1), "weight")?.reshape((cout, cin))?,
             bias: vb.get(cout, "bias")?,
+            backend,
         })
     }
 
@@ -47,7 +50,7 @@ impl Conv1x1 {
             .broadcast_left(n)?
             .matmul(&x.reshape((n, c, h * w))?)?
             .reshape((n, cout, h, w))?;
-        add_channel_bias(&y, &self.bias)
+        add_channel_bias(&y, &self.bias, self.backend)
     }
 }
 
@@ -59,15 +62,17 @@ struct PatchTransposeConv {
     bias: Tensor,
     cout: usize,
     k: usize,
+    backend: Backend,
 }
 
 impl PatchTransposeConv {
-    fn new(vb: VarBuilder, c: usize, k: usize) -> Result<Self> {
+    fn new(vb: VarBuilder, c: usize, k: usize, backend: Backend) -> Result<Self> {
         Ok(Self {
             weight: vb.get((c, c, k, k), "weight")?.reshape((c, c * k * k))?,
             bias: vb.get(c, "bias")?,
             cout: c,
             k,
+            backend,
         })
     }
 
@@ -83,7 +88,7 @@ impl PatchTransposeConv {
             .permute((0, 3, 1, 4, 2, 5))?
             .contiguous()?
             .reshape((n, self.cout, h * k, w * k))?;
-        add_channel_bias(&y, &self.bias)
+        add_channel_bias(&y, &self.bias, self.backend)
     }
 }
 
@@ -99,17 +104,15 @@ struct DownConv {
 }
 
 impl DownConv {
-    fn new(vb: VarBuilder, c: usize) -> Result<Self> {
-        let conv = Conv3x3::new(vb, c, c, true)?;
-        let differentiable = conv.weight().is_variable();
+    fn new(vb: VarBuilder, c: usize, backend: Backend) -> Result<Self> {
         Ok(Self {
-            conv,
-            differentiable,
+            conv: Conv3x3::new(vb, c, c, true, backend)?,
+            differentiable: backend.is_differentiable(),
         })
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if !self.differentiable && !x.track_op() {
+        if !self.differentiable {
             return self.conv.forward_stride2(x);
         }
         let y = self.conv.forward(x)?;
@@ -148,10 +151,10 @@ struct ResidualConvUnit {
 }
 
 impl ResidualConvUnit {
-    fn new(vb: VarBuilder, f: usize) -> Result<Self> {
+    fn new(vb: VarBuilder, f: usize, backend: Backend) -> Result<Self> {
         Ok(Self {
-            conv1: Conv3x3::new(vb.pp("conv1"), f, f, true)?,
-            conv2: Conv3x3::new(vb.pp("conv2"), f, f, true)?,
+            conv1: Conv3x3::new(vb.pp("conv1"), f, f, true, backend)?,
+            conv2: Conv3x3::new(vb.pp("conv2"), f, f, true, backend)?,
         })
     }
 
@@ -167,18 +170,20 @@ struct FusionBlock {
     res1: Option<ResidualConvUnit>,
     res2: ResidualConvUnit,
     out_conv: Conv1x1,
+    backend: Backend,
 }
 
 impl FusionBlock {
-    fn new(vb: VarBuilder, f: usize, has_residual: bool) -> Result<Self> {
+    fn new(vb: VarBuilder, f: usize, has_residual: bool, backend: Backend) -> Result<Self> {
         Ok(Self {
             res1: if has_residual {
-                Some(ResidualConvUnit::new(vb.pp("resConfUnit1"), f)?)
+                Some(ResidualConvUnit::new(vb.pp("resConfUnit1"), f, backend)?)
             } else {
                 None
             },
-            res2: ResidualConvUnit::new(vb.pp("resConfUnit2"), f)?,
-            out_conv: Conv1x1::new(vb.pp("out_conv"), f, f)?,
+            res2: ResidualConvUnit::new(vb.pp("resConfUnit2"), f, backend)?,
+            out_conv: Conv1x1::new(vb.pp("out_conv"), f, f, backend)?,
+            backend,
         })
     }
 
@@ -196,7 +201,7 @@ impl FusionBlock {
         let out = self.res2.forward(&out)?;
         let (_, _, h, w) = out.dims4()?;
         let size = size.unwrap_or((2 * h, 2 * w));
-        let out = resize_bilinear(&out, size.0, size.1)?;
+        let out = resize_bilinear(&out, size.0, size.1, self.backend)?;
         self.out_conv.forward(&out)
     }
 }
@@ -318,6 +323,7 @@ pub struct DptHead {
     layer_idx: [usize; 4],
     patch: usize,
     activation: Activation,
+    backend: Backend,
 }
 
 /// Predictions of one DPT head: values [B, S, H, W, C-1] and confidence [B, S, H, W].
@@ -332,6 +338,7 @@ impl DptHead {
         cfg: &ModelConfig,
         output_dim: usize,
         activation: Activation,
+        backend: Backend,
     ) -> Result<Self> {
         let dim_in = cfg.head_dim_in();
         let oc = cfg.dpt.out_channels;
@@ -339,38 +346,55 @@ impl DptHead {
         let projects = (0..4)
             .map(|i| {
                 let p = vb.pp(format!("projects.{i}"));
-                Ok(CastLinear::new(Linear::new(
-                    p.get((oc[i], dim_in, 1, 1), "weight")?
-                        .reshape((oc[i], dim_in))?,
-                    Some(p.get(oc[i], "bias")?),
-                )))
+                Ok(CastLinear::new(
+                    Linear::new(
+                        p.get((oc[i], dim_in, 1, 1), "weight")?
+                            .reshape((oc[i], dim_in))?,
+                        Some(p.get(oc[i], "bias")?),
+                    ),
+                    backend,
+                ))
             })
             .collect::<Result<Vec<_>>>()?;
         let resize_layers = vec![
-            ResizeLayer::Up(PatchTransposeConv::new(vb.pp("resize_layers.0"), oc[0], 4)?),
-            ResizeLayer::Up(PatchTransposeConv::new(vb.pp("resize_layers.1"), oc[1], 2)?),
+            ResizeLayer::Up(PatchTransposeConv::new(
+                vb.pp("resize_layers.0"),
+                oc[0],
+                4,
+                backend,
+            )?),
+            ResizeLayer::Up(PatchTransposeConv::new(
+                vb.pp("resize_layers.1"),
+                oc[1],
+                2,
+                backend,
+            )?),
             ResizeLayer::Identity,
-            ResizeLayer::Down(DownConv::new(vb.pp("resize_layers.3"), oc[3])?),
+            ResizeLayer::Down(DownConv::new(vb.pp("resize_layers.3"), oc[3], backend)?),
         ];
         let scratch = vb.pp("scratch");
         let layer_rn = (0..4)
-            .map(|i| Conv3x3::new(scratch.pp(format!("layer{}_rn", i + 1)), oc[i], f, false))
+            .map(|i| {
+                let name = format!("layer{}_rn", i + 1);
+                Conv3x3::new(scratch.pp(name), oc[i], f, false, backend)
+            })
             .collect::<Result<Vec<_>>>()?;
         let refinenets = (1..=4)
-            .map(|i| FusionBlock::new(scratch.pp(format!("refinenet{i}")), f, i != 4))
+            .map(|i| FusionBlock::new(scratch.pp(format!("refinenet{i}")), f, i != 4, backend))
             .collect::<Result<Vec<_>>>()?;
         Ok(Self {
-            norm: LayerNorm::new(vb.pp("norm"), dim_in, 1e-5)?,
+            norm: LayerNorm::new(vb.pp("norm"), dim_in, 1e-5, backend)?,
             projects,
             resize_layers,
             layer_rn,
             refinenets,
-            output_conv1: Conv3x3::new(scratch.pp("output_conv1"), f, f / 2, true)?,
-            output_conv2a: Conv3x3::new(scratch.pp("output_conv2.0"), f / 2, 32, true)?,
-            output_conv2b: Conv1x1::new(scratch.pp("output_conv2.2"), 32, output_dim)?,
+            output_conv1: Conv3x3::new(scratch.pp("output_conv1"), f, f / 2, true, backend)?,
+            output_conv2a: Conv3x3::new(scratch.pp("output_conv2.0"), f / 2, 32, true, backend)?,
+            output_conv2b: Conv1x1::new(scratch.pp("output_conv2.2"), 32, output_dim, backend)?,
             layer_idx: cfg.dpt.intermediate_layer_idx,
             patch: cfg.patch_size,
             activation,
+            backend,
         })
     }
 
@@ -428,7 +452,7 @@ impl DptHead {
         let out = self.refinenets[1].forward(&out, Some(&rn[1]), Some(hw(&rn[0])?))?;
         let out = self.refinenets[0].forward(&out, Some(&rn[0]), None)?;
         let out = self.output_conv1.forward(&out)?;
-        let out = resize_bilinear(&out, hp * self.patch, wp * self.patch)?;
+        let out = resize_bilinear(&out, hp * self.patch, wp * self.patch, self.backend)?;
         let out = add_uv_embedding(&out, aspect)?;
         let out = self.output_conv2a.forward_relu(&out)?;
         self.output_conv2b.forward(&out)
@@ -495,7 +519,9 @@ mod tests {
     fn residual_unit_adds_relu_of_input() {
         let dev = Device::Cpu;
         let zeros = |shape: &[usize]| Tensor::zeros(shape, candle_core::DType::F32, &dev).unwrap();
-        let conv = || Conv3x3::from_tensors(zeros(&[2, 2, 3, 3]), Some(zeros(&[2])));
+        let backend = Backend::select(&dev, false);
+        let conv =
+            || Conv3x3::from_tensors(zeros(&[2, 2, 3, 3]), Some(zeros(&[2])), backend).unwrap();
         let unit = ResidualConvUnit {
             conv1: conv(),
             conv2: conv(),
@@ -525,6 +551,7 @@ mod tests {
             bias: b.clone(),
             cout: 3,
             k: 2,
+            backend: Backend::select(&dev, false),
         }
         .forward(&x)
         .unwrap();

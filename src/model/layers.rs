@@ -3,20 +3,19 @@
 //! LayerScale.
 //!
 //! Every op has two paths. The inference path uses candle's fused kernels
-//! (`layer_norm`, `softmax_last_dim`, `rope`), which have no backward pass in candle 0.11. The
-//! differentiable path spells the same maths out with basic ops. A module picks the
-//! differentiable path when its weights are training variables (`Tensor::is_variable`), so a
-//! model built from a `VarMap` trains and a model built from a checkpoint runs fast.
+//! (`layer_norm`, `softmax_last_dim`, `rope`), which have no backward pass in candle 0.11, and
+//! on the CPU this crate's kernels ([`crate::kernels`]). The differentiable path spells the same
+//! maths out with basic ops. Each module stores the [`Backend`] its model was built with and
+//! takes that path: a model built from a `VarMap` trains, a model built from a checkpoint runs
+//! fast.
 
 use std::sync::Arc;
 
-use candle_core::{CpuStorage, CustomOp1, DType, Layout, Module, Result, Shape, Tensor, D};
+use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::{Linear, VarBuilder};
 
-use super::amx;
-use super::attention::{fused_self_attention, fused_self_attention_amx, QkNormHost};
-use super::kernels;
 use super::rope::RopeTables;
+use crate::kernels::{self, Backend, HeadKernel, PackedLinear, QkNormHost};
 
 /// Upper bound on the elements of one attention score block (heads x queries x keys). Above it
 /// the queries are processed in chunks, so memory stays linear in the number of tokens for long
@@ -41,27 +40,28 @@ pub struct LayerNorm {
     weight: Option<Tensor>,
     bias: Option<Tensor>,
     eps: f64,
+    /// The composed form (a backward pass) instead of candle's fused op.
+    differentiable: bool,
 }
 
 impl LayerNorm {
-    pub fn new(vb: VarBuilder, dim: usize, eps: f64) -> Result<Self> {
+    pub fn new(vb: VarBuilder, dim: usize, eps: f64, backend: Backend) -> Result<Self> {
         Ok(Self {
             weight: Some(vb.get(dim, "weight")?),
             bias: Some(vb.get(dim, "bias")?),
             eps,
+            differentiable: backend.is_differentiable(),
         })
     }
 
+    /// Without parameters; always candle's fused op.
     pub fn no_affine(eps: f64) -> Self {
         Self {
             weight: None,
             bias: None,
             eps,
+            differentiable: false,
         }
-    }
-
-    fn differentiable(&self) -> bool {
-        self.weight.as_ref().is_some_and(|w| w.is_variable())
     }
 
     /// Weight and bias as host f32 vectors (ones and zeros without affine parameters).
@@ -91,7 +91,7 @@ impl LayerNorm {
 
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if self.differentiable() || x.dtype() != DType::F32 {
+        if self.differentiable || x.dtype() != DType::F32 {
             return self.forward_composed(x);
         }
         let dim = x.dim(D::Minus1)?;
@@ -178,23 +178,25 @@ impl std::fmt::Display for MatmulPrecision {
 
 /// A linear layer whose product may run in a lower precision than its input: the input is cast
 /// to the weights' dtype and the result back to the input's. On a CPU with AMX, bf16 instead
-/// packs the weights into AMX tiles once ([`amx::PackedLinear`], the f32 copy is dropped) and
+/// packs the weights into AMX tiles once ([`PackedLinear`], the f32 copy is dropped) and
 /// runs the products there, with f32 inputs, outputs, bias and GELU.
 #[derive(Clone, Debug)]
 pub struct CastLinear {
     inner: LinearWeights,
+    backend: Backend,
 }
 
 #[derive(Clone, Debug)]
 enum LinearWeights {
     Candle(Linear),
-    Amx(Arc<amx::PackedLinear>),
+    Amx(Arc<PackedLinear>),
 }
 
 impl CastLinear {
-    pub fn new(inner: Linear) -> Self {
+    pub fn new(inner: Linear, backend: Backend) -> Self {
         Self {
             inner: LinearWeights::Candle(inner),
+            backend,
         }
     }
 
@@ -215,17 +217,17 @@ impl CastLinear {
             candle_core::bail!("a linear layer packed for AMX bf16 cannot change to {dtype:?}");
         };
         let w = inner.weight();
-        if w.is_variable() {
+        if self.backend.is_differentiable() {
             candle_core::bail!("a matmul precision other than f32 is for inference, not training");
         }
-        if dtype == DType::BF16 && kernels::host_kernels(w.device()) && amx::available() {
+        if dtype == DType::BF16 && self.backend.host().is_some_and(|h| h.amx) {
             let (n, k) = w.dims2()?;
             let host = w.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
             let bias = match inner.bias() {
                 Some(b) => Some(b.to_dtype(DType::F32)?.to_vec1::<f32>()?),
                 None => None,
             };
-            self.inner = LinearWeights::Amx(Arc::new(amx::PackedLinear::new(&host, n, k, bias)));
+            self.inner = LinearWeights::Amx(Arc::new(PackedLinear::new(&host, n, k, bias)));
             return Ok(());
         }
         if w.dtype() == dtype {
@@ -236,22 +238,23 @@ impl CastLinear {
         Ok(())
     }
 
-    /// f32 inference on the CPU runs the fused kernels of `kernels.rs`. They have no backward
-    /// pass, so anything that carries a gradient (a training variable, or an input computed
-    /// from one: a reshaped weight is no longer `is_variable`) takes candle's ops.
-    fn fused_cpu_path(inner: &Linear, x: &Tensor) -> bool {
+    /// f32 inference on the host backend runs the fused kernel [`kernels::linear`] (no
+    /// backward pass).
+    fn fused_cpu_path(&self, inner: &Linear, x: &Tensor) -> bool {
         let w = inner.weight();
-        !w.track_op()
-            && !x.track_op()
-            && w.dtype() == DType::F32
-            && x.dtype() == DType::F32
-            && kernels::host_kernels(x.device())
+        let fused =
+            self.backend.host().is_some() && w.dtype() == DType::F32 && x.dtype() == DType::F32;
+        debug_assert!(
+            !fused || !(w.track_op() || x.track_op()),
+            "an inference backend got a linear layer that needs a gradient"
+        );
+        fused
     }
 
     fn run(&self, x: &Tensor, gelu: bool) -> Result<Tensor> {
         match &self.inner {
-            LinearWeights::Amx(packed) => amx_linear(x, packed, gelu),
-            LinearWeights::Candle(inner) if Self::fused_cpu_path(inner, x) => {
+            LinearWeights::Amx(packed) => kernels::amx_linear(x, packed, gelu),
+            LinearWeights::Candle(inner) if self.fused_cpu_path(inner, x) => {
                 kernels::linear(x, inner.weight(), inner.bias(), gelu)
             }
             LinearWeights::Candle(inner) => {
@@ -285,38 +288,6 @@ impl Module for CastLinear {
     }
 }
 
-/// The AMX product as a candle op on an f32 CPU tensor `[.., k]` (inference only).
-struct AmxLinearOp<'a> {
-    packed: &'a amx::PackedLinear,
-    gelu: bool,
-}
-
-impl CustomOp1 for AmxLinearOp<'_> {
-    fn name(&self) -> &'static str {
-        "amx-linear"
-    }
-
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = kernels::f32_contiguous(s, l, "AMX linear: input")?;
-        let dims = l.shape().dims();
-        let (k, n) = (self.packed.in_dim(), self.packed.out_dim());
-        if dims.last() != Some(&k) {
-            candle_core::bail!("AMX linear: input {:?} does not end in {k}", l.shape());
-        }
-        let m = x.len() / k;
-        let mut shape = dims.to_vec();
-        *shape.last_mut().expect("checked above") = n;
-        let y = self.packed.forward(x, m, self.gelu);
-        Ok((CpuStorage::F32(y), Shape::from(shape)))
-    }
-}
-
-fn amx_linear(x: &Tensor, packed: &amx::PackedLinear, gelu: bool) -> Result<Tensor> {
-    let x32 = x.to_dtype(DType::F32)?.contiguous()?;
-    x32.apply_op1_no_bwd(&AmxLinearOp { packed, gelu })?
-        .to_dtype(x.dtype())
-}
-
 /// fc1 -> exact (erf) GELU -> fc2. (candle's `gelu()` is the tanh approximation, which moves
 /// VGGT's outputs by ~1e-3.)
 #[derive(Clone, Debug)]
@@ -326,10 +297,16 @@ pub struct Mlp {
 }
 
 impl Mlp {
-    pub fn new(vb: VarBuilder, dim: usize, hidden: usize, out: usize) -> Result<Self> {
+    pub fn new(
+        vb: VarBuilder,
+        dim: usize,
+        hidden: usize,
+        out: usize,
+        backend: Backend,
+    ) -> Result<Self> {
         Ok(Self {
-            fc1: CastLinear::new(linear(vb.pp("fc1"), dim, hidden, true)?),
-            fc2: CastLinear::new(linear(vb.pp("fc2"), hidden, out, true)?),
+            fc1: CastLinear::new(linear(vb.pp("fc1"), dim, hidden, true)?, backend),
+            fc2: CastLinear::new(linear(vb.pp("fc2"), hidden, out, true)?, backend),
         })
     }
 
@@ -356,35 +333,38 @@ pub struct Attention {
     head_dim: usize,
     q_norm: Option<LayerNorm>,
     k_norm: Option<LayerNorm>,
-    differentiable: bool,
+    backend: Backend,
     /// dtype of q, k, v inside the attention products.
     attention_dtype: DType,
     /// The qk-norm parameters on the host, for the fused CPU inference path.
     qk_norm_host: Option<QkNormHost>,
-    on_cpu: bool,
-    /// The fused kernel's two attention products run in bf16 on AMX tiles.
-    amx_attention: bool,
+    /// How the fused kernel runs each head's two products (host backend only).
+    head_kernel: HeadKernel,
 }
 
 impl Attention {
-    pub fn new(vb: VarBuilder, dim: usize, num_heads: usize, qk_norm: bool) -> Result<Self> {
+    pub fn new(
+        vb: VarBuilder,
+        dim: usize,
+        num_heads: usize,
+        qk_norm: bool,
+        backend: Backend,
+    ) -> Result<Self> {
         if num_heads == 0 || !dim.is_multiple_of(num_heads) {
             candle_core::bail!("attention width {dim} is not divisible by {num_heads} heads");
         }
         let head_dim = dim / num_heads;
         let qkv = linear(vb.pp("qkv"), dim, 3 * dim, true)?;
-        let differentiable = qkv.weight().is_variable();
-        let on_cpu = kernels::host_kernels(qkv.weight().device());
         let (q_norm, k_norm) = if qk_norm {
             (
-                Some(LayerNorm::new(vb.pp("q_norm"), head_dim, 1e-5)?),
-                Some(LayerNorm::new(vb.pp("k_norm"), head_dim, 1e-5)?),
+                Some(LayerNorm::new(vb.pp("q_norm"), head_dim, 1e-5, backend)?),
+                Some(LayerNorm::new(vb.pp("k_norm"), head_dim, 1e-5, backend)?),
             )
         } else {
             (None, None)
         };
         let qk_norm_host = match (&q_norm, &k_norm) {
-            (Some(qn), Some(kn)) if !differentiable && on_cpu => {
+            (Some(qn), Some(kn)) if backend.host().is_some() => {
                 let (q_weight, q_bias) = qn.host_params(head_dim)?;
                 let (k_weight, k_bias) = kn.host_params(head_dim)?;
                 Some(QkNormHost {
@@ -397,18 +377,20 @@ impl Attention {
             }
             _ => None,
         };
+        let head_kernel = backend
+            .host()
+            .map_or(HeadKernel::F32, |h| h.head_kernel(false));
         Ok(Self {
-            qkv: CastLinear::new(qkv),
-            proj: CastLinear::new(linear(vb.pp("proj"), dim, dim, true)?),
+            qkv: CastLinear::new(qkv, backend),
+            proj: CastLinear::new(linear(vb.pp("proj"), dim, dim, true)?, backend),
             num_heads,
             head_dim,
             q_norm,
             k_norm,
-            differentiable,
+            backend,
             attention_dtype: DType::F32,
             qk_norm_host,
-            on_cpu,
-            amx_attention: false,
+            head_kernel,
         })
     }
 
@@ -418,20 +400,26 @@ impl Attention {
         // On an AMX CPU the projections run in bf16 on tiles, and so do the attention products
         // inside the fused kernel (whose f32 input and output keep qk-norm, RoPE and the
         // softmax in f32); candle's CPU bf16 matmul would be slower than f32.
-        let amx_cpu = p == MatmulPrecision::Bf16 && self.on_cpu && amx::available();
+        let bf16 = p == MatmulPrecision::Bf16;
+        let amx_cpu = bf16 && self.backend.host().is_some_and(|h| h.amx);
         self.attention_dtype = if amx_cpu { DType::F32 } else { p.dtype() };
-        self.amx_attention = amx_cpu;
+        if let Some(h) = self.backend.host() {
+            self.head_kernel = h.head_kernel(amx_cpu);
+        }
         Ok(())
     }
 
-    /// Inference in f32 on the CPU runs the fused attention kernel.
+    /// Inference in f32 on the host backend runs the fused attention kernel.
     fn fused_cpu_path(&self, x: &Tensor) -> bool {
-        !self.differentiable
-            && !x.track_op()
-            && kernels::host_kernels(x.device())
+        let fused = self.backend.host().is_some()
             && x.dtype() == DType::F32
             && self.attention_dtype == DType::F32
-            && (self.q_norm.is_none() || self.qk_norm_host.is_some())
+            && (self.q_norm.is_none() || self.qk_norm_host.is_some());
+        debug_assert!(
+            !fused || !x.track_op(),
+            "an inference backend got an attention input that needs a gradient"
+        );
+        fused
     }
 
     /// `x`: [B, N, C]; `rope`: per-token tables for the N tokens (same for every batch item).
@@ -439,19 +427,16 @@ impl Attention {
         let (b, n, c) = x.dims3()?;
         if self.fused_cpu_path(x) {
             let qkv = self.qkv.forward(x)?;
-            let attend = if self.amx_attention {
-                fused_self_attention_amx
-            } else {
-                fused_self_attention
-            };
-            let out = attend(
+            let out = kernels::fused_self_attention(
                 &qkv,
                 self.num_heads,
                 self.qk_norm_host.as_ref(),
                 rope.map(|r| r.host()),
+                self.head_kernel,
             )?;
             return self.proj.forward(&out);
         }
+        let differentiable = self.backend.is_differentiable();
         let qkv = self
             .qkv
             .forward(x)?
@@ -465,14 +450,14 @@ impl Attention {
             k = kn.forward(&k)?;
         }
         if let Some(rope) = rope {
-            q = rope.apply(&q, self.differentiable)?;
-            k = rope.apply(&k, self.differentiable)?;
+            q = rope.apply(&q, differentiable)?;
+            k = rope.apply(&k, differentiable)?;
         }
         let out = if self.attention_dtype == q.dtype() {
-            scaled_dot_product_attention(&q, &k, &v, self.differentiable)?
+            scaled_dot_product_attention(&q, &k, &v, self.backend)?
         } else {
             let lowp = |t: &Tensor| t.to_dtype(self.attention_dtype);
-            scaled_dot_product_attention(&lowp(&q)?, &lowp(&k)?, &lowp(&v)?, false)?
+            scaled_dot_product_attention(&lowp(&q)?, &lowp(&k)?, &lowp(&v)?, self.backend)?
                 .to_dtype(q.dtype())?
         }; // [B, heads, N, hd]
         let out = out.transpose(1, 2)?.reshape((b, n, c))?;
@@ -482,17 +467,20 @@ impl Attention {
 
 /// softmax(q k^T / sqrt(hd)) v for q, k, v of shape [B, heads, N, hd], computed in query chunks
 /// when the full score matrix would exceed `MAX_SCORE_ELEMS` (exact: every chunk still sees all
-/// keys, so no online rescaling is needed).
+/// keys, so no online rescaling is needed); on the host backend in f32, the blocked CPU
+/// kernel.
 pub fn scaled_dot_product_attention(
     q: &Tensor,
     k: &Tensor,
     v: &Tensor,
-    differentiable: bool,
+    backend: Backend,
 ) -> Result<Tensor> {
-    if !differentiable && kernels::host_kernels(q.device()) && q.dtype() == candle_core::DType::F32
-    {
-        return super::attention::blocked_attention(q, k, v);
+    if let Some(host) = backend.host() {
+        if q.dtype() == DType::F32 {
+            return kernels::blocked_attention(q, k, v, host.head_kernel(false));
+        }
     }
+    let differentiable = backend.is_differentiable();
     let (b, h, n, hd) = q.dims4()?;
     let nk = k.dim(2)?;
     let scale = 1.0 / (hd as f64).sqrt();
@@ -566,14 +554,20 @@ pub struct BlockSpec {
 }
 
 impl Block {
-    pub fn new(vb: VarBuilder, spec: BlockSpec) -> Result<Self> {
+    pub fn new(vb: VarBuilder, spec: BlockSpec, backend: Backend) -> Result<Self> {
         let hidden = (spec.dim as f64 * spec.mlp_ratio) as usize;
         Ok(Self {
-            norm1: LayerNorm::new(vb.pp("norm1"), spec.dim, spec.norm_eps)?,
-            attn: Attention::new(vb.pp("attn"), spec.dim, spec.num_heads, spec.qk_norm)?,
+            norm1: LayerNorm::new(vb.pp("norm1"), spec.dim, spec.norm_eps, backend)?,
+            attn: Attention::new(
+                vb.pp("attn"),
+                spec.dim,
+                spec.num_heads,
+                spec.qk_norm,
+                backend,
+            )?,
             ls1: LayerScale::new(vb.pp("ls1"), spec.dim)?,
-            norm2: LayerNorm::new(vb.pp("norm2"), spec.dim, spec.norm_eps)?,
-            mlp: Mlp::new(vb.pp("mlp"), spec.dim, hidden, spec.dim)?,
+            norm2: LayerNorm::new(vb.pp("norm2"), spec.dim, spec.norm_eps, backend)?,
+            mlp: Mlp::new(vb.pp("mlp"), spec.dim, hidden, spec.dim, backend)?,
             ls2: LayerScale::new(vb.pp("ls2"), spec.dim)?,
         })
     }
@@ -610,6 +604,7 @@ mod tests {
             weight: Some(w),
             bias: Some(b),
             eps: 1e-5,
+            differentiable: false,
         };
         let d = max_abs(&ln.forward(&x).unwrap(), &ln.forward_composed(&x).unwrap());
         assert!(d < 1e-5, "fused vs composed layer norm differ by {d}");
@@ -667,6 +662,7 @@ mod tests {
             dim,
             heads,
             true,
+            Backend::select(&dev, true),
         )
         .unwrap();
         let mut plain = std::collections::HashMap::new();
@@ -680,9 +676,10 @@ mod tests {
             dim,
             heads,
             true,
+            Backend::select(&dev, false),
         )
         .unwrap();
-        assert!(trainable.differentiable && !inference.differentiable);
+        assert!(trainable.backend.is_differentiable() && !inference.backend.is_differentiable());
         let positions = frame_positions(5, 11, 14); // 159 tokens: two query blocks
         let rope = RopeTables::new(&positions, dim / heads, 100.0, &dev).unwrap();
         let x = Tensor::randn(0f32, 1.0, (2, positions.len(), dim), &dev).unwrap();
@@ -710,14 +707,15 @@ mod tests {
         // a long sequence: 300 rows * 600 keys * 2 heads fits, so emulate with many keys.
         let k_long = Tensor::cat(&vec![k.clone(); 200], 2).unwrap(); // 60000 keys
         let v_long = Tensor::cat(&vec![v.clone(); 200], 2).unwrap();
-        let chunked = scaled_dot_product_attention(&q, &k_long, &v_long, false).unwrap();
+        let (inference, training) = (Backend::select(&dev, false), Backend::select(&dev, true));
+        let chunked = scaled_dot_product_attention(&q, &k_long, &v_long, inference).unwrap();
         // Repeating every key 200 times leaves the softmax-weighted average unchanged.
         let d = max_abs(&full, &chunked);
         assert!(d < 1e-4, "chunked attention differs by {d}");
         // The differentiable path chunks the queries on the same long case.
-        let chunked_d = scaled_dot_product_attention(&q, &k_long, &v_long, true).unwrap();
+        let chunked_d = scaled_dot_product_attention(&q, &k_long, &v_long, training).unwrap();
         assert!(max_abs(&full, &chunked_d) < 1e-4);
-        let composed = scaled_dot_product_attention(&q, &k, &v, true).unwrap();
+        let composed = scaled_dot_product_attention(&q, &k, &v, training).unwrap();
         assert!(max_abs(&full, &composed) < 1e-5);
     }
 }

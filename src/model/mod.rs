@@ -14,21 +14,15 @@
 //! ```
 
 pub mod aggregator;
-pub mod amx;
-pub mod attention;
-#[cfg(target_arch = "x86_64")]
-mod attention_kernel;
 pub mod bundled;
 pub mod camera_head;
 pub mod config;
 pub mod conv;
-mod conv_kernel;
 pub mod dense;
 pub mod dino;
 pub mod dpt;
 pub mod embeddings;
 pub mod input;
-pub mod kernels;
 pub mod layers;
 pub mod loading;
 pub mod resize;
@@ -41,6 +35,9 @@ use anyhow::{bail, Context};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 
+use crate::kernels::Backend;
+/// Process set-up the binaries run once at start-up (see [`crate::kernels`]).
+pub use crate::kernels::{pin_thread_count, tune_allocator};
 pub use config::ModelConfig;
 pub use layers::MatmulPrecision;
 pub use loading::{save_checkpoint, Checkpoint};
@@ -112,6 +109,7 @@ pub struct Dept3r {
     motion_head: Option<DptHead>,
     device: Device,
     matmul_precision: MatmulPrecision,
+    backend: Backend,
 }
 
 /// Whether a checkpoint tensor belongs to one of the DePT3R additions.
@@ -122,20 +120,42 @@ fn is_addition(name: &str) -> bool {
 }
 
 impl Dept3r {
-    /// Builds the network from any var builder (a checkpoint, a `VarMap` for training, ...).
+    /// Builds the network from any var builder: a trainable model (every op with a backward
+    /// pass) when its tensors are training variables (a `VarMap`), an inference model
+    /// otherwise. [`Dept3r::new_with`] and [`Dept3r::trainable`] say which instead.
     pub fn new(vb: VarBuilder, config: &ModelConfig) -> anyhow::Result<Self> {
         config.validate()?;
+        let trainable = builds_variables(&vb, config)?;
+        let backend = Backend::select(vb.device(), trainable);
+        Self::new_with(vb, config, backend)
+    }
+
+    /// A trainable model: every op keeps its backward pass (the var builder should hand out
+    /// training variables, e.g. from a `VarMap`).
+    pub fn trainable(vb: VarBuilder, config: &ModelConfig) -> anyhow::Result<Self> {
+        let backend = Backend::select(vb.device(), true);
+        Self::new_with(vb, config, backend)
+    }
+
+    /// Builds the network with the ops of `backend` in every module.
+    pub fn new_with(
+        vb: VarBuilder,
+        config: &ModelConfig,
+        backend: Backend,
+    ) -> anyhow::Result<Self> {
+        config.validate()?;
         let device = vb.device().clone();
-        let aggregator = Aggregator::new(vb.pp("aggregator"), config)?;
-        let camera_head = CameraHead::new(vb.pp("camera_head"), config)?;
-        let point_head = DptHead::new(vb.pp("point_head"), config, 4, Activation::InvLog)?;
-        let depth_head = DptHead::new(vb.pp("depth_head"), config, 2, Activation::Exp)?;
+        let aggregator = Aggregator::new(vb.pp("aggregator"), config, backend)?;
+        let camera_head = CameraHead::new(vb.pp("camera_head"), config, backend)?;
+        let point_head = DptHead::new(vb.pp("point_head"), config, 4, Activation::InvLog, backend)?;
+        let depth_head = DptHead::new(vb.pp("depth_head"), config, 2, Activation::Exp, backend)?;
         let motion_head = if config.motion_head {
             Some(DptHead::new(
                 vb.pp("motion_head"),
                 config,
                 4,
                 Activation::InvLog,
+                backend,
             )?)
         } else {
             None
@@ -149,6 +169,7 @@ impl Dept3r {
             motion_head,
             device,
             matmul_precision: MatmulPrecision::F32,
+            backend,
         })
     }
 
@@ -223,8 +244,8 @@ impl Dept3r {
         };
         let dtype = opts.dtype.unwrap_or(DType::F32);
         let (vb, requested) = loading::strict_var_builder(ckpt.clone(), substitute, dtype, device);
-        let model =
-            Self::new(vb, &config).with_context(|| format!("loading {}", path.display()))?;
+        let model = Self::new_with(vb, &config, Backend::select(device, false))
+            .with_context(|| format!("loading {}", path.display()))?;
         loading::check_unexpected(&ckpt, &requested)?;
         Ok(model)
     }
@@ -236,7 +257,7 @@ impl Dept3r {
             DType::F32,
             device.clone(),
         );
-        Self::new(vb, config)
+        Self::new_with(vb, config, Backend::select(device, false))
     }
 
     pub fn config(&self) -> &ModelConfig {
@@ -259,6 +280,11 @@ impl Dept3r {
 
     pub fn device(&self) -> &Device {
         &self.device
+    }
+
+    /// The ops this model runs, chosen when it was built.
+    pub fn backend(&self) -> Backend {
+        self.backend
     }
 
     pub fn has_motion(&self) -> bool {
@@ -291,10 +317,10 @@ impl Dept3r {
         opts: &ForwardOptions,
     ) -> anyhow::Result<Predictions> {
         // The CPU kernels split their work over rayon's pool; the forward runs on a pool thread
-        // so that each op does not wake the caller ([`kernels::on_pool`]). CUDA stays on the
-        // caller's thread (its context is bound there).
+        // so that each op does not wake the caller ([`crate::kernels`]' `on_pool`). CUDA stays
+        // on the caller's thread (its context is bound there).
         if self.device.is_cpu() {
-            kernels::on_pool(|| self.forward_here(images, intrinsics, opts))
+            crate::kernels::on_pool(|| self.forward_here(images, intrinsics, opts))
         } else {
             self.forward_here(images, intrinsics, opts)
         }
@@ -475,6 +501,16 @@ pub fn pose_tensors(pose_enc: &Tensor, h: usize, w: usize) -> anyhow::Result<(Te
     ))
 }
 
+/// Whether `vb` hands out training variables: asks for the aggregator's camera token (with the
+/// shape and initialisation the aggregator asks for, so a `VarMap` creates the same variable
+/// the model then receives).
+fn builds_variables(vb: &VarBuilder, config: &ModelConfig) -> anyhow::Result<bool> {
+    let probe = vb
+        .pp("aggregator")
+        .get((1, 2, 1, config.embed_dim), "camera_token")?;
+    Ok(probe.is_variable())
+}
+
 /// Recognises VGGT-1B by its shapes when a checkpoint carries no config.
 fn guess_config(ckpt: &Checkpoint) -> anyhow::Result<ModelConfig> {
     let pos = ckpt.shapes().get("aggregator.patch_embed.pos_embed");
@@ -543,53 +579,8 @@ pub fn load_for_cli(
     }
 }
 
-/// Keeps large freed tensor buffers in the process heap instead of returning them to the
-/// kernel. glibc serves allocations above its mmap threshold (at most 32 MB) with fresh
-/// mappings, so every MLP activation or score block of VGGT-1B at 518² is page-faulted and
-/// zeroed anew on every layer (~15% of a forward pass in kernel time). One arena: the forward
-/// runs on a rayon thread, and glibc's per-thread arenas are 64 MiB heaps that are unmapped
-/// whole when their last block is freed, so the 45 MB MLP activations of two frames were
-/// mapped and faulted in again on every layer (`perf stat -e page-faults` of the 2-frame
-/// VGGT-1B bench: 2.83 M faults, 1.84 M with one arena). No trimming at all (-1, mallopt(3)):
-/// the DPT heads of two frames took 0.6 M of those faults, and with the 1 GiB trim threshold
-/// part of what they freed went back to the kernel (1.56 M faults without trimming, the same
-/// peak RSS). Binaries call this once at start-up;
-/// it is a no-op on other C libraries.
-pub fn tune_allocator() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: mallopt only changes allocator parameters; called before threads allocate.
-    unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
-        libc::mallopt(libc::M_TRIM_THRESHOLD, -1);
-        libc::mallopt(libc::M_ARENA_MAX, 1);
-    }
-}
-
-/// Sets RAYON_NUM_THREADS to rayon's own default (the available parallelism) when it is not
-/// set. candle 0.11 asks for its thread count on every matmul and, without that variable,
-/// counts physical cores by reading /proc/cpuinfo each time (~30 us a call, ~17 calls per
-/// tiny-model forward). rayon's pool size does not change. Binaries call this once at
-/// start-up, before any other thread runs (setting a variable races with threads that read
-/// the environment).
-pub fn pin_thread_count() {
-    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        let n = std::thread::available_parallelism().map_or(1, |n| n.get());
-        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
-    }
-}
-
-/// Largest absolute elementwise difference of two same-shaped tensors (unit tests of the
-/// fast paths against their reference forms).
 #[cfg(test)]
-pub(crate) fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    assert_eq!(a.dims(), b.dims(), "shape mismatch");
-    (a - b)
-        .and_then(|d| d.abs())
-        .and_then(|d| d.flatten_all())
-        .and_then(|d| d.max(0))
-        .and_then(|d| d.to_scalar::<f32>())
-        .expect("difference of two tensors")
-}
+pub(crate) use crate::kernels::test_util::max_abs_diff;
 
 #[cfg(test)]
 mod tests {

@@ -7,6 +7,8 @@
 
 use candle_core::{Device, Result, Tensor};
 
+use crate::kernels::Backend;
+
 /// Row-major [n_out, n_in] weights of PyTorch's antialiased bicubic resize
 /// (`interpolate(mode="bicubic", antialias=True, align_corners=False)`): Keys cubic with
 /// a = -0.5, support widened by the scale on downsampled axes, window clipped at the borders and
@@ -160,96 +162,20 @@ impl Resize2d {
     }
 }
 
-/// Source taps of bilinear align_corners=True along one axis: (i0, i1, weight of i1).
-fn bilinear_taps(n_in: usize, n_out: usize) -> Vec<(usize, usize, f32)> {
-    let scale = if n_out > 1 {
-        (n_in as f64 - 1.0) / (n_out as f64 - 1.0)
-    } else {
-        0.0
-    };
-    (0..n_out)
-        .map(|i| {
-            let src = scale * i as f64;
-            let i0 = (src.floor() as usize).min(n_in - 1);
-            let i1 = (i0 + 1).min(n_in - 1);
-            (i0, i1, (src - i0 as f64) as f32)
-        })
-        .collect()
-}
-
-/// Bilinear (align_corners=True) resize of [N, C, H, W] with two taps per axis: the inference
-/// fast path of [`Resize2d::bilinear`] (the dense matrices cost ~30 GFLOP per DPT head and
-/// frame at 518², the taps ~0.1).
-struct BilinearTaps {
-    out_h: usize,
-    out_w: usize,
-}
-
-impl candle_core::CustomOp1 for BilinearTaps {
-    fn name(&self) -> &'static str {
-        "bilinear-align-corners-taps"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s: &candle_core::CpuStorage,
-        l: &candle_core::Layout,
-    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        let data = match s {
-            candle_core::CpuStorage::F32(d) => d,
-            _ => candle_core::bail!("bilinear taps: f32 only"),
-        };
-        let x = match l.contiguous_offsets() {
-            Some((a, b)) => &data[a..b],
-            None => candle_core::bail!("bilinear taps: input must be contiguous"),
-        };
-        let (n, c, h, w) = l.shape().dims4()?;
-        let (oh, ow) = (self.out_h, self.out_w);
-        let rows = bilinear_taps(h, oh);
-        let cols = bilinear_taps(w, ow);
-        // Not zeroed first (a calloc of reused heap memory is a memset on one thread, 137 MB
-        // for the heads' last upsampling): every element is written below.
-        let len = n * c * oh * ow;
-        let mut out: Vec<f32> = Vec::with_capacity(len);
-        let spare = &mut out.spare_capacity_mut()[..len];
-        super::kernels::chunks_for_each(spare, oh * ow, len, |i, dst| {
-            let src = &x[i * h * w..(i + 1) * h * w];
-            let mut tmp = vec![0f32; w];
-            for (y, &(y0, y1, ly)) in rows.iter().enumerate() {
-                let (r0, r1) = (&src[y0 * w..(y0 + 1) * w], &src[y1 * w..(y1 + 1) * w]);
-                for ((t, a), b) in tmp.iter_mut().zip(r0).zip(r1) {
-                    *t = a + (b - a) * ly;
-                }
-                let drow = &mut dst[y * ow..(y + 1) * ow];
-                for (d, &(x0, x1, lx)) in drow.iter_mut().zip(&cols) {
-                    d.write(tmp[x0] + (tmp[x1] - tmp[x0]) * lx);
-                }
-            }
-        });
-        // SAFETY: each chunk is one output plane, and its oh rows of ow columns were written.
-        unsafe { out.set_len(len) };
-        Ok((
-            candle_core::CpuStorage::F32(out),
-            candle_core::Shape::from((n, c, oh, ow)),
-        ))
-    }
-}
-
-/// Bilinear align_corners=True resize of [N, C, H, W]: two-tap kernel for CPU inference, the
+/// Bilinear align_corners=True resize of [N, C, H, W]: the two-tap kernel for CPU inference
+/// (the dense matrices cost ~30 GFLOP per DPT head and frame at 518², the taps ~0.1), the
 /// differentiable matrix form otherwise.
-pub fn resize_bilinear(x: &Tensor, out_h: usize, out_w: usize) -> Result<Tensor> {
+pub fn resize_bilinear(x: &Tensor, out_h: usize, out_w: usize, backend: Backend) -> Result<Tensor> {
     let (_, _, h, w) = x.dims4()?;
     if (h, w) == (out_h, out_w) {
         return Ok(x.clone());
     }
-    if super::kernels::host_kernels(x.device())
-        && x.dtype() == candle_core::DType::F32
-        && !x.is_variable()
-        && !x.track_op()
-    {
-        return x
-            .contiguous()?
-            .apply_op1_no_bwd(&BilinearTaps { out_h, out_w });
+    if backend.host().is_some() && x.dtype() == candle_core::DType::F32 {
+        debug_assert!(
+            !x.track_op(),
+            "an inference backend got a resize that needs a gradient"
+        );
+        return crate::kernels::resize_bilinear_taps(x, out_h, out_w);
     }
     Resize2d::bilinear((h, w), (out_h, out_w), x.device())?.forward(x)
 }
@@ -257,18 +183,6 @@ pub fn resize_bilinear(x: &Tensor, out_h: usize, out_w: usize) -> Result<Tensor>
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// The CPU resize's output starts uninitialised; every element must be written.
-    #[test]
-    fn bilinear_writes_every_output_element() {
-        use crate::model::kernels::{all_finite, poison_heap};
-        let x = Tensor::randn(0f32, 1.0, (2, 3, 5, 7), &Device::Cpu).unwrap();
-        for (oh, ow) in [(10, 14), (9, 13), (3, 4)] {
-            poison_heap(2 * 3 * oh * ow);
-            let y = resize_bilinear(&x, oh, ow).unwrap();
-            assert!(all_finite(&y), "{oh}x{ow}");
-        }
-    }
 
     #[test]
     fn bicubic_identity_when_sizes_match() {
@@ -326,7 +240,7 @@ mod tests {
         let dev = Device::Cpu;
         for (h, w, oh, ow) in [(5, 7, 9, 12), (4, 4, 8, 8), (3, 5, 1, 1), (6, 6, 3, 4)] {
             let x = Tensor::randn(0f32, 1.0, (2, 3, h, w), &dev).unwrap();
-            let fast = resize_bilinear(&x, oh, ow).unwrap();
+            let fast = resize_bilinear(&x, oh, ow, Backend::select(&dev, false)).unwrap();
             let dense = Resize2d::bilinear((h, w), (oh, ow), &dev)
                 .unwrap()
                 .forward(&x)

@@ -11,6 +11,8 @@ use std::sync::Arc;
 
 use candle_core::{Device, Result, Tensor};
 
+use crate::kernels::RopeHost;
+
 /// Per-token cos/sin tables for one token sequence, ready to apply to q and k of shape
 /// [B, heads, T, head_dim].
 #[derive(Clone, Debug)]
@@ -26,44 +28,6 @@ pub struct RopeTables {
     half: usize,
     /// The quarter tables on the host, for the fused CPU attention.
     host: Arc<RopeHost>,
-}
-
-/// The rotate-half 2D RoPE tables as host vectors: `[tokens, quarter]` cos/sin of the y half
-/// and of the x half of each head (the fused CPU attention applies them to q and k rows).
-#[derive(Clone, Debug)]
-pub struct RopeHost {
-    pub tokens: usize,
-    pub quarter: usize,
-    pub cos_y: Vec<f32>,
-    pub sin_y: Vec<f32>,
-    pub cos_x: Vec<f32>,
-    pub sin_x: Vec<f32>,
-}
-
-impl RopeHost {
-    /// Rotates one head row of token `t` in place: channels `[0, 2q)` by the y angles,
-    /// `[2q, 4q)` by the x angles, each as rotate-half pairs `(j, j + q)`.
-    pub(crate) fn rotate(&self, t: usize, row: &mut [f32]) {
-        let q = self.quarter;
-        let tabs = [
-            (
-                &self.cos_y[t * q..(t + 1) * q],
-                &self.sin_y[t * q..(t + 1) * q],
-            ),
-            (
-                &self.cos_x[t * q..(t + 1) * q],
-                &self.sin_x[t * q..(t + 1) * q],
-            ),
-        ];
-        for (half, (cos, sin)) in row.chunks_exact_mut(2 * q).zip(tabs) {
-            let (lo, hi) = half.split_at_mut(q);
-            for j in 0..q {
-                let (a, b) = (lo[j], hi[j]);
-                lo[j] = a * cos[j] - b * sin[j];
-                hi[j] = b * cos[j] + a * sin[j];
-            }
-        }
-    }
 }
 
 /// Token positions (y, x) of one frame: `special` tokens at (0, 0), then the patch grid

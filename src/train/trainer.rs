@@ -225,13 +225,13 @@ impl Trainable {
     pub fn from_scratch(config: &ModelConfig, seed: u64, device: &Device) -> anyhow::Result<Self> {
         let varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
-        let model = Dept3r::new(vb, config)?;
+        let model = Dept3r::trainable(vb, config)?;
         let reduced = ModelConfig {
             motion_head: false,
             ..config.clone()
         };
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
-        let model_no_motion = Dept3r::new(vb, &reduced)?;
+        let model_no_motion = Dept3r::trainable(vb, &reduced)?;
         let t = Self {
             config: config.clone(),
             varmap,

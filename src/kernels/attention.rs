@@ -8,23 +8,79 @@
 //! Inference only: the training path keeps the composed ops, which have a backward pass.
 //!
 //! The model's blocks use [`fused_self_attention`], which also takes over the head split,
-//! the qk-norm and RoPE; [`blocked_attention`] is the same kernel for separate q, k, v.
+//! the qk-norm and RoPE; [`blocked_attention`] is the same kernel for separate q, k, v. Each
+//! head's two products run as the [`HeadKernel`] says: f32 (the flash-style AVX-512 kernel of
+//! `attention_avx512.rs` for heads of width 64 where the CPU has it, gemm otherwise), f32 on
+//! gemm only, or bf16 on AMX tiles.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 use super::amx;
 #[cfg(target_arch = "x86_64")]
-use super::attention_kernel;
-use super::kernels::{chunks_for_each, f32_contiguous, map_collect, threaded};
-use super::rope::RopeHost;
+use super::attention_avx512;
+use super::f32_contiguous;
+use super::math::exp_nonpositive;
+use super::threading::{chunks_for_each, map_collect, threaded};
 
 /// Queries per block: 128 x 1374 scores (one VGGT-1B frame) stay within L2; larger blocks
 /// amortise the packing of k and v better (64 -> 128 was ~4% faster per attention call).
 const QUERY_BLOCK: usize = 128;
 
+/// How the two products of an attention head run on the CPU.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum HeadKernel {
+    /// f32: the flash-style AVX-512 kernel for heads of width 64 where the CPU has it, gemm
+    /// for the others.
+    F32,
+    /// f32 on gemm for every head (benchmarks compare it with [`HeadKernel::F32`]).
+    F32Gemm,
+    /// bf16 products on AMX tiles with an f32 softmax (upstream's autocast attention); needs
+    /// AMX (checked when the op runs).
+    Bf16Amx,
+}
+
+/// The rotate-half 2D RoPE tables as host vectors: `[tokens, quarter]` cos/sin of the y half
+/// and of the x half of each head (the fused attention applies them to q and k rows).
+#[derive(Clone, Debug)]
+pub struct RopeHost {
+    pub tokens: usize,
+    pub quarter: usize,
+    pub cos_y: Vec<f32>,
+    pub sin_y: Vec<f32>,
+    pub cos_x: Vec<f32>,
+    pub sin_x: Vec<f32>,
+}
+
+impl RopeHost {
+    /// Rotates one head row of token `t` in place: channels `[0, 2q)` by the y angles,
+    /// `[2q, 4q)` by the x angles, each as rotate-half pairs `(j, j + q)`.
+    fn rotate(&self, t: usize, row: &mut [f32]) {
+        let q = self.quarter;
+        let tabs = [
+            (
+                &self.cos_y[t * q..(t + 1) * q],
+                &self.sin_y[t * q..(t + 1) * q],
+            ),
+            (
+                &self.cos_x[t * q..(t + 1) * q],
+                &self.sin_x[t * q..(t + 1) * q],
+            ),
+        ];
+        for (half, (cos, sin)) in row.chunks_exact_mut(2 * q).zip(tabs) {
+            let (lo, hi) = half.split_at_mut(q);
+            for j in 0..q {
+                let (a, b) = (lo[j], hi[j]);
+                lo[j] = a * cos[j] - b * sin[j];
+                hi[j] = b * cos[j] + a * sin[j];
+            }
+        }
+    }
+}
+
 struct BlockedAttention {
     scale: f32,
+    kernel: HeadKernel,
 }
 
 impl CustomOp3 for BlockedAttention {
@@ -66,6 +122,7 @@ impl CustomOp3 for BlockedAttention {
                 &v[bh * nk * dv..(bh + 1) * nk * dv],
                 HeadDims { n, nk, d, dv },
                 self.scale,
+                self.kernel,
                 head,
             );
         };
@@ -88,25 +145,28 @@ struct HeadDims {
 }
 
 /// `out = softmax(scale * q k^T) v` for one head: q [n, d], k [nk, d], v [nk, dv] and out
-/// [n, dv], all contiguous. Heads of width 64 on an AVX-512 CPU go to the flash-style kernel
-/// of `attention_kernel`, the others to [`attend_head_gemm`].
-fn attend_head(q: &[f32], k: &[f32], v: &[f32], dims: HeadDims, scale: f32, out: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    if attention_kernel::available(dims.d, dims.dv)
-        && !GEMM_ATTENTION.load(std::sync::atomic::Ordering::Relaxed)
-    {
-        attention_kernel::attend_head(q, k, v, dims.n, dims.nk, scale, out);
-        return;
+/// [n, dv], all contiguous, with the products `kernel` names.
+fn attend_head(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    dims: HeadDims,
+    scale: f32,
+    kernel: HeadKernel,
+    out: &mut [f32],
+) {
+    match kernel {
+        HeadKernel::Bf16Amx => attend_head_amx(q, k, v, dims, scale, out),
+        HeadKernel::F32 => {
+            #[cfg(target_arch = "x86_64")]
+            if attention_avx512::available(dims.d, dims.dv) {
+                attention_avx512::attend_head(q, k, v, dims.n, dims.nk, scale, out);
+                return;
+            }
+            attend_head_gemm(q, k, v, dims, scale, out)
+        }
+        HeadKernel::F32Gemm => attend_head_gemm(q, k, v, dims, scale, out),
     }
-    attend_head_gemm(q, k, v, dims, scale, out);
-}
-
-static GEMM_ATTENTION: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
-
-/// Sends every head to the gemm path (`true`) or back to the flash-style kernel where it
-/// applies (`false`, the default): for benchmarks that interleave the two in one process.
-pub fn force_gemm_attention(on: bool) {
-    GEMM_ATTENTION.store(on, std::sync::atomic::Ordering::Relaxed);
 }
 
 /// [`attend_head`] on gemm, in blocks of `QUERY_BLOCK` queries against every key: two
@@ -118,7 +178,9 @@ fn attend_head_gemm(q: &[f32], k: &[f32], v: &[f32], dims: HeadDims, scale: f32,
     for r0 in (0..n).step_by(QUERY_BLOCK) {
         let rows = QUERY_BLOCK.min(n - r0);
         // scores[rows, nk] = scale * q[r0.., :] k^T
-        // SAFETY: all pointers index live slices of the sizes the dimensions give.
+        // SAFETY: dst is `scores`, rows x nk row-major (rows <= QUERY_BLOCK.min(n), the size it
+        // was allocated with); lhs is rows x d of q from row r0 (r0 + rows <= n, q is n x d);
+        // rhs (d x nk) is k^T read from k, nk x d. All live slices of these sizes.
         unsafe {
             gemm::gemm(
                 rows,
@@ -146,7 +208,8 @@ fn attend_head_gemm(q: &[f32], k: &[f32], v: &[f32], dims: HeadDims, scale: f32,
             *inv = softmax_in_place(row);
         }
         let dst = &mut out[r0 * dv..(r0 + rows) * dv];
-        // SAFETY: as above.
+        // SAFETY: dst is rows x dv row-major (a slice of exactly that length); lhs is the
+        // rows x nk probabilities in `scores`; rhs is v, nk x dv row-major. All live slices.
         unsafe {
             gemm::gemm(
                 rows,
@@ -240,8 +303,7 @@ struct FusedSelfAttention<'a> {
     heads: usize,
     qk_norm: Option<&'a QkNormHost>,
     rope: Option<&'a RopeHost>,
-    /// bf16 products on AMX tiles ([`attend_head_amx`]) instead of f32.
-    amx: bool,
+    kernel: HeadKernel,
 }
 
 impl CustomOp1 for FusedSelfAttention<'_> {
@@ -301,11 +363,7 @@ impl CustomOp1 for FusedSelfAttention<'_> {
                 }
             }
             let mut out = vec![0f32; n * hd];
-            if self.amx {
-                attend_head_amx(&qh, &kh, &vh, dims, scale, &mut out);
-            } else {
-                attend_head(&qh, &kh, &vh, dims, scale, &mut out);
-            }
+            attend_head(&qh, &kh, &vh, dims, scale, self.kernel, &mut out);
             out
         });
         // Heads side by side; not zeroed first (every element is written).
@@ -328,71 +386,30 @@ impl CustomOp1 for FusedSelfAttention<'_> {
 }
 
 /// Multi-head self-attention of a qkv projection `[B, N, 3C]` (f32, CPU) with optional
-/// per-head qk LayerNorm and 2D RoPE, returning `[B, N, C]` (see [`FusedSelfAttention`]).
+/// per-head qk LayerNorm and 2D RoPE, returning `[B, N, C]` (see [`FusedSelfAttention`]), the
+/// heads' products run by `kernel`. Inference only.
 pub fn fused_self_attention(
     qkv: &Tensor,
     heads: usize,
     qk_norm: Option<&QkNormHost>,
     rope: Option<&RopeHost>,
+    kernel: HeadKernel,
 ) -> Result<Tensor> {
+    check_kernel(kernel)?;
     qkv.contiguous()?.apply_op1_no_bwd(&FusedSelfAttention {
         heads,
         qk_norm,
         rope,
-        amx: false,
+        kernel,
     })
 }
 
-/// [`fused_self_attention`] with the two attention products in bf16 on AMX tiles (the
-/// `bf16` matmul precision on an AMX CPU). Needs [`amx::available`].
-pub fn fused_self_attention_amx(
-    qkv: &Tensor,
-    heads: usize,
-    qk_norm: Option<&QkNormHost>,
-    rope: Option<&RopeHost>,
-) -> Result<Tensor> {
-    if !amx::available() {
+/// An error for AMX products on a CPU (or kernel, or build) without AMX.
+fn check_kernel(kernel: HeadKernel) -> Result<()> {
+    if kernel == HeadKernel::Bf16Amx && !amx::supported() {
         candle_core::bail!("AMX attention asked for on a CPU without AMX");
     }
-    qkv.contiguous()?.apply_op1_no_bwd(&FusedSelfAttention {
-        heads,
-        qk_norm,
-        rope,
-        amx: true,
-    })
-}
-
-/// e^x for x <= 0 (the softmax argument after subtracting the row maximum): x = n ln2 + r
-/// with the Cody-Waite two-part ln2 (so r is exact to f32 rounding), e^r by its degree-6
-/// Taylor polynomial on |r| <= ln2/2 (truncation ~1e-7), and 2^n built in the exponent bits.
-/// Branch-free so the loops below vectorise; libm's scalar expf was ~6% of a VGGT-1B forward.
-#[inline(always)]
-pub(crate) fn exp_nonpositive(x: f32) -> f32 {
-    const LOG2E: f32 = std::f32::consts::LOG2_E;
-    const LN2_HI: f32 = 0.693_145_75;
-    const LN2_LO: f32 = 1.428_606_8e-6;
-    // Below -87 the result underflows f32's normal range; 0 is what softmax needs there.
-    let keep = if x < -87.0 { 0.0 } else { 1.0 };
-    let x = x.max(-87.0);
-    // Round to nearest with the 1.5 * 2^23 trick (exact for |t| < 2^22): the sum's low
-    // mantissa bits then hold n itself, so 2^n is built with integer ops on those bits. (A
-    // float-to-int `as` cast would not vectorise: Rust's saturating NaN-safe conversion is
-    // lowered to scalar code: the attention kernel took 68 ms instead of 46 ms per VGGT-1B block.)
-    const MAGIC: f32 = 12_582_912.0;
-    let shifted = x * LOG2E + MAGIC;
-    let n = shifted - MAGIC;
-    let r = (x - n * LN2_HI) - n * LN2_LO;
-    let p = 1.0
-        + r * (1.0
-            + r * (0.5
-                + r * (0.166_666_67
-                    + r * (0.041_666_668 + r * (0.008_333_334 + r * 0.001_388_889)))));
-    let bits = (shifted
-        .to_bits()
-        .wrapping_sub(MAGIC.to_bits())
-        .wrapping_add(127))
-        << 23;
-    f32::from_bits(bits) * p * keep
+    Ok(())
 }
 
 /// Lanes of the max and sum reductions: independent accumulators let the compiler use SIMD
@@ -431,12 +448,20 @@ fn softmax_row(row: &mut [f32]) -> f32 {
     1.0 / sum
 }
 
+/// [`softmax_row`] compiled for AVX-512.
+///
+/// # Safety
+/// The CPU must support AVX2, FMA and AVX-512F.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma,avx512f")]
 unsafe fn softmax_row_avx512(row: &mut [f32]) -> f32 {
     softmax_row(row)
 }
 
+/// [`softmax_row`] compiled for AVX2.
+///
+/// # Safety
+/// The CPU must support AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn softmax_row_avx2(row: &mut [f32]) -> f32 {
@@ -448,23 +473,27 @@ unsafe fn softmax_row_avx2(row: &mut [f32]) -> f32 {
 fn softmax_in_place(row: &mut [f32]) -> f32 {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the feature was just detected.
+        let avx2 = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
+        if avx2 && std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: softmax_row_avx512 needs AVX2, FMA and AVX-512F, just detected.
             return unsafe { softmax_row_avx512(row) };
         }
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-            // SAFETY: the features were just detected.
+        if avx2 {
+            // SAFETY: softmax_row_avx2 needs AVX2 and FMA, just detected.
             return unsafe { softmax_row_avx2(row) };
         }
     }
     softmax_row(row)
 }
 
-/// Exact attention for q, k, v [B, heads, N, d] (f32, CPU), without the [N, N] score matrix.
-pub fn blocked_attention(q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
+/// Exact attention for q, k, v [B, heads, N, d] (f32, CPU), without the [N, N] score matrix,
+/// the heads' products run by `kernel`. Inference only.
+pub fn blocked_attention(q: &Tensor, k: &Tensor, v: &Tensor, kernel: HeadKernel) -> Result<Tensor> {
+    check_kernel(kernel)?;
     let d = q.dim(3)?;
     let op = BlockedAttention {
         scale: 1.0 / (d as f32).sqrt(),
+        kernel,
     };
     q.contiguous()?
         .apply_op3_no_bwd(&k.contiguous()?, &v.contiguous()?, &op)
@@ -478,34 +507,13 @@ mod tests {
     /// The heads are merged into an uninitialised output; every element must be written.
     #[test]
     fn fused_attention_writes_every_output_element() {
-        use crate::model::kernels::{all_finite, poison_heap};
+        use crate::kernels::test_util::{all_finite, poison_heap};
         let (b, n, heads, hd) = (2usize, 37usize, 3usize, 64usize);
         let qkv = Tensor::randn(0f32, 1.0, (b, n, 3 * heads * hd), &Device::Cpu).unwrap();
         poison_heap(b * n * heads * hd);
-        let y = fused_self_attention(&qkv, heads, None, None).unwrap();
+        let y = fused_self_attention(&qkv, heads, None, None, HeadKernel::F32).unwrap();
         assert_eq!(y.dims3().unwrap(), (b, n, heads * hd));
         assert!(all_finite(&y));
-    }
-
-    #[test]
-    fn fast_exp_is_accurate() {
-        let mut worst = 0f32;
-        let mut x = -86.9f32;
-        while x <= 0.0 {
-            let e = x.exp();
-            let ours = exp_nonpositive(x);
-            let rel = if e > 1e-37 {
-                ((ours - e) / e).abs()
-            } else {
-                (ours - e).abs()
-            };
-            worst = worst.max(rel);
-            x += 0.0137;
-        }
-        assert!(worst < 1e-6, "worst relative error {worst}");
-        assert_eq!(exp_nonpositive(0.0), 1.0);
-        assert_eq!(exp_nonpositive(-1e4), 0.0);
-        assert_eq!(exp_nonpositive(f32::NEG_INFINITY), 0.0);
     }
 
     #[test]
@@ -528,9 +536,11 @@ mod tests {
                     .matmul(&v)
                     .unwrap()
             };
-            let ours = blocked_attention(&q, &k, &v).unwrap();
-            let diff = crate::model::max_abs_diff(&ours, &naive);
-            assert!(diff < 1e-5, "{b} {h} {n} {nk} {d}: {diff}");
+            for kernel in [HeadKernel::F32, HeadKernel::F32Gemm] {
+                let ours = blocked_attention(&q, &k, &v, kernel).unwrap();
+                let diff = crate::kernels::test_util::max_abs_diff(&ours, &naive);
+                assert!(diff < 1e-5, "{kernel:?} {b} {h} {n} {nk} {d}: {diff}");
+            }
         }
     }
 
@@ -540,7 +550,7 @@ mod tests {
     /// tile layout or a lost block would be off by O(1).
     #[test]
     fn amx_head_is_close_to_f32() {
-        if !amx::available() {
+        if !amx::supported() {
             eprintln!("skipped: no AMX on this machine");
             return;
         }
@@ -556,7 +566,7 @@ mod tests {
             let dims = HeadDims { n, nk, d, dv };
             let scale = 1.0 / (d as f32).sqrt();
             let (mut reference, mut ours) = (vec![0f32; n * dv], vec![0f32; n * dv]);
-            attend_head(&q, &k, &v, dims, scale, &mut reference);
+            attend_head(&q, &k, &v, dims, scale, HeadKernel::F32, &mut reference);
             attend_head_amx(&q, &k, &v, dims, scale, &mut ours);
             let worst = reference
                 .iter()

@@ -15,8 +15,7 @@
 //! values. The result is the exact softmax up to f32 rounding (the online maximum changes
 //! only the order of the rescalings).
 
-use super::attention::exp_nonpositive;
-use super::kernels::exp_nonpositive_x16;
+use super::math::{exp_nonpositive, exp_nonpositive_x16};
 
 /// Width of the heads this kernel takes.
 pub(super) const HEAD_DIM: usize = 64;
@@ -213,6 +212,10 @@ pub(super) fn attend_head(
 /// become `exp(score - max)` with the running maximum raised to the block's, and the running
 /// sum (16 lanes, reduced only at the end) and output row (64 floats) are rescaled by
 /// `exp(old max - new max)` when the maximum grew.
+///
+/// # Safety
+/// The CPU must support AVX-512F; `row` must point to `kc` writable floats (the last partial
+/// vector is read and written through a mask), `sum` to 16 and `out_row` to 64.
 #[target_feature(enable = "avx512f")]
 unsafe fn online_softmax_step(
     row: *mut f32,
@@ -260,6 +263,10 @@ unsafe fn online_softmax_step(
 
 /// Scores of 12 query rows (stride 64 at `q`) against one packed panel of 32 keys, stored as
 /// 12 rows of 32 floats at `out` (row stride `ld`).
+///
+/// # Safety
+/// The CPU must support AVX-512F; `q` must point to 12 rows of 64 floats, `panel` to 64 x 32
+/// floats and `out` to 12 rows of at least 32 floats `ld` apart.
 #[target_feature(enable = "avx512f")]
 unsafe fn scores_12x32(q: *const f32, panel: *const f32, out: *mut f32, ld: usize) {
     use std::arch::x86_64::*;
@@ -281,6 +288,10 @@ unsafe fn scores_12x32(q: *const f32, panel: *const f32, out: *mut f32, ld: usiz
 
 /// `out[6][64] += p[6][kc] v[kc][64]`: probabilities of 6 rows (stride `ld`) times `kc` value
 /// rows (stride 64), added to 6 output rows (stride 64).
+///
+/// # Safety
+/// The CPU must support AVX-512F; `p` must point to 6 rows of `kc` floats `ld` apart, `v` to
+/// `kc` rows of 64 floats and `out` to 6 rows of 64 floats.
 #[target_feature(enable = "avx512f")]
 unsafe fn accumulate_6x64(p: *const f32, ld: usize, v: *const f32, kc: usize, out: *mut f32) {
     use std::arch::x86_64::*;

@@ -9,7 +9,7 @@
 //! (one unaligned load per 16 columns; the 3 taps of a kernel row read the same cache lines).
 //! No packing of the input; each output is loaded and stored once per channel block.
 
-use super::kernels::chunks_for_each;
+use super::threading::chunks_for_each;
 
 /// Output channels per microkernel call (registers: 8 x 3 accumulators).
 pub(super) const CO_BLOCK: usize = 8;
@@ -140,6 +140,11 @@ enum Init<'a> {
 
 /// One 8 x 48 output block over `kc` input channels, from `x` (the first channel's plane,
 /// shifted to the block's first column).
+///
+/// # Safety
+/// The CPU must support AVX-512F; for every channel `ci < kc` and tap `t`, `x` must hold 48
+/// floats from `ci * input.plane + input.offsets[t]`, `w` the block's `kc * 9 * 8` weights, and
+/// `out` must point to 8 rows of 48 writable floats `ld` apart (read too with [`Init::Load`]).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn micro_8x48<const RELU: bool>(

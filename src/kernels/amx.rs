@@ -10,13 +10,17 @@
 //! layer, except that the output is not rounded to bf16 again.
 //!
 //! Linux hands out the tile state only on request (`arch_prctl(ARCH_REQ_XCOMP_PERM)`); without
-//! it the first tile instruction faults. [`available`] asks once and is false where the CPU, the
+//! it the first tile instruction faults. [`supported`] asks once and is false where the CPU, the
 //! kernel or the build does not support AMX, so callers fall back to other kernels.
 
 use rayon::prelude::*;
 use std::sync::OnceLock;
 
-use super::kernels::{gelu_in_place, threaded};
+use candle_core::{CpuStorage, CustomOp1, Layout, Shape, Tensor};
+
+use super::f32_contiguous;
+use super::math::gelu_in_place;
+use super::threading::threaded;
 
 /// Rows of one A tile and of one C tile.
 const TILE_ROWS: usize = 16;
@@ -34,11 +38,12 @@ const UNIT_COLS: usize = 256;
 /// Rows per work unit.
 const UNIT_ROWS: usize = 128;
 
-/// Whether AMX bf16 products can run in this process (checked and requested once). Setting
-/// `DEPT3R_NO_AMX` turns them off (the f32-kernel fallback then runs the bf16 layers).
-pub fn available() -> bool {
-    static AVAILABLE: OnceLock<bool> = OnceLock::new();
-    *AVAILABLE.get_or_init(|| std::env::var_os("DEPT3R_NO_AMX").is_none() && detect())
+/// Whether AMX bf16 products can run in this process: the CPU has AMX-BF16 and AMX-TILE and
+/// the OS granted the tile state (checked and requested once). Whether the model uses them is
+/// [`Backend::select`](super::Backend::select)'s decision.
+pub fn supported() -> bool {
+    static SUPPORTED: OnceLock<bool> = OnceLock::new();
+    *SUPPORTED.get_or_init(detect)
 }
 
 #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
@@ -82,8 +87,8 @@ pub fn bf16_bits(x: f32) -> u16 {
 }
 
 /// The f32 value of bf16 bits.
-#[inline(always)]
-pub fn bf16_value(b: u16) -> f32 {
+#[cfg(test)]
+fn bf16_value(b: u16) -> f32 {
     f32::from_bits((b as u32) << 16)
 }
 
@@ -154,7 +159,7 @@ impl PackedLinear {
     }
 
     /// `x W^T + b` (then the exact GELU with `gelu`) for `x` [m, k] row-major; returns [m, n].
-    /// Needs [`available`].
+    /// Needs [`supported`].
     pub fn forward(&self, x: &[f32], m: usize, gelu: bool) -> Vec<f32> {
         self.product(x, m, gelu, threaded(m * self.n * self.k / 16))
     }
@@ -166,7 +171,7 @@ impl PackedLinear {
     }
 
     fn product(&self, x: &[f32], m: usize, gelu: bool, parallel: bool) -> Vec<f32> {
-        assert!(available(), "AMX is not available");
+        assert!(supported(), "AMX is not available");
         assert_eq!(x.len(), m * self.k, "input size");
         let (n, k) = (self.n, self.k);
         let a = pack_rows(x, m, k, self.k_tiles, parallel);
@@ -178,7 +183,8 @@ impl PackedLinear {
             let (ru, cu) = (u / col_units, u % col_units);
             let rows = ru * UNIT_ROWS..((ru + 1) * UNIT_ROWS).min(m);
             let cols = cu * UNIT_COLS..((cu + 1) * UNIT_COLS).min(n);
-            // SAFETY: units cover disjoint (rows, cols) rectangles of `out`.
+            // SAFETY: AMX is available (asserted above), `out` has room for m x n floats, and
+            // the units cover disjoint (rows, cols) rectangles of it, so none writes another's.
             unsafe { self.run_unit(&a, rows, cols, m, gelu, out_ptr) };
         };
         let units = row_units * col_units;
@@ -289,8 +295,12 @@ fn pack_rows(x: &[f32], m: usize, k: usize, k_tiles: usize, parallel: bool) -> V
 #[inline(always)]
 fn convert_row(src: &[f32], dst: &mut [u16]) {
     #[cfg(target_arch = "x86_64")]
-    if src.len() == TILE_K && std::is_x86_feature_detected!("avx512bf16") {
-        // SAFETY: the feature was just detected; both slices hold 32 values.
+    if src.len() == TILE_K
+        && dst.len() >= TILE_K
+        && std::is_x86_feature_detected!("avx512f")
+        && std::is_x86_feature_detected!("avx512bf16")
+    {
+        // SAFETY: AVX-512F and AVX512-BF16 were just detected; both slices hold 32 values.
         return unsafe { convert_row_avx512(src, dst) };
     }
     for (d, s) in dst
@@ -303,6 +313,10 @@ fn convert_row(src: &[f32], dst: &mut [u16]) {
 
 /// 32 f32 -> 32 bf16 with `vcvtne2ps2bf16` (round to nearest even; NaN stays NaN; unlike
 /// [`bf16_bits`] it flushes denormals to zero, which moves a product by less than 1e-38).
+///
+/// # Safety
+/// The CPU must support AVX-512F and AVX512-BF16, `src` must hold at least 32 values and `dst`
+/// room for 32.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bf16")]
 unsafe fn convert_row_avx512(src: &[f32], dst: &mut [u16]) {
@@ -317,10 +331,12 @@ unsafe fn convert_row_avx512(src: &[f32], dst: &mut [u16]) {
     );
 }
 
+/// The output of [`PackedLinear::product`], shared by its work units.
 #[derive(Clone, Copy)]
 struct OutPtr(*mut f32);
-// SAFETY: the work units write disjoint rectangles.
+// SAFETY: the work units write disjoint rectangles, and the buffer outlives them.
 unsafe impl Send for OutPtr {}
+// SAFETY: as for Send: no element is written by two units or read while they run.
 unsafe impl Sync for OutPtr {}
 
 /// Loads the tile configuration on this thread: tmm0-3 are 16 x 16 f32 accumulators, tmm4-5
@@ -333,7 +349,7 @@ fn tile_config() {
         cfg[16 + 2 * t..18 + 2 * t].copy_from_slice(&64u16.to_le_bytes());
         cfg[48 + t] = TILE_ROWS as u8;
     }
-    // SAFETY: only called after `available` granted the tile state; the config is valid.
+    // SAFETY: only called after `supported` granted the tile state; the config is valid.
     unsafe {
         std::arch::asm!("ldtilecfg [{}]", in(reg) cfg.as_ptr(), options(nostack, readonly));
     }
@@ -414,6 +430,10 @@ fn tile_config() {}
 #[cfg(not(target_arch = "x86_64"))]
 fn tile_release() {}
 
+/// The AMX block kernel does not exist off x86-64.
+///
+/// # Safety
+/// Never called: [`supported`] is false there.
 #[cfg(not(target_arch = "x86_64"))]
 unsafe fn block_kernel(
     _: *const u16,
@@ -424,7 +444,45 @@ unsafe fn block_kernel(
     _: *mut f32,
     _: usize,
 ) {
-    unreachable!("AMX is x86-64 only; `available` is false elsewhere")
+    unreachable!("AMX is x86-64 only; `supported` is false elsewhere")
+}
+
+/// The AMX product as a candle op on an f32 CPU tensor `[.., k]` (inference only).
+struct AmxLinearOp<'a> {
+    packed: &'a PackedLinear,
+    gelu: bool,
+}
+
+impl CustomOp1 for AmxLinearOp<'_> {
+    fn name(&self) -> &'static str {
+        "amx-linear"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = f32_contiguous(s, l, "AMX linear: input")?;
+        let dims = l.shape().dims();
+        let (k, n) = (self.packed.in_dim(), self.packed.out_dim());
+        if dims.last() != Some(&k) {
+            candle_core::bail!("AMX linear: input {:?} does not end in {k}", l.shape());
+        }
+        let m = x.len() / k;
+        let mut shape = dims.to_vec();
+        *shape.last_mut().expect("checked above") = n;
+        let y = self.packed.forward(x, m, self.gelu);
+        Ok((CpuStorage::F32(y), Shape::from(shape)))
+    }
+}
+
+/// `x W^T + b` (then the exact GELU with `gelu`) of the packed layer for a CPU tensor `x`
+/// `[.., k]` of any float dtype: the product runs on f32 rows and the result comes back in
+/// `x`'s dtype. Inference only; needs [`supported`] (an error otherwise).
+pub fn amx_linear(x: &Tensor, packed: &PackedLinear, gelu: bool) -> candle_core::Result<Tensor> {
+    if !supported() {
+        candle_core::bail!("AMX linear layer run on a CPU without AMX");
+    }
+    let x32 = x.to_dtype(candle_core::DType::F32)?.contiguous()?;
+    x32.apply_op1_no_bwd(&AmxLinearOp { packed, gelu })?
+        .to_dtype(x.dtype())
 }
 
 #[cfg(test)]
@@ -455,7 +513,7 @@ mod tests {
     /// that are not multiples of the tiles or the work units, with bias and GELU.
     #[test]
     fn amx_linear_matches_reference_on_rounded_operands() {
-        if !available() {
+        if !supported() {
             eprintln!("skipped: no AMX on this machine");
             return;
         }
@@ -479,7 +537,7 @@ mod tests {
                         acc += round(x[i * k + kk]) * round(w[j * k + kk]);
                     }
                     let expect = if gelu {
-                        super::super::kernels::gelu(acc as f32) as f64
+                        super::super::math::gelu(acc as f32) as f64
                     } else {
                         acc
                     };

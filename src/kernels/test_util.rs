@@ -1,0 +1,29 @@
+//! Helpers of the unit tests of the kernels and of the model.
+
+use candle_core::Tensor;
+
+/// Largest absolute elementwise difference of two same-shaped tensors (unit tests of the
+/// fast paths against their reference forms).
+pub(crate) fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    assert_eq!(a.dims(), b.dims(), "shape mismatch");
+    (a - b)
+        .and_then(|d| d.abs())
+        .and_then(|d| d.flatten_all())
+        .and_then(|d| d.max(0))
+        .and_then(|d| d.to_scalar::<f32>())
+        .expect("difference of two tensors")
+}
+
+/// Frees a NaN-filled buffer of `len` floats, so that the next allocation of that size (which
+/// glibc's single arena hands back from its free lists) starts out as NaN: a kernel that leaves
+/// part of an uninitialised output unwritten then shows NaN. Tests only.
+pub(crate) fn poison_heap(len: usize) {
+    std::hint::black_box(vec![f32::NAN; len]);
+}
+
+/// Whether every element of a tensor is finite (a NaN left by [`poison_heap`] fails it).
+pub(crate) fn all_finite(t: &Tensor) -> bool {
+    t.flatten_all()
+        .and_then(|t| t.to_vec1::<f32>())
+        .is_ok_and(|v| v.iter().all(|x| x.is_finite()))
+}
