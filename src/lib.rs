@@ -11,6 +11,7 @@ pub mod eval;
 pub mod geometry;
 #[cfg(feature = "ipc")]
 pub mod ipc;
+pub mod kernels;
 pub mod model;
 pub mod msgs;
 pub mod pipeline;
