@@ -91,8 +91,12 @@ fn resume_continues_exactly_across_the_phase_change() {
 #[test]
 fn vggt_init_copies_the_point_head_and_zeroes_the_embeddings() {
     let dev = Device::Cpu;
-    let (net, had_motion) = Trainable::from_checkpoint(&fixture(), &tiny_dept3r(), &dev).unwrap();
-    assert!(!had_motion);
+    let (net, report) = Trainable::from_checkpoint(&fixture(), &tiny_dept3r(), &dev).unwrap();
+    assert!(report.initialised_motion_head());
+    assert!(report
+        .initialised
+        .contains(&"aggregator.query_embed".to_string()));
+    assert!(report.ignored.is_empty());
     let w: std::collections::HashMap<String, Tensor> = net.weights().unwrap().into_iter().collect();
     let mut copied = 0;
     for (name, t) in &w {

@@ -5,9 +5,12 @@
 //!   the weights resident at the same time.
 //! - PyTorch `.pt` / `.pth` files (zip pickles) go through candle's pickle reader, with or
 //!   without a `state_dict` / `model` wrapper.
-//! - Loading is strict: a missing tensor, an unexpected one (apart from `track_head.*`, which
-//!   this project does not port) or a mis-shaped one is an error that names the tensor and both
-//!   shapes.
+//! - Loading is strict: a missing tensor, an unexpected one (apart from [`IGNORED_PREFIXES`]:
+//!   `track_head.*`, which this project does not port) or a mis-shaped one is an error that
+//!   names the tensor and both shapes. Inference ([`strict_var_builder`]) and training
+//!   ([`Checkpoint::fill_varmap`]) resolve names through the same rules.
+//! - The DePT3R additions to VGGT ([`Addition`]) and their initialisation from a VGGT
+//!   checkpoint ([`vggt_init`]) are defined here once.
 //! - Checkpoints this project saves carry their [`ModelConfig`] as JSON under the safetensors
 //!   metadata key [`CONFIG_METADATA_KEY`].
 
@@ -18,15 +21,90 @@ use std::sync::{Arc, Mutex};
 use anyhow::{bail, Context};
 use candle_core::{DType, Device, Shape, Tensor};
 use candle_nn::var_builder::SimpleBackend;
-use candle_nn::VarBuilder;
+use candle_nn::{VarBuilder, VarMap};
 
 use super::config::ModelConfig;
 
 /// Safetensors metadata key holding the model config (JSON).
 pub const CONFIG_METADATA_KEY: &str = "dept3r_config";
 
-/// Prefixes of checkpoint tensors that are allowed to be present but unused.
-const IGNORED_PREFIXES: &[&str] = &["track_head."];
+/// Prefixes of checkpoint tensors that are allowed to be present but unused: VGGT's tracking
+/// head (the released VGGT-1B checkpoint holds 394 such tensors), which DePT3R replaces with
+/// its motion head.
+pub const IGNORED_PREFIXES: &[&str] = &["track_head."];
+
+/// Whether a checkpoint tensor is one the loaders skip ([`IGNORED_PREFIXES`]).
+pub fn is_ignored(name: &str) -> bool {
+    IGNORED_PREFIXES.iter().any(|p| name.starts_with(p))
+}
+
+/// Checkpoint-name prefix of the motion head.
+pub const MOTION_HEAD_PREFIX: &str = "motion_head.";
+/// Checkpoint name of the query embedding.
+pub const QUERY_EMBED: &str = "aggregator.query_embed";
+/// Checkpoint-name prefix of the intrinsic embedding.
+pub const INTRINSIC_EMBED_PREFIX: &str = "aggregator.intrinsic_embed.";
+/// Checkpoint-name prefix of the point head (the motion head's initialisation).
+const POINT_HEAD_PREFIX: &str = "point_head.";
+
+/// The parts DePT3R adds to VGGT, recognised by their tensor names.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Addition {
+    MotionHead,
+    QueryEmbed,
+    IntrinsicEmbed,
+}
+
+impl Addition {
+    /// The addition a checkpoint tensor belongs to, if any.
+    pub fn of(name: &str) -> Option<Self> {
+        if name.starts_with(MOTION_HEAD_PREFIX) {
+            Some(Self::MotionHead)
+        } else if name == QUERY_EMBED {
+            Some(Self::QueryEmbed)
+        } else if name.starts_with(INTRINSIC_EMBED_PREFIX) {
+            Some(Self::IntrinsicEmbed)
+        } else {
+            None
+        }
+    }
+}
+
+/// Whether a checkpoint tensor belongs to one of the DePT3R additions.
+pub fn is_addition(name: &str) -> bool {
+    Addition::of(name).is_some()
+}
+
+/// The paper's initialisation of a DePT3R addition that a VGGT checkpoint lacks: the motion
+/// head is a copy of the point head, the query and intrinsic embeddings are zero (so a VGGT
+/// checkpoint starts out predicting exactly what VGGT does). `None` for other tensors.
+pub fn vggt_init(name: &str) -> Option<Substitute> {
+    match Addition::of(name)? {
+        Addition::MotionHead => {
+            let rest = &name[MOTION_HEAD_PREFIX.len()..];
+            Some(Substitute::Rename(format!("{POINT_HEAD_PREFIX}{rest}")))
+        }
+        Addition::QueryEmbed | Addition::IntrinsicEmbed => Some(Substitute::Zeros),
+    }
+}
+
+/// What a loader does about a DePT3R addition the config asks for and the checkpoint lacks.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MissingAdditions {
+    /// A missing tensor like any other.
+    Refuse,
+    /// The paper's initialisation ([`vggt_init`]).
+    InitFromVggt,
+}
+
+impl MissingAdditions {
+    fn substitute(self, name: &str) -> Option<Substitute> {
+        match self {
+            Self::Refuse => None,
+            Self::InitFromVggt => vggt_init(name),
+        }
+    }
+}
 
 fn to_candle_dtype(d: safetensors::Dtype) -> anyhow::Result<DType> {
     Ok(match d {
@@ -250,7 +328,7 @@ fn release_pages(mmap: &memmap2::Mmap, start: usize, end: usize) {
 
 /// Where a tensor the model asks for comes from when it is not in the checkpoint under its own
 /// name (DePT3R initialisation from a VGGT checkpoint).
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq, Eq)]
 pub enum Substitute {
     /// Copy of another tensor of the checkpoint (motion head <- point head).
     Rename(String),
@@ -259,25 +337,152 @@ pub enum Substitute {
 
 type Requested = Arc<Mutex<BTreeMap<String, Vec<usize>>>>;
 
-/// Maps a tensor name the checkpoint lacks to where it comes from instead (or `None`: missing).
-pub type SubstituteFn = Arc<dyn Fn(&str) -> Option<Substitute> + Send + Sync>;
+/// Options of [`Checkpoint::fill_varmap`].
+#[derive(Clone, Copy, Debug)]
+pub struct FillOptions<'a> {
+    pub missing_additions: MissingAdditions,
+    /// Prefixes of further tensors the checkpoint may hold besides the model's (a training
+    /// checkpoint's optimiser moments), skipped like [`IGNORED_PREFIXES`].
+    pub also_ignored: &'a [&'a str],
+}
+
+/// What [`Checkpoint::fill_varmap`] did besides reading tensors under their own names.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct LoadReport {
+    /// Variables set by [`vggt_init`] because the checkpoint lacks them, sorted.
+    pub initialised: Vec<String>,
+    /// Checkpoint tensors skipped (ignored prefixes), sorted.
+    pub ignored: Vec<String>,
+}
+
+impl LoadReport {
+    /// Whether the motion head was copied from the point head (a VGGT checkpoint).
+    pub fn initialised_motion_head(&self) -> bool {
+        self.initialised
+            .iter()
+            .any(|n| Addition::of(n) == Some(Addition::MotionHead))
+    }
+}
+
+impl Checkpoint {
+    /// The tensor the model's `name` of shape `want` gets, and the checkpoint tensor it was read
+    /// from (`None`: zeros). The one place that decides where a model tensor comes from.
+    fn load_for(
+        &self,
+        name: &str,
+        want: &Shape,
+        missing: MissingAdditions,
+        dtype: DType,
+        dev: &Device,
+    ) -> anyhow::Result<(Tensor, Option<String>)> {
+        let source = if self.shapes.contains_key(name) {
+            name.to_string()
+        } else {
+            match missing.substitute(name) {
+                Some(Substitute::Zeros) => return Ok((Tensor::zeros(want, dtype, dev)?, None)),
+                Some(Substitute::Rename(other)) => other,
+                None => bail!(
+                    "tensor {name} (shape {:?}) is missing from {}",
+                    want.dims(),
+                    self.path.display()
+                ),
+            }
+        };
+        let Some(file_shape) = self.shapes.get(&source) else {
+            bail!(
+                "tensor {source} (needed for {name}) is missing from {}",
+                self.path.display()
+            );
+        };
+        if file_shape.as_slice() != want.dims() {
+            bail!(
+                "tensor {source}: {} has shape {file_shape:?} but the model config expects {:?} \
+                 (is this a checkpoint of another config?)",
+                self.path.display(),
+                want.dims()
+            );
+        }
+        let t = self.tensor(&source, dev)?.to_dtype(dtype)?;
+        Ok((t, Some(source)))
+    }
+
+    /// Fails when the checkpoint holds tensors that are neither `used` nor ignored
+    /// ([`IGNORED_PREFIXES`], `also_ignored`), naming them; returns the ignored ones.
+    fn check_unused(
+        &self,
+        used: &dyn Fn(&str) -> bool,
+        also_ignored: &[&str],
+    ) -> anyhow::Result<Vec<String>> {
+        let mut ignored = Vec::new();
+        let mut unexpected = Vec::new();
+        for name in self.shapes.keys().filter(|n| !used(n)) {
+            if is_ignored(name) || also_ignored.iter().any(|p| name.starts_with(p)) {
+                ignored.push(name.clone());
+            } else {
+                unexpected.push(name);
+            }
+        }
+        if unexpected.is_empty() {
+            return Ok(ignored);
+        }
+        let shown: Vec<String> = unexpected
+            .iter()
+            .take(8)
+            .map(|n| format!("{n} {:?}", self.shapes[*n]))
+            .collect();
+        bail!(
+            "{} holds {} tensor(s) the model config does not use (is this a checkpoint of another config?): {}{}",
+            self.path.display(),
+            unexpected.len(),
+            shown.join(", "),
+            if unexpected.len() > 8 { ", ..." } else { "" }
+        )
+    }
+
+    /// Sets every variable of `varmap` (a model built over `VarBuilder::from_varmap`) from the
+    /// checkpoint, by the rules of inference loading: each variable must be in the checkpoint
+    /// with its shape (or be an addition `opts.missing_additions` initialises), and every
+    /// checkpoint tensor must be used or ignored.
+    pub fn fill_varmap(&self, varmap: &VarMap, opts: &FillOptions) -> anyhow::Result<LoadReport> {
+        let vars = {
+            let data = varmap.data().lock().expect("varmap lock");
+            let mut vars: Vec<(String, candle_core::Var)> =
+                data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+            vars.sort_by(|a, b| a.0.cmp(&b.0));
+            vars
+        };
+        let mut used = BTreeSet::new();
+        let mut initialised = Vec::new();
+        for (name, var) in &vars {
+            let t = var.as_tensor();
+            let (value, source) = self.load_for(
+                name,
+                t.shape(),
+                opts.missing_additions,
+                t.dtype(),
+                t.device(),
+            )?;
+            if source.as_deref() != Some(name.as_str()) {
+                initialised.push(name.clone());
+            }
+            used.insert(name.clone());
+            used.extend(source);
+            var.set(&value)
+                .with_context(|| format!("setting {name} from {}", self.path.display()))?;
+        }
+        let ignored = self.check_unused(&|n| used.contains(n), opts.also_ignored)?;
+        Ok(LoadReport {
+            initialised,
+            ignored,
+        })
+    }
+}
 
 /// A strict `VarBuilder` backend over a checkpoint that records every tensor the model asks for.
 pub struct StrictBackend {
     ckpt: Arc<Checkpoint>,
-    substitute: SubstituteFn,
+    missing: MissingAdditions,
     requested: Requested,
-}
-
-impl StrictBackend {
-    fn shape_error(&self, name: &str, file: &[usize], want: &Shape) -> candle_core::Error {
-        candle_core::Error::Msg(format!(
-            "tensor {name}: {} has shape {file:?} but the model config expects {:?} \
-             (is this a checkpoint of another config?)",
-            self.ckpt.path.display(),
-            want.dims()
-        ))
-    }
 }
 
 impl SimpleBackend for StrictBackend {
@@ -293,34 +498,10 @@ impl SimpleBackend for StrictBackend {
             .lock()
             .expect("requested-set lock")
             .insert(name.to_string(), s.dims().to_vec());
-        let source_name = match self.ckpt.shapes.get(name) {
-            Some(_) => name.to_string(),
-            None => match (self.substitute)(name) {
-                Some(Substitute::Zeros) => return Tensor::zeros(s, dtype, dev),
-                Some(Substitute::Rename(other)) => other,
-                None => {
-                    return Err(candle_core::Error::Msg(format!(
-                        "tensor {name} (shape {:?}) is missing from {}",
-                        s.dims(),
-                        self.ckpt.path.display()
-                    )))
-                }
-            },
-        };
-        let file_shape = self.ckpt.shapes.get(&source_name).ok_or_else(|| {
-            candle_core::Error::Msg(format!(
-                "tensor {source_name} (needed for {name}) is missing from {}",
-                self.ckpt.path.display()
-            ))
-        })?;
-        if file_shape.as_slice() != s.dims() {
-            return Err(self.shape_error(&source_name, file_shape, &s));
-        }
-        let t = self
-            .ckpt
-            .tensor(&source_name, dev)
-            .map_err(|e| candle_core::Error::Msg(format!("{e:#}")))?;
-        t.to_dtype(dtype)
+        self.ckpt
+            .load_for(name, &s, self.missing, dtype, dev)
+            .map(|(t, _)| t)
+            .map_err(|e| candle_core::Error::Msg(format!("{e:#}")))
     }
 
     fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
@@ -340,14 +521,14 @@ impl SimpleBackend for StrictBackend {
 /// [`check_unexpected`]).
 pub fn strict_var_builder(
     ckpt: Arc<Checkpoint>,
-    substitute: SubstituteFn,
+    missing: MissingAdditions,
     dtype: DType,
     dev: &Device,
 ) -> (VarBuilder<'static>, Requested) {
     let requested: Requested = Arc::default();
     let backend = StrictBackend {
         ckpt,
-        substitute,
+        missing,
         requested: requested.clone(),
     };
     let vb = VarBuilder::from_backend(Box::new(backend), dtype, dev.clone());
@@ -358,27 +539,8 @@ pub fn strict_var_builder(
 /// prefixes), naming them.
 pub fn check_unexpected(ckpt: &Checkpoint, requested: &Requested) -> anyhow::Result<()> {
     let used = requested.lock().expect("requested-set lock");
-    let unexpected: Vec<&String> = ckpt
-        .shapes
-        .keys()
-        .filter(|n| !used.contains_key(*n))
-        .filter(|n| !IGNORED_PREFIXES.iter().any(|p| n.starts_with(p)))
-        .collect();
-    if unexpected.is_empty() {
-        return Ok(());
-    }
-    let shown: Vec<String> = unexpected
-        .iter()
-        .take(8)
-        .map(|n| format!("{n} {:?}", ckpt.shapes[*n]))
-        .collect();
-    bail!(
-        "{} holds {} tensor(s) the model config does not use (is this a checkpoint of another config?): {}{}",
-        ckpt.path.display(),
-        unexpected.len(),
-        shown.join(", "),
-        if unexpected.len() > 8 { ", ..." } else { "" }
-    )
+    ckpt.check_unused(&|n| used.contains_key(n), &[])?;
+    Ok(())
 }
 
 /// A backend that hands out a zero-cost broadcast zero of the asked shape and records the name:
@@ -496,4 +658,49 @@ pub fn save_checkpoint(
     std::fs::rename(&tmp, path)
         .with_context(|| format!("cannot move {} to {}", tmp.display(), path.display()))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn additions_are_recognised_by_name() {
+        assert_eq!(
+            Addition::of("motion_head.scratch.output_conv1.weight"),
+            Some(Addition::MotionHead)
+        );
+        assert_eq!(
+            Addition::of("aggregator.query_embed"),
+            Some(Addition::QueryEmbed)
+        );
+        assert_eq!(
+            Addition::of("aggregator.intrinsic_embed.bias"),
+            Some(Addition::IntrinsicEmbed)
+        );
+        assert_eq!(Addition::of("point_head.scratch.output_conv1.weight"), None);
+        assert_eq!(Addition::of("aggregator.query_embed_extra"), None);
+        assert!(is_ignored("track_head.tracker.fmap_norm.weight"));
+        assert!(!is_ignored("point_head.extra"));
+    }
+
+    #[test]
+    fn vggt_init_copies_the_point_head_and_zeroes_the_embeddings() {
+        assert_eq!(
+            vggt_init("motion_head.scratch.output_conv1.weight"),
+            Some(Substitute::Rename(
+                "point_head.scratch.output_conv1.weight".into()
+            ))
+        );
+        assert_eq!(vggt_init("aggregator.query_embed"), Some(Substitute::Zeros));
+        assert_eq!(
+            vggt_init("aggregator.intrinsic_embed.weight"),
+            Some(Substitute::Zeros)
+        );
+        assert_eq!(vggt_init("point_head.scratch.output_conv1.weight"), None);
+        assert_eq!(
+            MissingAdditions::Refuse.substitute("aggregator.query_embed"),
+            None
+        );
+    }
 }

@@ -48,7 +48,7 @@ pub use loading::{save_checkpoint, Checkpoint};
 use aggregator::Aggregator;
 use camera_head::CameraHead;
 use dpt::{Activation, DptHead};
-use loading::Substitute;
+use loading::{is_addition, MissingAdditions};
 
 /// How a checkpoint is turned into a model.
 #[derive(Clone, Debug, Default)]
@@ -112,13 +112,6 @@ pub struct Dept3r {
     motion_head: Option<DptHead>,
     device: Device,
     matmul_precision: MatmulPrecision,
-}
-
-/// Whether a checkpoint tensor belongs to one of the DePT3R additions.
-fn is_addition(name: &str) -> bool {
-    name.starts_with("motion_head.")
-        || name == "aggregator.query_embed"
-        || name.starts_with("aggregator.intrinsic_embed.")
 }
 
 impl Dept3r {
@@ -208,21 +201,13 @@ impl Dept3r {
                 config.intrinsic_embed = false;
             }
         }
-        let substitute: loading::SubstituteFn = if init {
-            Arc::new(|name: &str| {
-                if let Some(rest) = name.strip_prefix("motion_head.") {
-                    Some(Substitute::Rename(format!("point_head.{rest}")))
-                } else if is_addition(name) {
-                    Some(Substitute::Zeros)
-                } else {
-                    None
-                }
-            })
+        let missing = if init {
+            MissingAdditions::InitFromVggt
         } else {
-            Arc::new(|_: &str| None)
+            MissingAdditions::Refuse
         };
         let dtype = opts.dtype.unwrap_or(DType::F32);
-        let (vb, requested) = loading::strict_var_builder(ckpt.clone(), substitute, dtype, device);
+        let (vb, requested) = loading::strict_var_builder(ckpt.clone(), missing, dtype, device);
         let model =
             Self::new(vb, &config).with_context(|| format!("loading {}", path.display()))?;
         loading::check_unexpected(&ckpt, &requested)?;

@@ -7,6 +7,9 @@ use std::collections::HashMap;
 use anyhow::{bail, Context};
 use candle_core::{backprop::GradStore, DType, Tensor, Var};
 
+/// Name prefix of the optimiser state in a training checkpoint.
+pub const STATE_PREFIX: &str = "adam.";
+
 /// A set of parameters sharing one learning-rate multiplier.
 pub struct ParamGroup {
     pub name: String,
@@ -131,7 +134,8 @@ impl Adam {
         Ok(StepInfo { grad_norm: norm })
     }
 
-    /// The moments as named tensors (`adam.m.<param>`, `adam.v.<param>`).
+    /// The moments as named tensors (`adam.m.<param>`, `adam.v.<param>`, under
+    /// [`STATE_PREFIX`]).
     pub fn state_tensors(&self) -> Vec<(String, Tensor)> {
         let mut out: Vec<(String, Tensor)> = Vec::new();
         for (n, m) in &self.m {

@@ -21,9 +21,12 @@ use rand_chacha::ChaCha8Rng;
 
 use super::data::{sample, Sample, SampleConfig};
 use super::losses::{camera_loss, dense_loss, DenseTerms, CONF_ALPHA};
-use super::optim::{Adam, ParamGroup, Schedule};
+use super::optim::{Adam, ParamGroup, Schedule, STATE_PREFIX};
 use crate::eval::{evaluate_sequence, EvalReport, EvalSequence};
-use crate::model::{loading::Checkpoint, save_checkpoint, Dept3r, ForwardOptions, ModelConfig};
+use crate::model::loading::{
+    vggt_init, Addition, Checkpoint, FillOptions, LoadReport, MissingAdditions, Substitute,
+};
+use crate::model::{save_checkpoint, Dept3r, ForwardOptions, ModelConfig};
 
 /// Which phases a run does.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -219,10 +222,8 @@ pub struct Trainable {
 }
 
 impl Trainable {
-    /// Builds the network with every parameter a variable, initialised from scratch: weights
-    /// normal with std 1/sqrt(fan_in), biases 0, norms 1, layer scales 0.1, tokens and position
-    /// embeddings normal(0.02), the query and intrinsic embeddings 0.
-    pub fn from_scratch(config: &ModelConfig, seed: u64, device: &Device) -> anyhow::Result<Self> {
+    /// The network with every parameter a variable (values not yet chosen).
+    fn build(config: &ModelConfig, device: &Device) -> anyhow::Result<Self> {
         let varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
         let model = Dept3r::new(vb, config)?;
@@ -232,19 +233,27 @@ impl Trainable {
         };
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
         let model_no_motion = Dept3r::new(vb, &reduced)?;
-        let t = Self {
+        Ok(Self {
             config: config.clone(),
             varmap,
             model,
             model_no_motion,
             device: device.clone(),
-        };
+        })
+    }
+
+    /// Builds the network with every parameter a variable, initialised from scratch: weights
+    /// normal with std 1/sqrt(fan_in), biases 0, norms 1, layer scales 0.1, tokens and position
+    /// embeddings normal(0.02), the query and intrinsic embeddings 0.
+    pub fn from_scratch(config: &ModelConfig, seed: u64, device: &Device) -> anyhow::Result<Self> {
+        let t = Self::build(config, device)?;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         for (name, var) in t.sorted_vars() {
             let shape = var.as_tensor().dims().to_vec();
             let n: usize = shape.iter().product();
             let leaf = name.rsplit('.').next().unwrap_or("");
-            let values: Vec<f32> = if is_zero_init(&name) || leaf == "bias" {
+            let values: Vec<f32> = if vggt_init(&name) == Some(Substitute::Zeros) || leaf == "bias"
+            {
                 vec![0.0; n]
             } else if leaf == "gamma" {
                 vec![0.1; n]
@@ -270,63 +279,34 @@ impl Trainable {
         Ok(t)
     }
 
-    /// Builds the network and sets every variable from a VGGT or DePT3R checkpoint, strictly by
-    /// name. For a VGGT checkpoint (no DePT3R additions) the motion head is copied from the
-    /// point head and the embeddings are zero (the paper's initialisation); returns whether the
-    /// checkpoint had a motion head.
+    /// Builds the network and sets every variable from a VGGT or DePT3R checkpoint through the
+    /// model's strict loader ([`Checkpoint::fill_varmap`]): VGGT's track head is skipped, any
+    /// other tensor the config does not use, a missing or a mis-shaped one is an error naming
+    /// it. Additions the checkpoint lacks get the paper's initialisation (motion head from the
+    /// point head, embeddings zero); the report says which. A training checkpoint's optimiser
+    /// moments are skipped.
     pub fn from_checkpoint(
         path: &Path,
         config: &ModelConfig,
         device: &Device,
-    ) -> anyhow::Result<(Self, bool)> {
-        let ckpt = Checkpoint::open(path)?;
-        let mut t = Self::from_scratch(config, 0, device)?;
-        let has_motion = ckpt.shapes().keys().any(|n| n.starts_with("motion_head."));
-        let mut used = std::collections::HashSet::new();
-        for (name, var) in t.sorted_vars() {
-            let src = if ckpt.shapes().contains_key(&name) {
-                Some(name.clone())
-            } else if let Some(rest) = name.strip_prefix("motion_head.") {
-                Some(format!("point_head.{rest}"))
-            } else if is_zero_init(&name) {
-                None
-            } else {
-                bail!(
-                    "{}: no tensor {name} (the config does not match this checkpoint)",
-                    path.display()
-                );
-            };
-            let Some(src) = src else { continue };
-            let value = ckpt
-                .tensor(&src, device)
-                .with_context(|| format!("{}: tensor {src}", path.display()))?
-                .to_dtype(DType::F32)?;
-            if value.dims() != var.as_tensor().dims() {
-                bail!(
-                    "{}: {src} has shape {:?}, the model's {name} needs {:?}",
-                    path.display(),
-                    value.dims(),
-                    var.as_tensor().dims()
-                );
-            }
-            var.set(&value)?;
-            used.insert(src);
-        }
-        let unused: Vec<&String> = ckpt
-            .shapes()
-            .keys()
-            .filter(|n| !used.contains(*n) && !n.starts_with("adam."))
-            .collect();
-        if !unused.is_empty() {
-            bail!(
-                "{}: {} tensor(s) the model does not use, e.g. {} (wrong --config?)",
-                path.display(),
-                unused.len(),
-                unused[0]
-            );
-        }
-        t.config = config.clone();
-        Ok((t, has_motion))
+    ) -> anyhow::Result<(Self, LoadReport)> {
+        Self::from_opened(&Checkpoint::open(path)?, config, device)
+    }
+
+    fn from_opened(
+        ckpt: &Checkpoint,
+        config: &ModelConfig,
+        device: &Device,
+    ) -> anyhow::Result<(Self, LoadReport)> {
+        let t = Self::build(config, device)?;
+        let report = ckpt.fill_varmap(
+            &t.varmap,
+            &FillOptions {
+                missing_additions: MissingAdditions::InitFromVggt,
+                also_ignored: &[STATE_PREFIX],
+            },
+        )?;
+        Ok((t, report))
     }
 
     /// The variables sorted by name.
@@ -357,10 +337,12 @@ impl Trainable {
         let vars: HashMap<String, Var> = self.sorted_vars().into_iter().collect();
         let mut copied = 0;
         for (name, var) in &vars {
-            if let Some(rest) = name.strip_prefix("motion_head.") {
+            if let (Some(Addition::MotionHead), Some(Substitute::Rename(source))) =
+                (Addition::of(name), vggt_init(name))
+            {
                 let src = vars
-                    .get(&format!("point_head.{rest}"))
-                    .with_context(|| format!("no point_head.{rest} for {name}"))?;
+                    .get(&source)
+                    .with_context(|| format!("no {source} for {name}"))?;
                 var.set(&src.as_tensor().detach().copy()?)?;
                 copied += 1;
             }
@@ -377,9 +359,10 @@ impl Trainable {
         let mut fast_g = Vec::new();
         let mut rest = Vec::new();
         for (name, var) in self.sorted_vars() {
-            let is_motion = name.starts_with("motion_head.");
-            let is_query = name == "aggregator.query_embed";
-            let is_intr = name.starts_with("aggregator.intrinsic_embed.");
+            let addition = Addition::of(&name);
+            let is_motion = addition == Some(Addition::MotionHead);
+            let is_query = addition == Some(Addition::QueryEmbed);
+            let is_intr = addition == Some(Addition::IntrinsicEmbed);
             match phase {
                 1 => {
                     if is_motion || is_query {
@@ -417,10 +400,6 @@ impl Trainable {
             },
         ]
     }
-}
-
-fn is_zero_init(name: &str) -> bool {
-    name == "aggregator.query_embed" || name.starts_with("aggregator.intrinsic_embed.")
 }
 
 /// `n` draws of N(0, std^2) (Box-Muller).
@@ -613,13 +592,21 @@ impl Trainer {
         let net = match start {
             Start::Scratch => Trainable::from_scratch(config, opts.init_seed, device)?,
             Start::Init(p) => {
-                let (net, has_motion) = Trainable::from_checkpoint(&p, config, device)?;
+                let (net, report) = Trainable::from_checkpoint(&p, config, device)?;
                 // A VGGT checkpoint's motion head is already the copied point head.
                 history.motion_initialised = config.motion_head;
-                if !has_motion && config.motion_head {
+                if report.initialised_motion_head() {
                     tracing::info!(
                         "{}: VGGT checkpoint: motion head initialised from the point head, embeddings zero",
                         p.display()
+                    );
+                }
+                if !report.ignored.is_empty() {
+                    tracing::info!(
+                        "{}: skipped {} tensor(s) this model does not use (e.g. {})",
+                        p.display(),
+                        report.ignored.len(),
+                        report.ignored[0]
                     );
                 }
                 net
@@ -641,9 +628,9 @@ impl Trainer {
                 // The run's definition comes from the checkpoint; only the step count may grow.
                 let steps = opts.steps.max(stored.steps);
                 opts = TrainOptions { steps, ..stored };
-                let (net, _) = Trainable::from_checkpoint(&p, &cfg, device)?;
+                let (net, _) = Trainable::from_opened(&ckpt, &cfg, device)?;
                 let mut st = HashMap::new();
-                for name in ckpt.shapes().keys().filter(|n| n.starts_with("adam.")) {
+                for name in ckpt.shapes().keys().filter(|n| n.starts_with(STATE_PREFIX)) {
                     st.insert(name.clone(), ckpt.tensor(name, device)?);
                 }
                 adam_state = Some(st);
