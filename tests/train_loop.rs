@@ -4,7 +4,9 @@ use std::path::PathBuf;
 
 use candle_core::{Device, Tensor};
 use dept3r::model::ModelConfig;
-use dept3r::train::{NoProgress, Phases, SampleConfig, Start, TrainOptions, Trainable, Trainer};
+use dept3r::train::{
+    NoProgress, Phase, Phases, SampleConfig, Start, TrainOptions, Trainable, Trainer,
+};
 
 #[path = "support/tensors.rs"]
 mod tensors;
@@ -82,9 +84,9 @@ fn resume_continues_exactly_across_the_phase_change() {
         assert!((a - b).abs() < 1e-5 * a.abs().max(1.0), "{la:?} vs {lb:?}");
     }
     // Phase 1 has no motion loss, phase 2 has.
-    assert_eq!(full.history.losses[0].phase, 1);
+    assert_eq!(full.history.losses[0].phase, Phase::Reconstruction);
     assert_eq!(full.history.losses[0].motion, 0.0);
-    assert_eq!(full.history.losses[3].phase, 2);
+    assert_eq!(full.history.losses[3].phase, Phase::Motion);
     assert!(full.history.losses[3].motion > 0.0);
 }
 
@@ -118,7 +120,7 @@ fn vggt_init_copies_the_point_head_and_zeroes_the_embeddings() {
     }
     // Phase groups: phase 1 trains the intrinsic embedding at 10x and freezes the motion head
     // and the query embedding; phase 2 trains those two at 10x.
-    let g1 = net.groups(1, 10.0);
+    let g1 = net.groups(Phase::Reconstruction, 10.0);
     let in_group = |g: &[dept3r::train::ParamGroup], i: usize, n: &str| {
         g[i].params.iter().any(|(p, _)| p == n)
     };
@@ -130,7 +132,7 @@ fn vggt_init_copies_the_point_head_and_zeroes_the_embeddings() {
     assert!(!g1
         .iter()
         .any(|g| g.params.iter().any(|(p, _)| p == "aggregator.query_embed")));
-    let g2 = net.groups(2, 10.0);
+    let g2 = net.groups(Phase::Motion, 10.0);
     assert!(in_group(&g2, 0, "aggregator.query_embed"));
     assert!(in_group(&g2, 0, "motion_head.scratch.output_conv1.weight"));
     assert!(in_group(&g2, 1, "aggregator.intrinsic_embed.weight"));
@@ -154,6 +156,6 @@ fn phase_two_from_vggt_fixture_trains() {
         .history
         .losses
         .iter()
-        .all(|r| r.phase == 2 && r.total.is_finite()));
+        .all(|r| r.phase == Phase::Motion && r.total.is_finite()));
     assert!(max_diff(&before, &t.net.weights().unwrap()) > 0.0);
 }

@@ -11,6 +11,7 @@ use nalgebra::{Matrix3, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+use super::phase::Phase;
 use crate::geometry::{extri_intri_to_pose_encoding, GtNormalization, DEPTH_EPS};
 use crate::synth::{build_scene, Preset, SynthConfig};
 
@@ -228,20 +229,23 @@ fn mix(a: u64, b: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-/// The sample of training step `step` for data seed `seed`. `with_motion` computes the motion
-/// targets (phase 2); `query_random` picks a random query frame (else frame 0).
+/// The sample of training step `step` for data seed `seed`. In [`Phase::Motion`] the query
+/// frame is random and the motion targets are computed; in [`Phase::Reconstruction`] the query
+/// is frame 0 and the motion targets stay zero.
 pub fn sample(
     seed: u64,
     step: u64,
     cfg: &SampleConfig,
-    with_motion: bool,
-    query_random: bool,
+    phase: Phase,
     patch: usize,
 ) -> anyhow::Result<Sample> {
     let mut rng = ChaCha8Rng::seed_from_u64(mix(seed, step));
     let s = rng.gen_range(cfg.min_frames.max(1)..=cfg.max_frames.max(cfg.min_frames.max(1)));
     let stride = rng.gen_range(1..=cfg.max_stride.max(1));
-    let query = if query_random { rng.gen_range(0..s) } else { 0 };
+    let query = match phase {
+        Phase::Motion => rng.gen_range(0..s),
+        Phase::Reconstruction => 0,
+    };
     let scene_seed = mix(seed ^ 0xD1B5_4A32_D192_ED03, step) % TRAIN_SEED_LIMIT;
     let preset = if rng.gen_bool(cfg.busy_fraction.clamp(0.0, 1.0)) {
         Preset::Busy
@@ -278,11 +282,12 @@ pub fn sample(
         preset,
         fov_x_deg: fov,
     };
-    build_sample(&synth, stride, s, query, crop, jitter, with_motion)
+    build_sample(&synth, stride, s, query, crop, jitter, phase)
         .with_context(|| format!("training sample of step {step} (scene seed {scene_seed})"))
 }
 
-/// Renders frames `0, stride, ..` of a scene, crops them, and computes the normalised targets.
+/// Renders frames `0, stride, ..` of a scene, crops them, and computes the normalised targets
+/// (the motion targets in [`Phase::Motion`] only).
 pub fn build_sample(
     synth: &SynthConfig,
     stride: usize,
@@ -290,7 +295,7 @@ pub fn build_sample(
     query: usize,
     crop: Crop,
     jitter: Jitter,
-    with_motion: bool,
+    phase: Phase,
 ) -> anyhow::Result<Sample> {
     let scene = build_scene(synth)?;
     let ks: Vec<usize> = (0..s).map(|i| i * stride).collect();
@@ -337,7 +342,7 @@ pub fn build_sample(
     jitter.apply(&mut images, s, hw);
     let mut motion = vec![0f32; s * hw * 3];
     let mut motion_valid = vec![0f32; s * hw];
-    if with_motion {
+    if phase == Phase::Motion {
         use rayon::prelude::*;
         let kq = ks[query];
         for (fi, f) in frames.iter().enumerate() {
@@ -417,8 +422,8 @@ mod tests {
             max_frames: 3,
             ..Default::default()
         };
-        let a = sample(7, 3, &cfg, true, true, 14).unwrap();
-        let b = sample(7, 3, &cfg, true, true, 14).unwrap();
+        let a = sample(7, 3, &cfg, Phase::Motion, 14).unwrap();
+        let b = sample(7, 3, &cfg, Phase::Motion, 14).unwrap();
         assert_eq!(a.images, b.images);
         assert_eq!(a.motion, b.motion);
         assert!((2..=3).contains(&a.frames));

@@ -6,12 +6,14 @@
 pub mod data;
 pub mod losses;
 pub mod optim;
+pub mod phase;
 pub mod plot;
 pub mod trainer;
 
 pub use data::{sample, Sample, SampleConfig};
 pub use optim::{Adam, ParamGroup, Schedule};
+pub use phase::{Phase, Phases};
 pub use trainer::{
-    batch_loss, Batch, EvalRecord, History, LossRecord, LossWeights, NoProgress, Phases, Progress,
-    Start, TrainOptions, Trainable, Trainer,
+    batch_loss, Batch, EvalRecord, History, LossRecord, LossWeights, NoProgress, Progress, Start,
+    TrainOptions, Trainable, Trainer,
 };

@@ -9,6 +9,7 @@ use std::path::Path;
 use anyhow::Context;
 use plotters::prelude::*;
 
+use super::phase::Phase;
 use super::trainer::LossRecord;
 
 /// Colours of the curves, in the order total, camera, depth, point, motion.
@@ -76,7 +77,7 @@ fn draw(losses: &[LossRecord], buf: &mut [u8], width: u32, height: u32) -> anyho
         .margin(10)
         .build_cartesian_2d(x0..x1, (lo..hi).log_scale())
         .map_err(|e| anyhow::anyhow!("{e}"))?;
-    if let Some(p2) = losses.iter().find(|r| r.phase == 2) {
+    if let Some(p2) = losses.iter().find(|r| r.phase == Phase::Motion) {
         let x = p2.step as f64;
         chart
             .draw_series(LineSeries::new(
@@ -111,7 +112,11 @@ mod tests {
         let losses: Vec<LossRecord> = (0..50)
             .map(|i| LossRecord {
                 step: i,
-                phase: if i < 25 { 1 } else { 2 },
+                phase: if i < 25 {
+                    Phase::Reconstruction
+                } else {
+                    Phase::Motion
+                },
                 total: 10.0 / (i + 1) as f64,
                 camera: 1.0 / (i + 1) as f64,
                 depth: 0.5,

@@ -22,31 +22,12 @@ use rand_chacha::ChaCha8Rng;
 use super::data::{sample, Sample, SampleConfig};
 use super::losses::{camera_loss, dense_loss, DenseTerms, CONF_ALPHA};
 use super::optim::{Adam, ParamGroup, Schedule, STATE_PREFIX};
+use super::phase::{Phase, Phases};
 use crate::eval::{evaluate_sequence, EvalReport, EvalSequence};
 use crate::model::loading::{
     vggt_init, Addition, Checkpoint, FillOptions, LoadReport, MissingAdditions, Substitute,
 };
 use crate::model::{save_checkpoint, Dept3r, ForwardOptions, ModelConfig};
-
-/// Which phases a run does.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-pub enum Phases {
-    One,
-    Two,
-    Both,
-}
-
-impl std::str::FromStr for Phases {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "1" => Ok(Phases::One),
-            "2" => Ok(Phases::Two),
-            "both" => Ok(Phases::Both),
-            o => Err(format!("--phase must be 1, 2 or both, got {o:?}")),
-        }
-    }
-}
 
 /// Loss weights (lambda_c, lambda_d, lambda_p, lambda_m).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -138,12 +119,12 @@ impl TrainOptions {
         }
     }
 
-    /// Phase (1 or 2) of step `step`.
-    pub fn phase_of(&self, step: usize) -> u8 {
+    /// The phase of step `step`.
+    pub fn phase_of(&self, step: usize) -> Phase {
         if step < self.phase1_steps() {
-            1
+            Phase::Reconstruction
         } else {
-            2
+            Phase::Motion
         }
     }
 
@@ -171,7 +152,7 @@ impl TrainOptions {
 #[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct LossRecord {
     pub step: usize,
-    pub phase: u8,
+    pub phase: Phase,
     pub total: f64,
     pub camera: f64,
     pub depth: f64,
@@ -355,7 +336,7 @@ impl Trainable {
 
     /// The optimiser groups of a phase: (fast, rest) with the fast group at `fast` times the
     /// base rate. Frozen parameters are in no group.
-    pub fn groups(&self, phase: u8, fast: f64) -> Vec<ParamGroup> {
+    pub fn groups(&self, phase: Phase, fast: f64) -> Vec<ParamGroup> {
         let mut fast_g = Vec::new();
         let mut rest = Vec::new();
         for (name, var) in self.sorted_vars() {
@@ -364,7 +345,7 @@ impl Trainable {
             let is_query = addition == Some(Addition::QueryEmbed);
             let is_intr = addition == Some(Addition::IntrinsicEmbed);
             match phase {
-                1 => {
+                Phase::Reconstruction => {
                     if is_motion || is_query {
                         continue;
                     } else if is_intr {
@@ -373,7 +354,7 @@ impl Trainable {
                         rest.push((name, var));
                     }
                 }
-                _ => {
+                Phase::Motion => {
                     if is_motion || is_query {
                         fast_g.push((name, var));
                     } else {
@@ -382,10 +363,9 @@ impl Trainable {
                 }
             }
         }
-        let fast_name = if phase == 1 {
-            "intrinsic embedding"
-        } else {
-            "motion head + query embedding"
+        let fast_name = match phase {
+            Phase::Reconstruction => "intrinsic embedding",
+            Phase::Motion => "motion head + query embedding",
         };
         vec![
             ParamGroup {
@@ -460,7 +440,7 @@ impl Batch {
 pub fn batch_loss(
     model: &Dept3r,
     batch: &Batch,
-    phase: u8,
+    phase: Phase,
     w: &LossWeights,
 ) -> anyhow::Result<(Tensor, LossRecord)> {
     let out = model.forward_with(
@@ -471,7 +451,8 @@ pub fn batch_loss(
             ..Default::default()
         },
     )?;
-    let conf = phase == 1;
+    // The paper drops the confidence terms in phase 2 "for stability and speed".
+    let conf = phase == Phase::Reconstruction;
     let terms = DenseTerms {
         conf,
         grad: true,
@@ -496,7 +477,7 @@ pub fn batch_loss(
     .total;
     let mut total = ((&cam * w.camera)? + (&depth * w.depth)? + (&point * w.point)?)?;
     let mut motion_v = 0.0;
-    if phase == 2 {
+    if phase == Phase::Motion {
         let (Some(m), Some(mc)) = (&out.motion, &out.motion_conf) else {
             bail!("phase 2 needs a model with a motion head (config motion_head: true)");
         };
@@ -575,7 +556,7 @@ pub struct Trainer {
     pub net: Trainable,
     pub adam: Adam,
     pub history: History,
-    phase: u8,
+    phase: Phase,
     eval_seqs: Option<Arc<Vec<EvalSequence>>>,
 }
 
@@ -681,7 +662,10 @@ impl Trainer {
             if phase != self.phase {
                 // A new phase: new groups (and fresh Adam moments), motion head initialised.
                 self.phase = phase;
-                if phase == 2 && !self.history.motion_initialised && self.net.config.motion_head {
+                if phase == Phase::Motion
+                    && !self.history.motion_initialised
+                    && self.net.config.motion_head
+                {
                     self.net.copy_point_head_to_motion_head()?;
                     tracing::info!(
                         "phase 2 at step {step}: motion head initialised from the point head"
@@ -693,7 +677,7 @@ impl Trainer {
                 )?;
                 self.history.adam_t = 0;
             }
-            if phase == 2 && !self.history.motion_initialised {
+            if phase == Phase::Motion && !self.history.motion_initialised {
                 if !self.net.config.motion_head {
                     bail!("phase 2 needs a config with motion_head: true");
                 }
@@ -703,15 +687,13 @@ impl Trainer {
                 self.opts.data_seed,
                 step as u64,
                 &self.opts.sample,
-                phase == 2,
-                phase == 2,
+                phase,
                 self.net.config.patch_size,
             )?;
             let batch = Batch::new(&s, &dev)?;
-            let model = if phase == 1 {
-                &self.net.model_no_motion
-            } else {
-                &self.net.model
+            let model = match phase {
+                Phase::Reconstruction => &self.net.model_no_motion,
+                Phase::Motion => &self.net.model,
             };
             let (loss, mut rec) = batch_loss(model, &batch, phase, &self.opts.weights)
                 .with_context(|| format!("step {step}"))?;
