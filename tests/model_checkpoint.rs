@@ -7,7 +7,7 @@ use std::sync::{Arc, Mutex};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use dept3r::model::loading::RecordingBackend;
-use dept3r::model::{save_checkpoint, Checkpoint, Dept3r, LoadOptions, ModelConfig};
+use dept3r::model::{save_checkpoint, Checkpoint, Dept3r, LoadError, LoadOptions, ModelConfig};
 
 #[path = "support/tensors.rs"]
 mod tensors;
@@ -85,10 +85,17 @@ fn dept3r_1b_adds_exactly_the_three_additions() {
     }
 }
 
-fn err_of<T>(r: anyhow::Result<T>) -> String {
+fn err_of<T, E: Into<anyhow::Error>>(r: Result<T, E>) -> String {
     match r {
         Ok(_) => panic!("expected an error"),
-        Err(e) => format!("{e:#}"),
+        Err(e) => format!("{:#}", e.into()),
+    }
+}
+
+fn load_error(path: &std::path::Path, config: Option<ModelConfig>) -> LoadError {
+    match Dept3r::load(path, config, &LoadOptions::default(), &Device::Cpu) {
+        Ok(_) => panic!("{} loaded", path.display()),
+        Err(e) => e,
     }
 }
 
@@ -107,6 +114,20 @@ fn checkpoint_of_another_config_names_tensor_and_shapes() {
         "{e}"
     );
     assert!(e.contains("[32,") && e.contains("[64,"), "{e}");
+    let mut cfg = ModelConfig::tiny();
+    cfg.dpt.features = 64;
+    match load_error(&tiny_weights(), Some(cfg)) {
+        LoadError::ShapeMismatch {
+            name,
+            found,
+            expected,
+            ..
+        } => {
+            assert!(name.contains(".scratch."), "{name}");
+            assert_ne!(found, expected);
+        }
+        other => panic!("not a shape mismatch: {other}"),
+    }
 }
 
 #[test]
@@ -136,6 +157,13 @@ fn missing_and_unexpected_tensors_are_errors() {
         e.contains("camera_head.embed_pose.bias") && e.contains("missing"),
         "{e}"
     );
+    match load_error(&p, None) {
+        LoadError::MissingTensor { name, shape, .. } => {
+            assert_eq!(name, "camera_head.embed_pose.bias");
+            assert!(shape.is_some());
+        }
+        other => panic!("not a missing-tensor error: {other}"),
+    }
     // One extra (not track_head): rejected. A track_head tensor: accepted.
     let mut more = all.clone();
     more.push((
@@ -151,6 +179,12 @@ fn missing_and_unexpected_tensors_are_errors() {
         &Device::Cpu,
     ));
     assert!(e.contains("point_head.extra"), "{e}");
+    match load_error(&p, None) {
+        LoadError::UnexpectedTensors { tensors, .. } => {
+            assert_eq!(tensors, vec![("point_head.extra".to_string(), vec![3])]);
+        }
+        other => panic!("not an unexpected-tensor error: {other}"),
+    }
     let mut tracked = all.clone();
     tracked.push((
         "track_head.tracker.fmap_norm.weight".into(),
@@ -204,6 +238,18 @@ fn truncated_and_corrupt_files_are_errors() {
         &Device::Cpu,
     ));
     assert!(e.contains("does not exist"), "{e}");
+    assert!(matches!(
+        load_error(&dir.path().join("none.safetensors"), None),
+        LoadError::NotFound { .. }
+    ));
+    assert!(matches!(
+        load_error(&dir.path().join("cut.safetensors"), None),
+        LoadError::Safetensors { .. }
+    ));
+    assert!(matches!(
+        load_error(&dir.path().join("junk.pt"), None),
+        LoadError::Pickle { .. }
+    ));
 }
 
 #[test]

@@ -5,10 +5,9 @@
 
 use std::sync::Arc;
 
-use anyhow::Context;
 use candle_core::Device;
 
-use super::loading::Checkpoint;
+use super::loading::{Checkpoint, LoadError};
 use super::{Dept3r, LoadOptions, ModelConfig};
 
 /// The embedded checkpoint.
@@ -18,21 +17,23 @@ pub static BUNDLED_WEIGHTS: &[u8] = include_bytes!("../../assets/dept3r-tiny.saf
 pub const BUNDLED_NAME: &str = "bundled dept3r-tiny (assets/dept3r-tiny.safetensors)";
 
 /// The config stored in the embedded checkpoint.
-pub fn bundled_config() -> anyhow::Result<ModelConfig> {
+pub fn bundled_config() -> Result<ModelConfig, LoadError> {
     Checkpoint::from_static(BUNDLED_NAME, BUNDLED_WEIGHTS)?
         .stored_config()?
-        .with_context(|| format!("the {BUNDLED_NAME} carries no config"))
+        .ok_or_else(|| LoadError::NoConfig {
+            path: BUNDLED_NAME.into(),
+        })
 }
 
 /// Loads a checkpoint held in memory through the same strict loader as files (config from its
 /// metadata).
-pub fn load_from_bytes(bytes: &'static [u8], device: &Device) -> anyhow::Result<Dept3r> {
+pub fn load_from_bytes(bytes: &'static [u8], device: &Device) -> Result<Dept3r, LoadError> {
     let ckpt = Arc::new(Checkpoint::from_static(BUNDLED_NAME, bytes)?);
     Dept3r::from_checkpoint(ckpt, None, &LoadOptions::default(), device)
 }
 
 /// The default model (embedded in the binary).
-pub fn load_bundled(device: &Device) -> anyhow::Result<Dept3r> {
+pub fn load_bundled(device: &Device) -> Result<Dept3r, LoadError> {
     tracing::info!("no --weights given: using the {BUNDLED_NAME}");
     load_from_bytes(BUNDLED_WEIGHTS, device)
 }

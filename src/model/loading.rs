@@ -8,7 +8,8 @@
 //! - Loading is strict: a missing tensor, an unexpected one (apart from [`IGNORED_PREFIXES`]:
 //!   `track_head.*`, which this project does not port) or a mis-shaped one is an error that
 //!   names the tensor and both shapes. Inference ([`strict_var_builder`]) and training
-//!   ([`Checkpoint::fill_varmap`]) resolve names through the same rules.
+//!   ([`Checkpoint::fill_varmap`]) resolve names through the same rules. Failures are
+//!   [`LoadError`]s, one variant per kind.
 //! - The DePT3R additions to VGGT ([`Addition`]) and their initialisation from a VGGT
 //!   checkpoint ([`vggt_init`]) are defined here once.
 //! - Checkpoints this project saves carry their [`ModelConfig`] as JSON under the safetensors
@@ -24,6 +25,9 @@ use candle_nn::var_builder::SimpleBackend;
 use candle_nn::{VarBuilder, VarMap};
 
 use super::config::ModelConfig;
+
+mod error;
+pub use error::LoadError;
 
 /// Safetensors metadata key holding the model config (JSON).
 pub const CONFIG_METADATA_KEY: &str = "dept3r_config";
@@ -106,14 +110,14 @@ impl MissingAdditions {
     }
 }
 
-fn to_candle_dtype(d: safetensors::Dtype) -> anyhow::Result<DType> {
-    Ok(match d {
-        safetensors::Dtype::F32 => DType::F32,
-        safetensors::Dtype::F16 => DType::F16,
-        safetensors::Dtype::BF16 => DType::BF16,
-        safetensors::Dtype::F64 => DType::F64,
-        other => bail!("unsupported tensor dtype {other:?} in checkpoint"),
-    })
+fn to_candle_dtype(d: safetensors::Dtype) -> Option<DType> {
+    match d {
+        safetensors::Dtype::F32 => Some(DType::F32),
+        safetensors::Dtype::F16 => Some(DType::F16),
+        safetensors::Dtype::BF16 => Some(DType::BF16),
+        safetensors::Dtype::F64 => Some(DType::F64),
+        _ => None,
+    }
 }
 
 /// dtype, shape and byte range of one tensor inside the data section.
@@ -156,9 +160,11 @@ pub struct Checkpoint {
 
 impl Checkpoint {
     /// Opens `.safetensors`, `.pt`, `.pth` or `.bin` (a PyTorch zip pickle).
-    pub fn open(path: &Path) -> anyhow::Result<Self> {
+    pub fn open(path: &Path) -> Result<Self, LoadError> {
         if !path.exists() {
-            bail!("weights file {} does not exist", path.display());
+            return Err(LoadError::NotFound {
+                path: path.to_path_buf(),
+            });
         }
         let ext = path
             .extension()
@@ -174,7 +180,10 @@ impl Checkpoint {
                 use std::io::Read;
                 std::fs::File::open(path)
                     .and_then(|mut f| f.read_exact(&mut head))
-                    .with_context(|| format!("cannot read weights file {}", path.display()))?;
+                    .map_err(|source| LoadError::Io {
+                        path: path.to_path_buf(),
+                        source,
+                    })?;
                 if &head == b"PK" {
                     Self::open_pth(path)
                 } else {
@@ -184,35 +193,39 @@ impl Checkpoint {
         }
     }
 
-    fn open_safetensors(path: &Path) -> anyhow::Result<Self> {
-        let file = std::fs::File::open(path)
-            .with_context(|| format!("cannot open weights file {}", path.display()))?;
+    fn open_safetensors(path: &Path) -> Result<Self, LoadError> {
+        let io = |source| LoadError::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        let file = std::fs::File::open(path).map_err(io)?;
         // SAFETY: the file is opened read-only; a concurrent writer could change the bytes
         // under us, which at worst gives wrong weights, never memory unsafety in safe code that
         // copies the bytes out.
-        let mmap = unsafe { memmap2::MmapOptions::new().map(&file) }
-            .with_context(|| format!("cannot memory-map {}", path.display()))?;
+        let mmap = unsafe { memmap2::MmapOptions::new().map(&file) }.map_err(io)?;
         Self::from_safetensors_bytes(path.to_path_buf(), Bytes::Mapped(mmap))
     }
 
     /// A checkpoint embedded in the binary; `label` names it in errors.
-    pub fn from_static(label: &str, bytes: &'static [u8]) -> anyhow::Result<Self> {
+    pub fn from_static(label: &str, bytes: &'static [u8]) -> Result<Self, LoadError> {
         Self::from_safetensors_bytes(PathBuf::from(label), Bytes::Static(bytes))
     }
 
-    fn from_safetensors_bytes(path: PathBuf, bytes: Bytes) -> anyhow::Result<Self> {
-        let (header_len, meta) = safetensors::SafeTensors::read_metadata(bytes.as_slice())
-            .map_err(|e| {
-                anyhow::anyhow!(
-                    "{} is not a valid safetensors file (truncated or corrupt?): {e}",
-                    path.display()
-                )
-            })?;
+    fn from_safetensors_bytes(path: PathBuf, bytes: Bytes) -> Result<Self, LoadError> {
+        let (header_len, meta) = match safetensors::SafeTensors::read_metadata(bytes.as_slice()) {
+            Ok(m) => m,
+            Err(source) => return Err(LoadError::Safetensors { path, source }),
+        };
         let mut infos = HashMap::new();
         let mut shapes = BTreeMap::new();
         for (name, info) in meta.tensors() {
-            let dtype = to_candle_dtype(info.dtype)
-                .with_context(|| format!("tensor {name} in {}", path.display()))?;
+            let Some(dtype) = to_candle_dtype(info.dtype) else {
+                return Err(LoadError::UnsupportedDtype {
+                    path,
+                    name,
+                    dtype: format!("{:?}", info.dtype),
+                });
+            };
             shapes.insert(name.clone(), info.shape.clone());
             infos.insert(name, (dtype, info.shape.clone(), info.data_offsets));
         }
@@ -229,7 +242,7 @@ impl Checkpoint {
         })
     }
 
-    fn open_pth(path: &Path) -> anyhow::Result<Self> {
+    fn open_pth(path: &Path) -> Result<Self, LoadError> {
         let mut last_err = None;
         for key in [None, Some("state_dict"), Some("model")] {
             match candle_core::pickle::PthTensors::new(path, key) {
@@ -250,13 +263,11 @@ impl Checkpoint {
                 Err(e) => last_err = Some(e),
             }
         }
-        match last_err {
-            Some(e) => bail!(
-                "cannot read PyTorch checkpoint {} (truncated or corrupt?): {e}",
-                path.display()
-            ),
-            None => bail!("PyTorch checkpoint {} holds no tensors", path.display()),
-        }
+        let path = path.to_path_buf();
+        Err(match last_err {
+            Some(source) => LoadError::Pickle { path, source },
+            None => LoadError::NoTensors { path },
+        })
     }
 
     pub fn path(&self) -> &Path {
@@ -273,34 +284,56 @@ impl Checkpoint {
     }
 
     /// The config stored by [`save_checkpoint`], if any.
-    pub fn stored_config(&self) -> anyhow::Result<Option<ModelConfig>> {
+    pub fn stored_config(&self) -> Result<Option<ModelConfig>, LoadError> {
         match self.metadata.get(CONFIG_METADATA_KEY) {
             None => Ok(None),
-            Some(text) => ModelConfig::from_json(text)
-                .map(Some)
-                .with_context(|| format!("model config stored in {}", self.path.display())),
+            Some(text) => {
+                ModelConfig::from_json(text)
+                    .map(Some)
+                    .map_err(|source| LoadError::BadConfig {
+                        what: format!("model config stored in {}", self.path.display()),
+                        source,
+                    })
+            }
+        }
+    }
+
+    fn missing(&self, name: &str) -> LoadError {
+        LoadError::MissingTensor {
+            path: self.path.clone(),
+            name: name.to_string(),
+            shape: None,
+            needed_for: None,
+        }
+    }
+
+    fn tensor_error(&self, name: &str, source: candle_core::Error) -> LoadError {
+        LoadError::Tensor {
+            path: self.path.clone(),
+            name: name.to_string(),
+            source,
         }
     }
 
     /// Reads one tensor (in the file's dtype) onto `dev`.
-    pub fn tensor(&self, name: &str, dev: &Device) -> anyhow::Result<Tensor> {
+    pub fn tensor(&self, name: &str, dev: &Device) -> Result<Tensor, LoadError> {
         match &self.source {
             Source::Safetensors(st) => {
-                let (dtype, shape, (lo, hi)) = st
-                    .infos
-                    .get(name)
-                    .with_context(|| format!("tensor {name} not in {}", self.path.display()))?;
+                let (dtype, shape, (lo, hi)) =
+                    st.infos.get(name).ok_or_else(|| self.missing(name))?;
                 let (start, end) = (st.data_start + lo, st.data_start + hi);
                 let t =
-                    Tensor::from_raw_buffer(&st.mmap.as_slice()[start..end], *dtype, shape, dev)?;
+                    Tensor::from_raw_buffer(&st.mmap.as_slice()[start..end], *dtype, shape, dev)
+                        .map_err(|e| self.tensor_error(name, e))?;
                 if let Bytes::Mapped(m) = &st.mmap {
                     release_pages(m, start, end);
                 }
                 Ok(t)
             }
             Source::Pth(p) => p
-                .get(name)?
-                .with_context(|| format!("tensor {name} not in {}", self.path.display())),
+                .get(name)
+                .map_err(|e| self.tensor_error(name, e))?
+                .ok_or_else(|| self.missing(name)),
         }
     }
 }
@@ -374,35 +407,47 @@ impl Checkpoint {
         missing: MissingAdditions,
         dtype: DType,
         dev: &Device,
-    ) -> anyhow::Result<(Tensor, Option<String>)> {
+    ) -> Result<(Tensor, Option<String>), LoadError> {
         let source = if self.shapes.contains_key(name) {
             name.to_string()
         } else {
             match missing.substitute(name) {
-                Some(Substitute::Zeros) => return Ok((Tensor::zeros(want, dtype, dev)?, None)),
+                Some(Substitute::Zeros) => {
+                    let zeros =
+                        Tensor::zeros(want, dtype, dev).map_err(|e| self.tensor_error(name, e))?;
+                    return Ok((zeros, None));
+                }
                 Some(Substitute::Rename(other)) => other,
-                None => bail!(
-                    "tensor {name} (shape {:?}) is missing from {}",
-                    want.dims(),
-                    self.path.display()
-                ),
+                None => {
+                    return Err(LoadError::MissingTensor {
+                        path: self.path.clone(),
+                        name: name.to_string(),
+                        shape: Some(want.dims().to_vec()),
+                        needed_for: None,
+                    })
+                }
             }
         };
         let Some(file_shape) = self.shapes.get(&source) else {
-            bail!(
-                "tensor {source} (needed for {name}) is missing from {}",
-                self.path.display()
-            );
+            return Err(LoadError::MissingTensor {
+                path: self.path.clone(),
+                name: source,
+                shape: Some(want.dims().to_vec()),
+                needed_for: Some(name.to_string()),
+            });
         };
         if file_shape.as_slice() != want.dims() {
-            bail!(
-                "tensor {source}: {} has shape {file_shape:?} but the model config expects {:?} \
-                 (is this a checkpoint of another config?)",
-                self.path.display(),
-                want.dims()
-            );
+            return Err(LoadError::ShapeMismatch {
+                path: self.path.clone(),
+                name: source,
+                found: file_shape.clone(),
+                expected: want.dims().to_vec(),
+            });
         }
-        let t = self.tensor(&source, dev)?.to_dtype(dtype)?;
+        let t = self
+            .tensor(&source, dev)?
+            .to_dtype(dtype)
+            .map_err(|e| self.tensor_error(&source, e))?;
         Ok((t, Some(source)))
     }
 
@@ -412,38 +457,34 @@ impl Checkpoint {
         &self,
         used: &dyn Fn(&str) -> bool,
         also_ignored: &[&str],
-    ) -> anyhow::Result<Vec<String>> {
+    ) -> Result<Vec<String>, LoadError> {
         let mut ignored = Vec::new();
         let mut unexpected = Vec::new();
-        for name in self.shapes.keys().filter(|n| !used(n)) {
+        for (name, shape) in self.shapes.iter().filter(|(n, _)| !used(n)) {
             if is_ignored(name) || also_ignored.iter().any(|p| name.starts_with(p)) {
                 ignored.push(name.clone());
             } else {
-                unexpected.push(name);
+                unexpected.push((name.clone(), shape.clone()));
             }
         }
         if unexpected.is_empty() {
             return Ok(ignored);
         }
-        let shown: Vec<String> = unexpected
-            .iter()
-            .take(8)
-            .map(|n| format!("{n} {:?}", self.shapes[*n]))
-            .collect();
-        bail!(
-            "{} holds {} tensor(s) the model config does not use (is this a checkpoint of another config?): {}{}",
-            self.path.display(),
-            unexpected.len(),
-            shown.join(", "),
-            if unexpected.len() > 8 { ", ..." } else { "" }
-        )
+        Err(LoadError::UnexpectedTensors {
+            path: self.path.clone(),
+            tensors: unexpected,
+        })
     }
 
     /// Sets every variable of `varmap` (a model built over `VarBuilder::from_varmap`) from the
     /// checkpoint, by the rules of inference loading: each variable must be in the checkpoint
     /// with its shape (or be an addition `opts.missing_additions` initialises), and every
     /// checkpoint tensor must be used or ignored.
-    pub fn fill_varmap(&self, varmap: &VarMap, opts: &FillOptions) -> anyhow::Result<LoadReport> {
+    pub fn fill_varmap(
+        &self,
+        varmap: &VarMap,
+        opts: &FillOptions,
+    ) -> Result<LoadReport, LoadError> {
         let vars = {
             let data = varmap.data().lock().expect("varmap lock");
             let mut vars: Vec<(String, candle_core::Var)> =
@@ -467,8 +508,7 @@ impl Checkpoint {
             }
             used.insert(name.clone());
             used.extend(source);
-            var.set(&value)
-                .with_context(|| format!("setting {name} from {}", self.path.display()))?;
+            var.set(&value).map_err(|e| self.tensor_error(name, e))?;
         }
         let ignored = self.check_unused(&|n| used.contains(n), opts.also_ignored)?;
         Ok(LoadReport {
@@ -478,11 +518,40 @@ impl Checkpoint {
     }
 }
 
+/// What a strict var builder saw: the tensors the model asked for, and the first failure
+/// (candle's error type carries only text, so the typed error is kept here).
+#[derive(Default)]
+pub struct LoadLog {
+    requested: Mutex<BTreeMap<String, Vec<usize>>>,
+    first_error: Mutex<Option<LoadError>>,
+}
+
+impl LoadLog {
+    /// The tensors asked for so far, with their shapes.
+    pub fn requested(&self) -> BTreeMap<String, Vec<usize>> {
+        self.requested.lock().expect("load log lock").clone()
+    }
+
+    /// The first loading failure, if one happened (taken out of the log).
+    pub fn take_error(&self) -> Option<LoadError> {
+        self.first_error.lock().expect("load log lock").take()
+    }
+
+    fn record_error(&self, e: LoadError) -> candle_core::Error {
+        let text = format!("{e}");
+        let mut first = self.first_error.lock().expect("load log lock");
+        if first.is_none() {
+            *first = Some(e);
+        }
+        candle_core::Error::Msg(text)
+    }
+}
+
 /// A strict `VarBuilder` backend over a checkpoint that records every tensor the model asks for.
 pub struct StrictBackend {
     ckpt: Arc<Checkpoint>,
     missing: MissingAdditions,
-    requested: Requested,
+    log: Arc<LoadLog>,
 }
 
 impl SimpleBackend for StrictBackend {
@@ -494,21 +563,22 @@ impl SimpleBackend for StrictBackend {
         dtype: DType,
         dev: &Device,
     ) -> candle_core::Result<Tensor> {
-        self.requested
+        self.log
+            .requested
             .lock()
-            .expect("requested-set lock")
+            .expect("load log lock")
             .insert(name.to_string(), s.dims().to_vec());
         self.ckpt
             .load_for(name, &s, self.missing, dtype, dev)
             .map(|(t, _)| t)
-            .map_err(|e| candle_core::Error::Msg(format!("{e:#}")))
+            .map_err(|e| self.log.record_error(e))
     }
 
     fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
         let t = self
             .ckpt
             .tensor(name, dev)
-            .map_err(|e| candle_core::Error::Msg(format!("{e:#}")))?;
+            .map_err(|e| self.log.record_error(e))?;
         t.to_dtype(dtype)
     }
 
@@ -518,27 +588,27 @@ impl SimpleBackend for StrictBackend {
 }
 
 /// A strict var builder over `ckpt`, and the log of what the model asked for (for
-/// [`check_unexpected`]).
+/// [`check_unexpected`]) and of the first failure.
 pub fn strict_var_builder(
     ckpt: Arc<Checkpoint>,
     missing: MissingAdditions,
     dtype: DType,
     dev: &Device,
-) -> (VarBuilder<'static>, Requested) {
-    let requested: Requested = Arc::default();
+) -> (VarBuilder<'static>, Arc<LoadLog>) {
+    let log = Arc::new(LoadLog::default());
     let backend = StrictBackend {
         ckpt,
         missing,
-        requested: requested.clone(),
+        log: log.clone(),
     };
     let vb = VarBuilder::from_backend(Box::new(backend), dtype, dev.clone());
-    (vb, requested)
+    (vb, log)
 }
 
 /// Fails when the checkpoint holds tensors the model did not use (apart from the ignored
 /// prefixes), naming them.
-pub fn check_unexpected(ckpt: &Checkpoint, requested: &Requested) -> anyhow::Result<()> {
-    let used = requested.lock().expect("requested-set lock");
+pub fn check_unexpected(ckpt: &Checkpoint, log: &LoadLog) -> Result<(), LoadError> {
+    let used = log.requested.lock().expect("load log lock");
     ckpt.check_unused(&|n| used.contains_key(n), &[])?;
     Ok(())
 }

@@ -43,7 +43,7 @@ use candle_nn::VarBuilder;
 
 pub use config::ModelConfig;
 pub use layers::MatmulPrecision;
-pub use loading::{save_checkpoint, Checkpoint};
+pub use loading::{save_checkpoint, Checkpoint, LoadError};
 
 use aggregator::Aggregator;
 use camera_head::CameraHead;
@@ -155,7 +155,7 @@ impl Dept3r {
         config: Option<ModelConfig>,
         opts: &LoadOptions,
         device: &Device,
-    ) -> anyhow::Result<Self> {
+    ) -> Result<Self, LoadError> {
         Self::from_checkpoint(Arc::new(Checkpoint::open(path)?), config, opts, device)
     }
 
@@ -165,22 +165,22 @@ impl Dept3r {
         config: Option<ModelConfig>,
         opts: &LoadOptions,
         device: &Device,
-    ) -> anyhow::Result<Self> {
+    ) -> Result<Self, LoadError> {
         let path = ckpt.path().to_path_buf();
         let path = path.as_path();
         let mut config = match config {
             Some(c) => c,
             None => match ckpt.stored_config()? {
                 Some(c) => c,
-                None => guess_config(&ckpt).with_context(|| {
-                    format!(
-                        "{} carries no model config; pass one with --config (a preset: {} or a JSON file)",
-                        path.display(),
-                        config::PRESETS.join(", ")
-                    )
-                })?,
+                None => {
+                    guess_config(&ckpt).map_err(|_| LoadError::NoConfig { path: path.into() })?
+                }
             },
         };
+        config.validate().map_err(|source| LoadError::BadConfig {
+            what: format!("model config for {}", path.display()),
+            source,
+        })?;
         let wants_additions = config.motion_head || config.query_embed || config.intrinsic_embed;
         let has_additions = ckpt.shapes().keys().any(|n| is_addition(n));
         let mut init = false;
@@ -207,10 +207,14 @@ impl Dept3r {
             MissingAdditions::Refuse
         };
         let dtype = opts.dtype.unwrap_or(DType::F32);
-        let (vb, requested) = loading::strict_var_builder(ckpt.clone(), missing, dtype, device);
-        let model =
-            Self::new(vb, &config).with_context(|| format!("loading {}", path.display()))?;
-        loading::check_unexpected(&ckpt, &requested)?;
+        let (vb, log) = loading::strict_var_builder(ckpt.clone(), missing, dtype, device);
+        let model = Self::new(vb, &config).map_err(|source| {
+            log.take_error().unwrap_or_else(|| LoadError::Build {
+                path: path.into(),
+                source,
+            })
+        })?;
+        loading::check_unexpected(&ckpt, &log)?;
         Ok(model)
     }
 
@@ -513,8 +517,15 @@ pub fn load_for_cli(
     weights: Option<&Path>,
     config: Option<&str>,
     device: &Device,
-) -> anyhow::Result<Dept3r> {
-    let config = config.map(ModelConfig::from_name_or_path).transpose()?;
+) -> Result<Dept3r, LoadError> {
+    let config = config
+        .map(|spec| {
+            ModelConfig::from_name_or_path(spec).map_err(|source| LoadError::BadConfig {
+                what: format!("model config {spec:?}"),
+                source,
+            })
+        })
+        .transpose()?;
     match weights {
         Some(w) => Dept3r::load(w, config, &LoadOptions::default(), device),
         None => {
