@@ -40,12 +40,12 @@ use crate::kernels::Backend;
 pub use crate::kernels::{pin_thread_count, tune_allocator};
 pub use config::ModelConfig;
 pub use layers::MatmulPrecision;
-pub use loading::{save_checkpoint, Checkpoint};
+pub use loading::{save_checkpoint, Checkpoint, LoadError};
 
 use aggregator::Aggregator;
 use camera_head::CameraHead;
 use dpt::{Activation, DptHead};
-use loading::Substitute;
+use loading::{is_addition, MissingAdditions};
 
 /// How a checkpoint is turned into a model.
 #[derive(Clone, Debug, Default)]
@@ -112,13 +112,6 @@ pub struct Dept3r {
     backend: Backend,
 }
 
-/// Whether a checkpoint tensor belongs to one of the DePT3R additions.
-fn is_addition(name: &str) -> bool {
-    name.starts_with("motion_head.")
-        || name == "aggregator.query_embed"
-        || name.starts_with("aggregator.intrinsic_embed.")
-}
-
 impl Dept3r {
     /// Builds the network from any var builder: a trainable model (every op with a backward
     /// pass) when its tensors are training variables (a `VarMap`), an inference model
@@ -183,7 +176,7 @@ impl Dept3r {
         config: Option<ModelConfig>,
         opts: &LoadOptions,
         device: &Device,
-    ) -> anyhow::Result<Self> {
+    ) -> Result<Self, LoadError> {
         Self::from_checkpoint(Arc::new(Checkpoint::open(path)?), config, opts, device)
     }
 
@@ -193,22 +186,22 @@ impl Dept3r {
         config: Option<ModelConfig>,
         opts: &LoadOptions,
         device: &Device,
-    ) -> anyhow::Result<Self> {
+    ) -> Result<Self, LoadError> {
         let path = ckpt.path().to_path_buf();
         let path = path.as_path();
         let mut config = match config {
             Some(c) => c,
             None => match ckpt.stored_config()? {
                 Some(c) => c,
-                None => guess_config(&ckpt).with_context(|| {
-                    format!(
-                        "{} carries no model config; pass one with --config (a preset: {} or a JSON file)",
-                        path.display(),
-                        config::PRESETS.join(", ")
-                    )
-                })?,
+                None => {
+                    guess_config(&ckpt).map_err(|_| LoadError::NoConfig { path: path.into() })?
+                }
             },
         };
+        config.validate().map_err(|source| LoadError::BadConfig {
+            what: format!("model config for {}", path.display()),
+            source,
+        })?;
         let wants_additions = config.motion_head || config.query_embed || config.intrinsic_embed;
         let has_additions = ckpt.shapes().keys().any(|n| is_addition(n));
         let mut init = false;
@@ -229,24 +222,20 @@ impl Dept3r {
                 config.intrinsic_embed = false;
             }
         }
-        let substitute: loading::SubstituteFn = if init {
-            Arc::new(|name: &str| {
-                if let Some(rest) = name.strip_prefix("motion_head.") {
-                    Some(Substitute::Rename(format!("point_head.{rest}")))
-                } else if is_addition(name) {
-                    Some(Substitute::Zeros)
-                } else {
-                    None
-                }
-            })
+        let missing = if init {
+            MissingAdditions::InitFromVggt
         } else {
-            Arc::new(|_: &str| None)
+            MissingAdditions::Refuse
         };
         let dtype = opts.dtype.unwrap_or(DType::F32);
-        let (vb, requested) = loading::strict_var_builder(ckpt.clone(), substitute, dtype, device);
-        let model = Self::new_with(vb, &config, Backend::select(device, false))
-            .with_context(|| format!("loading {}", path.display()))?;
-        loading::check_unexpected(&ckpt, &requested)?;
+        let (vb, log) = loading::strict_var_builder(ckpt.clone(), missing, dtype, device);
+        let model = Self::new_with(vb, &config, Backend::select(device, false)).map_err(|source| {
+            log.take_error().unwrap_or_else(|| LoadError::Build {
+                path: path.into(),
+                source,
+            })
+        })?;
+        loading::check_unexpected(&ckpt, &log)?;
         Ok(model)
     }
 
@@ -564,8 +553,15 @@ pub fn load_for_cli(
     weights: Option<&Path>,
     config: Option<&str>,
     device: &Device,
-) -> anyhow::Result<Dept3r> {
-    let config = config.map(ModelConfig::from_name_or_path).transpose()?;
+) -> Result<Dept3r, LoadError> {
+    let config = config
+        .map(|spec| {
+            ModelConfig::from_name_or_path(spec).map_err(|source| LoadError::BadConfig {
+                what: format!("model config {spec:?}"),
+                source,
+            })
+        })
+        .transpose()?;
     match weights {
         Some(w) => Dept3r::load(w, config, &LoadOptions::default(), device),
         None => {

@@ -21,29 +21,13 @@ use rand_chacha::ChaCha8Rng;
 
 use super::data::{sample, Sample, SampleConfig};
 use super::losses::{camera_loss, dense_loss, DenseTerms, CONF_ALPHA};
-use super::optim::{Adam, ParamGroup, Schedule};
+use super::optim::{Adam, ParamGroup, Schedule, STATE_PREFIX};
+use super::phase::{Phase, Phases};
 use crate::eval::{evaluate_sequence, EvalReport, EvalSequence};
-use crate::model::{loading::Checkpoint, save_checkpoint, Dept3r, ForwardOptions, ModelConfig};
-
-/// Which phases a run does.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-pub enum Phases {
-    One,
-    Two,
-    Both,
-}
-
-impl std::str::FromStr for Phases {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "1" => Ok(Phases::One),
-            "2" => Ok(Phases::Two),
-            "both" => Ok(Phases::Both),
-            o => Err(format!("--phase must be 1, 2 or both, got {o:?}")),
-        }
-    }
-}
+use crate::model::loading::{
+    vggt_init, Addition, Checkpoint, FillOptions, LoadReport, MissingAdditions, Substitute,
+};
+use crate::model::{save_checkpoint, Dept3r, ForwardOptions, ModelConfig};
 
 /// Loss weights (lambda_c, lambda_d, lambda_p, lambda_m).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -135,12 +119,12 @@ impl TrainOptions {
         }
     }
 
-    /// Phase (1 or 2) of step `step`.
-    pub fn phase_of(&self, step: usize) -> u8 {
+    /// The phase of step `step`.
+    pub fn phase_of(&self, step: usize) -> Phase {
         if step < self.phase1_steps() {
-            1
+            Phase::Reconstruction
         } else {
-            2
+            Phase::Motion
         }
     }
 
@@ -168,7 +152,7 @@ impl TrainOptions {
 #[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct LossRecord {
     pub step: usize,
-    pub phase: u8,
+    pub phase: Phase,
     pub total: f64,
     pub camera: f64,
     pub depth: f64,
@@ -219,10 +203,8 @@ pub struct Trainable {
 }
 
 impl Trainable {
-    /// Builds the network with every parameter a variable, initialised from scratch: weights
-    /// normal with std 1/sqrt(fan_in), biases 0, norms 1, layer scales 0.1, tokens and position
-    /// embeddings normal(0.02), the query and intrinsic embeddings 0.
-    pub fn from_scratch(config: &ModelConfig, seed: u64, device: &Device) -> anyhow::Result<Self> {
+    /// The network with every parameter a variable (values not yet chosen).
+    fn build(config: &ModelConfig, device: &Device) -> anyhow::Result<Self> {
         let varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
         let model = Dept3r::trainable(vb, config)?;
@@ -232,19 +214,27 @@ impl Trainable {
         };
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
         let model_no_motion = Dept3r::trainable(vb, &reduced)?;
-        let t = Self {
+        Ok(Self {
             config: config.clone(),
             varmap,
             model,
             model_no_motion,
             device: device.clone(),
-        };
+        })
+    }
+
+    /// Builds the network with every parameter a variable, initialised from scratch: weights
+    /// normal with std 1/sqrt(fan_in), biases 0, norms 1, layer scales 0.1, tokens and position
+    /// embeddings normal(0.02), the query and intrinsic embeddings 0.
+    pub fn from_scratch(config: &ModelConfig, seed: u64, device: &Device) -> anyhow::Result<Self> {
+        let t = Self::build(config, device)?;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         for (name, var) in t.sorted_vars() {
             let shape = var.as_tensor().dims().to_vec();
             let n: usize = shape.iter().product();
             let leaf = name.rsplit('.').next().unwrap_or("");
-            let values: Vec<f32> = if is_zero_init(&name) || leaf == "bias" {
+            let values: Vec<f32> = if vggt_init(&name) == Some(Substitute::Zeros) || leaf == "bias"
+            {
                 vec![0.0; n]
             } else if leaf == "gamma" {
                 vec![0.1; n]
@@ -270,63 +260,34 @@ impl Trainable {
         Ok(t)
     }
 
-    /// Builds the network and sets every variable from a VGGT or DePT3R checkpoint, strictly by
-    /// name. For a VGGT checkpoint (no DePT3R additions) the motion head is copied from the
-    /// point head and the embeddings are zero (the paper's initialisation); returns whether the
-    /// checkpoint had a motion head.
+    /// Builds the network and sets every variable from a VGGT or DePT3R checkpoint through the
+    /// model's strict loader ([`Checkpoint::fill_varmap`]): VGGT's track head is skipped, any
+    /// other tensor the config does not use, a missing or a mis-shaped one is an error naming
+    /// it. Additions the checkpoint lacks get the paper's initialisation (motion head from the
+    /// point head, embeddings zero); the report says which. A training checkpoint's optimiser
+    /// moments are skipped.
     pub fn from_checkpoint(
         path: &Path,
         config: &ModelConfig,
         device: &Device,
-    ) -> anyhow::Result<(Self, bool)> {
-        let ckpt = Checkpoint::open(path)?;
-        let mut t = Self::from_scratch(config, 0, device)?;
-        let has_motion = ckpt.shapes().keys().any(|n| n.starts_with("motion_head."));
-        let mut used = std::collections::HashSet::new();
-        for (name, var) in t.sorted_vars() {
-            let src = if ckpt.shapes().contains_key(&name) {
-                Some(name.clone())
-            } else if let Some(rest) = name.strip_prefix("motion_head.") {
-                Some(format!("point_head.{rest}"))
-            } else if is_zero_init(&name) {
-                None
-            } else {
-                bail!(
-                    "{}: no tensor {name} (the config does not match this checkpoint)",
-                    path.display()
-                );
-            };
-            let Some(src) = src else { continue };
-            let value = ckpt
-                .tensor(&src, device)
-                .with_context(|| format!("{}: tensor {src}", path.display()))?
-                .to_dtype(DType::F32)?;
-            if value.dims() != var.as_tensor().dims() {
-                bail!(
-                    "{}: {src} has shape {:?}, the model's {name} needs {:?}",
-                    path.display(),
-                    value.dims(),
-                    var.as_tensor().dims()
-                );
-            }
-            var.set(&value)?;
-            used.insert(src);
-        }
-        let unused: Vec<&String> = ckpt
-            .shapes()
-            .keys()
-            .filter(|n| !used.contains(*n) && !n.starts_with("adam."))
-            .collect();
-        if !unused.is_empty() {
-            bail!(
-                "{}: {} tensor(s) the model does not use, e.g. {} (wrong --config?)",
-                path.display(),
-                unused.len(),
-                unused[0]
-            );
-        }
-        t.config = config.clone();
-        Ok((t, has_motion))
+    ) -> anyhow::Result<(Self, LoadReport)> {
+        Self::from_opened(&Checkpoint::open(path)?, config, device)
+    }
+
+    fn from_opened(
+        ckpt: &Checkpoint,
+        config: &ModelConfig,
+        device: &Device,
+    ) -> anyhow::Result<(Self, LoadReport)> {
+        let t = Self::build(config, device)?;
+        let report = ckpt.fill_varmap(
+            &t.varmap,
+            &FillOptions {
+                missing_additions: MissingAdditions::InitFromVggt,
+                also_ignored: &[STATE_PREFIX],
+            },
+        )?;
+        Ok((t, report))
     }
 
     /// The variables sorted by name.
@@ -357,10 +318,12 @@ impl Trainable {
         let vars: HashMap<String, Var> = self.sorted_vars().into_iter().collect();
         let mut copied = 0;
         for (name, var) in &vars {
-            if let Some(rest) = name.strip_prefix("motion_head.") {
+            if let (Some(Addition::MotionHead), Some(Substitute::Rename(source))) =
+                (Addition::of(name), vggt_init(name))
+            {
                 let src = vars
-                    .get(&format!("point_head.{rest}"))
-                    .with_context(|| format!("no point_head.{rest} for {name}"))?;
+                    .get(&source)
+                    .with_context(|| format!("no {source} for {name}"))?;
                 var.set(&src.as_tensor().detach().copy()?)?;
                 copied += 1;
             }
@@ -373,15 +336,16 @@ impl Trainable {
 
     /// The optimiser groups of a phase: (fast, rest) with the fast group at `fast` times the
     /// base rate. Frozen parameters are in no group.
-    pub fn groups(&self, phase: u8, fast: f64) -> Vec<ParamGroup> {
+    pub fn groups(&self, phase: Phase, fast: f64) -> Vec<ParamGroup> {
         let mut fast_g = Vec::new();
         let mut rest = Vec::new();
         for (name, var) in self.sorted_vars() {
-            let is_motion = name.starts_with("motion_head.");
-            let is_query = name == "aggregator.query_embed";
-            let is_intr = name.starts_with("aggregator.intrinsic_embed.");
+            let addition = Addition::of(&name);
+            let is_motion = addition == Some(Addition::MotionHead);
+            let is_query = addition == Some(Addition::QueryEmbed);
+            let is_intr = addition == Some(Addition::IntrinsicEmbed);
             match phase {
-                1 => {
+                Phase::Reconstruction => {
                     if is_motion || is_query {
                         continue;
                     } else if is_intr {
@@ -390,7 +354,7 @@ impl Trainable {
                         rest.push((name, var));
                     }
                 }
-                _ => {
+                Phase::Motion => {
                     if is_motion || is_query {
                         fast_g.push((name, var));
                     } else {
@@ -399,10 +363,9 @@ impl Trainable {
                 }
             }
         }
-        let fast_name = if phase == 1 {
-            "intrinsic embedding"
-        } else {
-            "motion head + query embedding"
+        let fast_name = match phase {
+            Phase::Reconstruction => "intrinsic embedding",
+            Phase::Motion => "motion head + query embedding",
         };
         vec![
             ParamGroup {
@@ -417,10 +380,6 @@ impl Trainable {
             },
         ]
     }
-}
-
-fn is_zero_init(name: &str) -> bool {
-    name == "aggregator.query_embed" || name.starts_with("aggregator.intrinsic_embed.")
 }
 
 /// `n` draws of N(0, std^2) (Box-Muller).
@@ -481,7 +440,7 @@ impl Batch {
 pub fn batch_loss(
     model: &Dept3r,
     batch: &Batch,
-    phase: u8,
+    phase: Phase,
     w: &LossWeights,
 ) -> anyhow::Result<(Tensor, LossRecord)> {
     let out = model.forward_with(
@@ -492,7 +451,8 @@ pub fn batch_loss(
             ..Default::default()
         },
     )?;
-    let conf = phase == 1;
+    // The paper drops the confidence terms in phase 2 "for stability and speed".
+    let conf = phase == Phase::Reconstruction;
     let terms = DenseTerms {
         conf,
         grad: true,
@@ -517,7 +477,7 @@ pub fn batch_loss(
     .total;
     let mut total = ((&cam * w.camera)? + (&depth * w.depth)? + (&point * w.point)?)?;
     let mut motion_v = 0.0;
-    if phase == 2 {
+    if phase == Phase::Motion {
         let (Some(m), Some(mc)) = (&out.motion, &out.motion_conf) else {
             bail!("phase 2 needs a model with a motion head (config motion_head: true)");
         };
@@ -596,7 +556,7 @@ pub struct Trainer {
     pub net: Trainable,
     pub adam: Adam,
     pub history: History,
-    phase: u8,
+    phase: Phase,
     eval_seqs: Option<Arc<Vec<EvalSequence>>>,
 }
 
@@ -613,13 +573,21 @@ impl Trainer {
         let net = match start {
             Start::Scratch => Trainable::from_scratch(config, opts.init_seed, device)?,
             Start::Init(p) => {
-                let (net, has_motion) = Trainable::from_checkpoint(&p, config, device)?;
+                let (net, report) = Trainable::from_checkpoint(&p, config, device)?;
                 // A VGGT checkpoint's motion head is already the copied point head.
                 history.motion_initialised = config.motion_head;
-                if !has_motion && config.motion_head {
+                if report.initialised_motion_head() {
                     tracing::info!(
                         "{}: VGGT checkpoint: motion head initialised from the point head, embeddings zero",
                         p.display()
+                    );
+                }
+                if !report.ignored.is_empty() {
+                    tracing::info!(
+                        "{}: skipped {} tensor(s) this model does not use (e.g. {})",
+                        p.display(),
+                        report.ignored.len(),
+                        report.ignored[0]
                     );
                 }
                 net
@@ -641,9 +609,9 @@ impl Trainer {
                 // The run's definition comes from the checkpoint; only the step count may grow.
                 let steps = opts.steps.max(stored.steps);
                 opts = TrainOptions { steps, ..stored };
-                let (net, _) = Trainable::from_checkpoint(&p, &cfg, device)?;
+                let (net, _) = Trainable::from_opened(&ckpt, &cfg, device)?;
                 let mut st = HashMap::new();
-                for name in ckpt.shapes().keys().filter(|n| n.starts_with("adam.")) {
+                for name in ckpt.shapes().keys().filter(|n| n.starts_with(STATE_PREFIX)) {
                     st.insert(name.clone(), ckpt.tensor(name, device)?);
                 }
                 adam_state = Some(st);
@@ -694,7 +662,10 @@ impl Trainer {
             if phase != self.phase {
                 // A new phase: new groups (and fresh Adam moments), motion head initialised.
                 self.phase = phase;
-                if phase == 2 && !self.history.motion_initialised && self.net.config.motion_head {
+                if phase == Phase::Motion
+                    && !self.history.motion_initialised
+                    && self.net.config.motion_head
+                {
                     self.net.copy_point_head_to_motion_head()?;
                     tracing::info!(
                         "phase 2 at step {step}: motion head initialised from the point head"
@@ -706,7 +677,7 @@ impl Trainer {
                 )?;
                 self.history.adam_t = 0;
             }
-            if phase == 2 && !self.history.motion_initialised {
+            if phase == Phase::Motion && !self.history.motion_initialised {
                 if !self.net.config.motion_head {
                     bail!("phase 2 needs a config with motion_head: true");
                 }
@@ -716,15 +687,13 @@ impl Trainer {
                 self.opts.data_seed,
                 step as u64,
                 &self.opts.sample,
-                phase == 2,
-                phase == 2,
+                phase,
                 self.net.config.patch_size,
             )?;
             let batch = Batch::new(&s, &dev)?;
-            let model = if phase == 1 {
-                &self.net.model_no_motion
-            } else {
-                &self.net.model
+            let model = match phase {
+                Phase::Reconstruction => &self.net.model_no_motion,
+                Phase::Motion => &self.net.model,
             };
             let (loss, mut rec) = batch_loss(model, &batch, phase, &self.opts.weights)
                 .with_context(|| format!("step {step}"))?;
