@@ -6,7 +6,7 @@
 //! again for every block, and the 128 x N score block is written, re-read by the softmax and
 //! read again by the second product (1.4 MB for two frames, most of a core's L2). That
 //! attention ran at ~170-190 GFLOP/s against ~300 for the linear layers; this kernel's is
-//! ~20% faster on VGGT-1B's shapes (README, Performance).
+//! ~20% faster on VGGT-1B's shapes (docs/performance.md#kernels).
 //! Here, flash-attention style, the keys are packed once per head as transposed panels of
 //! 32 keys, and each block of 96 queries runs over blocks of 128 keys: a 12 x 32 microkernel
 //! writes the scaled scores of a 96 x 128 tile (48 KiB, in L1/L2), an online softmax turns them

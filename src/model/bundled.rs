@@ -1,6 +1,5 @@
 //! The default model embedded in the binaries: `assets/dept3r-tiny.safetensors`, a
-//! `dept3r-tiny` network trained by `dept3r train` on synthetic scenes (README, "Training and
-//! the bundled model"). It is loaded from the embedded bytes with the same strictness as a
+//! `dept3r-tiny` network trained by `dept3r train` on synthetic scenes (docs/training.md#the-bundled-model). It is loaded from the embedded bytes with the same strictness as a
 //! file: every tensor the config asks for must be there with its shape, and nothing else.
 
 use std::sync::Arc;

@@ -1,4 +1,4 @@
-//! DePT3R's two token embeddings (see `dept3r_additions.md` §1).
+//! DePT3R's two token embeddings (see docs/conventions.md#the-three-additions-to-vggt).
 //!
 //! - Intrinsic embedding: `Linear(3 -> E)` on `k = (fx/W, fy/H, cy/H)` of the model-input image,
 //!   added to every patch token of every frame right after the ViT and before the camera and

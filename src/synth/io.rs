@@ -1,5 +1,5 @@
-//! Writing a rendered sequence as a folder (format documented in README.md, "Synthetic
-//! sequences"): `rgb/NNNNN.png`, `gt.safetensors`, `cameras.json`.
+//! Writing a rendered sequence as a folder (format documented in
+//! docs/formats.md#synthetic-sequences): `rgb/NNNNN.png`, `gt.safetensors`, `cameras.json`.
 
 use super::render::Sequence;
 use anyhow::Context;
@@ -145,7 +145,7 @@ pub struct SequenceFiles {
     pub rgb: Vec<image::RgbImage>,
     pub intrinsics: Vec<nalgebra::Matrix3<f64>>,
     pub extrinsics: Vec<nalgebra::Matrix3x4<f64>>,
-    /// `[S*H*W]` each (see the README for the meaning of every tensor).
+    /// `[S*H*W]` each (docs/formats.md#synthetic-sequences gives the meaning of every tensor).
     pub depth: Vec<f32>,
     pub world_points: Vec<[f32; 3]>,
     pub object_id: Vec<u8>,

@@ -201,7 +201,7 @@ impl Sequence {
         vec![self.scene.intrinsics; self.len()]
     }
 
-    /// The ground-truth normalisation of dept3r_additions.md §2 for this sequence (frame 0's
+    /// The ground-truth normalisation of docs/conventions.md#ground-truth-normalisation for this sequence (frame 0's
     /// camera as the origin, mean distance of all frames' points = 1): training targets are
     /// `norm.point`, `norm.vector` (motion), `norm.depth` and `norm.extrinsic` of the GT here.
     pub fn normalization(&self) -> anyhow::Result<crate::geometry::GtNormalization> {

@@ -1,8 +1,8 @@
 //! Training samples from the synthetic scenes: a clip of 2 to 10 frames at a stride of 1 to 4,
 //! a query frame, the augmentation applied uniformly to the whole clip (colour jitter, random
 //! aspect ratio, random centre crop that adjusts the intrinsics), and the normalised ground
-//! truth of dept3r_additions.md §2 (frame 0 of the clip the origin, mean point distance 1; the
-//! same factor on depth, points, motion and camera translations).
+//! truth of docs/conventions.md#ground-truth-normalisation (frame 0 of the clip the origin,
+//! mean point distance 1; the same factor on depth, points, motion and camera translations).
 //!
 //! Each sample is a pure function of `(data seed, step)`, so a resumed run sees the same data.
 

@@ -1,4 +1,4 @@
-//! `dept3r bench`: wall time and peak RSS of one forward pass, for the README's table.
+//! `dept3r bench`: wall time and peak RSS of one forward pass, for docs/performance.md.
 
 use std::path::PathBuf;
 use std::time::Instant;

@@ -28,7 +28,7 @@ struct Cli {
 enum Command {
     /// Run the network once on a set of frames (safetensors or an image folder).
     Infer(infer::Args),
-    /// Time one forward pass and report peak memory (README performance table).
+    /// Time one forward pass and report peak memory (docs/performance.md).
     Bench(bench::Args),
     /// Run the pipeline over a ROS 2 MCAP bag and write the outputs to a new bag.
     Replay(replay::Args),
