@@ -44,7 +44,7 @@ impl CameraHead {
             token_norm: LayerNorm::new(vb.pp("token_norm"), d, 1e-5, backend)?,
             trunk,
             trunk_norm: LayerNorm::new(vb.pp("trunk_norm"), d, 1e-5, backend)?,
-            adaln_norm: LayerNorm::no_affine(1e-6),
+            adaln_norm: LayerNorm::no_affine(1e-6, backend),
             embed_pose: CastLinear::new(linear(vb.pp("embed_pose"), 9, d, true)?, backend),
             // Index 0 of upstream's Sequential is the parameter-free SiLU.
             pose_ln_modulation: CastLinear::new(

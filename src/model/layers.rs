@@ -54,13 +54,14 @@ impl LayerNorm {
         })
     }
 
-    /// Without parameters; always candle's fused op.
-    pub fn no_affine(eps: f64) -> Self {
+    /// Without parameters. Candle's fused op has no backward pass, so a differentiable
+    /// backend takes the composed form, as the affine norms do.
+    pub fn no_affine(eps: f64, backend: Backend) -> Self {
         Self {
             weight: None,
             bias: None,
             eps,
-            differentiable: false,
+            differentiable: backend.is_differentiable(),
         }
     }
 
@@ -616,15 +617,19 @@ mod tests {
     fn layer_norm_eps_matters_on_low_variance_input() {
         let dev = Device::Cpu;
         let x = (Tensor::randn(0f32, 1.0, (2, 64), &dev).unwrap() * 1e-3).unwrap();
-        let a = LayerNorm::no_affine(1e-6).forward(&x).unwrap();
-        let b = LayerNorm::no_affine(1e-5).forward(&x).unwrap();
+        let a = LayerNorm::no_affine(1e-6, Backend::select(&dev, false))
+            .forward(&x)
+            .unwrap();
+        let b = LayerNorm::no_affine(1e-5, Backend::select(&dev, false))
+            .forward(&x)
+            .unwrap();
         assert!(max_abs(&a, &b) > 1e-3);
         // And the value itself is torch's: (x - mean) / sqrt(var + eps).
         let v: Vec<f32> = Tensor::new(&[1f32, 2.0, 3.0, 4.0], &dev)
             .unwrap()
             .reshape((1, 4))
             .unwrap()
-            .apply(&LayerNorm::no_affine(1e-6))
+            .apply(&LayerNorm::no_affine(1e-6, Backend::select(&dev, false)))
             .unwrap()
             .flatten_all()
             .unwrap()
@@ -632,6 +637,48 @@ mod tests {
             .unwrap();
         let expect = -1.5 / (1.25f32 + 1e-6).sqrt();
         assert!((v[0] - expect).abs() < 1e-6, "{} vs {expect}", v[0]);
+    }
+
+    /// The camera head's adaLN norm on a trainable model: the gradient through it reaches the
+    /// input and matches a central finite difference of the same loss (computed in f64).
+    #[test]
+    fn no_affine_layer_norm_has_a_backward_pass_when_trainable() {
+        let dev = Device::Cpu;
+        let ln = LayerNorm::no_affine(1e-6, Backend::select(&dev, true));
+        let x0 = Tensor::randn(0f32, 2.0, (3, 16), &dev).unwrap();
+        let c = Tensor::randn(0f32, 1.0, (3, 16), &dev).unwrap();
+        // A weighted sum, so the gradient is not the zero that sum(layer_norm(x)) would give.
+        let loss =
+            |x: &Tensor, c: &Tensor| ln.forward(x).unwrap().mul(c).unwrap().sum_all().unwrap();
+        let x = candle_core::Var::from_tensor(&x0).unwrap();
+        let grads = loss(x.as_tensor(), &c).backward().unwrap();
+        let g: Vec<f32> = grads
+            .get(&x)
+            .expect("no gradient reached the input")
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert!(g.iter().any(|v| v.abs() > 1e-3), "gradient is zero: {g:?}");
+        let (x64, c64) = (
+            x0.to_dtype(DType::F64).unwrap(),
+            c.to_dtype(DType::F64).unwrap(),
+        );
+        let h = 1e-5;
+        for i in [0usize, 7, 21, 47] {
+            let bump = |sign: f64| {
+                let mut v: Vec<f64> = x64.flatten_all().unwrap().to_vec1().unwrap();
+                v[i] += sign * h;
+                let xi = Tensor::from_vec(v, (3, 16), &dev).unwrap();
+                loss(&xi, &c64).to_scalar::<f64>().unwrap()
+            };
+            let fd = (bump(1.0) - bump(-1.0)) / (2.0 * h);
+            assert!(
+                (fd - g[i] as f64).abs() < 1e-3 * (1.0 + fd.abs()),
+                "element {i}: backward {} vs finite difference {fd}",
+                g[i]
+            );
+        }
     }
 
     #[test]
