@@ -63,7 +63,8 @@ pub fn host_kernels(device: &Device) -> bool {
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct HostKernels {
     /// The `bf16` matmul precision runs on AMX tiles (the CPU and OS support AMX and
-    /// `DEPT3R_NO_AMX` is not set); otherwise bf16 takes candle's matmuls.
+    /// `DEPT3R_NO_AMX` is not set); otherwise the model runs a bf16 or f16 request in f32,
+    /// which is faster there than candle's CPU bf16/f16 matmuls.
     pub amx: bool,
     /// f32 attention heads always take the gemm path, never the flash-style kernel
     /// (benchmarks compare the two).

@@ -124,7 +124,9 @@ pub fn softmax_last_dim(x: &Tensor, differentiable: bool) -> Result<Tensor> {
 /// as upstream runs them under `torch.autocast`: the residual stream, LayerNorms, RoPE, softmax
 /// and the heads stay f32. `F32` everywhere is the CPU default (the parity reference); bf16 is the
 /// GPU default. On a CPU with AMX, bf16 runs the projections, MLPs and attention products on AMX
-/// tiles (much faster than f32); elsewhere candle's CPU bf16/f16 matmuls are slower than f32.
+/// tiles (much faster than f32). Candle's CPU bf16/f16 matmuls are slower than f32, so on the
+/// host backend without AMX a bf16 or f16 request runs its products in f32
+/// ([`MatmulPrecision::products_on`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum MatmulPrecision {
@@ -140,6 +142,17 @@ impl MatmulPrecision {
             Self::F32 => DType::F32,
             Self::Bf16 => DType::BF16,
             Self::F16 => DType::F16,
+        }
+    }
+
+    /// The precision the products of this request run in on `backend`: f32 on the host
+    /// backend without AMX (candle's CPU bf16/f16 matmuls are slower than f32 there, and no
+    /// host kernel takes f16), the request itself elsewhere (the portable backend, which CUDA
+    /// runs, honours bf16 and f16).
+    pub fn products_on(self, backend: Backend) -> Self {
+        match backend.host() {
+            Some(h) if !h.amx => Self::F32,
+            _ => self,
         }
     }
 

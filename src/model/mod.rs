@@ -109,6 +109,7 @@ pub struct Dept3r {
     motion_head: Option<DptHead>,
     device: Device,
     matmul_precision: MatmulPrecision,
+    products_precision: MatmulPrecision,
     backend: Backend,
 }
 
@@ -169,6 +170,7 @@ impl Dept3r {
             motion_head,
             device,
             matmul_precision: MatmulPrecision::F32,
+            products_precision: MatmulPrecision::F32,
             backend,
         })
     }
@@ -267,15 +269,28 @@ impl Dept3r {
     /// Runs the transformer blocks' matrix products (ViT, aggregator, camera trunk) in `p`,
     /// keeping the residual stream, the norms and the heads in f32 (upstream's autocast). The
     /// weights of those products are re-stored in `p`, so this is for inference models only.
+    /// On the host backend without AMX a bf16 or f16 request runs in f32, the faster path
+    /// there ([`MatmulPrecision::products_on`]); that is logged once per process.
     pub fn set_matmul_precision(&mut self, p: MatmulPrecision) -> anyhow::Result<()> {
-        self.aggregator.set_matmul_precision(p)?;
-        self.camera_head.set_matmul_precision(p)?;
+        let products = p.products_on(self.backend);
+        if products != p {
+            warn_products_in_f32(p);
+        }
+        self.aggregator.set_matmul_precision(products)?;
+        self.camera_head.set_matmul_precision(products)?;
         self.matmul_precision = p;
+        self.products_precision = products;
         Ok(())
     }
 
+    /// The precision asked for with [`Dept3r::set_matmul_precision`].
     pub fn matmul_precision(&self) -> MatmulPrecision {
         self.matmul_precision
+    }
+
+    /// The precision the blocks' products run in: the request, or f32 where that is faster.
+    pub fn products_precision(&self) -> MatmulPrecision {
+        self.products_precision
     }
 
     pub fn device(&self) -> &Device {
@@ -558,6 +573,17 @@ pub fn device_from_name(name: &str) -> anyhow::Result<Device> {
     }
 }
 
+/// Says, once per process, that a `requested` bf16/f16 precision runs its products in f32.
+fn warn_products_in_f32(requested: MatmulPrecision) {
+    static WARNED: std::sync::Once = std::sync::Once::new();
+    WARNED.call_once(|| {
+        tracing::warn!(
+            "matmul precision {requested}: the products run in f32, because this CPU has no AMX \
+             (or DEPT3R_NO_AMX is set) and candle's CPU {requested} matmuls are slower than f32"
+        );
+    });
+}
+
 /// The model a command runs: `weights` with an optional `config` (preset name or JSON path),
 /// or, without weights, the default model embedded in the binary (when this build has one).
 pub fn load_for_cli(
@@ -599,6 +625,58 @@ mod tests {
         {
             let err = format!("{:#}", device_from_name("cuda:1").unwrap_err());
             assert!(err.contains("--features cuda"), "{err}");
+        }
+    }
+
+    /// On the host backend without AMX a bf16 or f16 request runs the f32 products (the faster
+    /// path there): the outputs are f32's, bit for bit. With AMX, and on the portable backend
+    /// (CUDA's), the request stands.
+    #[test]
+    fn half_precision_without_amx_runs_the_f32_products() {
+        use crate::kernels::HostKernels;
+        let dev = Device::Cpu;
+        let no_amx = Backend::Host(HostKernels {
+            amx: false,
+            gemm_attention: false,
+        });
+        let amx = Backend::Host(HostKernels {
+            amx: true,
+            gemm_attention: false,
+        });
+        for p in [MatmulPrecision::Bf16, MatmulPrecision::F16] {
+            assert_eq!(p.products_on(no_amx), MatmulPrecision::F32);
+            assert_eq!(p.products_on(Backend::Portable), p);
+        }
+        assert_eq!(
+            MatmulPrecision::Bf16.products_on(amx),
+            MatmulPrecision::Bf16
+        );
+        let vb = VarBuilder::from_backend(
+            Box::new(loading::RandomBackend { seed: 0 }),
+            DType::F32,
+            dev.clone(),
+        );
+        let mut model = Dept3r::new_with(vb, &ModelConfig::tiny(), no_amx).unwrap();
+        let images = Tensor::rand(0f32, 1.0, (1, 2, 3, 28, 42), &dev).unwrap();
+        let f32_out = model.forward(&images, None, 0).unwrap();
+        for p in [MatmulPrecision::Bf16, MatmulPrecision::F16] {
+            model.set_matmul_precision(p).unwrap();
+            assert_eq!(model.matmul_precision(), p);
+            assert_eq!(model.products_precision(), MatmulPrecision::F32);
+            let out = model.forward(&images, None, 0).unwrap();
+            for (name, a, b) in [
+                ("depth", &out.depth, &f32_out.depth),
+                ("world_points", &out.world_points, &f32_out.world_points),
+                (
+                    "pose_enc",
+                    out.pose_enc_list.last().unwrap(),
+                    f32_out.pose_enc_list.last().unwrap(),
+                ),
+            ] {
+                assert_eq!(a.dtype(), DType::F32);
+                let d = max_abs_diff(a, b);
+                assert!(d == 0.0, "[{p}] {name} differs from f32 by {d}");
+            }
         }
     }
 

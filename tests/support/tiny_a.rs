@@ -123,8 +123,11 @@ pub fn assert_low_precision_close(p: MatmulPrecision, tol: f32) {
         assert!(e < tol, "[{p}] {name}: relative max error {e} > {tol}");
         worst = worst.max(e);
     }
-    assert!(
-        worst > 1e-6,
-        "[{p}] outputs equal f32's: the precision was not applied"
-    );
+    // The host backend without AMX runs a bf16/f16 request in f32, its faster path.
+    if model.products_precision() != MatmulPrecision::F32 {
+        assert!(
+            worst > 1e-6,
+            "[{p}] outputs equal f32's: the precision was not applied"
+        );
+    }
 }

@@ -41,7 +41,7 @@ pub struct Args {
     /// autocast; norms, softmax and heads stay f32). Default: bf16 on CUDA, f32 on the CPU.
     /// On a CPU with AMX (Sapphire Rapids and later) bf16 runs the projections, MLPs and
     /// attention products on AMX tiles, ~1.8x faster than f32 for VGGT-1B (outputs move by a few 1e-3 relative); without
-    /// AMX, bf16 and f16 are slower than f32 on the CPU.
+    /// AMX (or with DEPT3R_NO_AMX) bf16 and f16 run the products in f32 on the CPU, the faster path there.
     #[arg(long)]
     precision: Option<dept3r::model::MatmulPrecision>,
     /// Print one JSON object instead of text.

@@ -43,7 +43,7 @@ pub struct Args {
     /// Precision of the transformer blocks' matrix products: f32, bf16 or f16. Default: bf16 on
     /// CUDA (upstream's autocast), f32 on the CPU. On a CPU with AMX (Sapphire Rapids and
     /// later) bf16 runs them on AMX tiles, ~1.8x faster for VGGT-1B, with outputs that move by
-    /// a few 1e-3 relative; f16, and bf16 without AMX, are slower there.
+    /// a few 1e-3 relative; without AMX bf16 and f16 run them in f32, the faster path there.
     #[arg(long)]
     pub precision: Option<dept3r::model::MatmulPrecision>,
     /// Start this many seconds after the bag's first message.
