@@ -65,7 +65,7 @@ fn main() -> candle_core::Result<()> {
         k_bias: vec![0.0; hd],
         eps: 1e-5,
     };
-    let ln = LayerNorm::no_affine(1e-5);
+    let ln = LayerNorm::no_affine(1e-5, backend);
     let vb = candle_nn::VarBuilder::zeros(DType::F32, &dev);
     for qk_norm in [false, true] {
         let spec = BlockSpec {
