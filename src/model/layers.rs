@@ -54,13 +54,14 @@ impl LayerNorm {
         })
     }
 
-    /// Without parameters; always candle's fused op.
-    pub fn no_affine(eps: f64) -> Self {
+    /// Without parameters. Candle's fused op has no backward pass, so a differentiable
+    /// backend takes the composed form, as the affine norms do.
+    pub fn no_affine(eps: f64, backend: Backend) -> Self {
         Self {
             weight: None,
             bias: None,
             eps,
-            differentiable: false,
+            differentiable: backend.is_differentiable(),
         }
     }
 
@@ -123,7 +124,9 @@ pub fn softmax_last_dim(x: &Tensor, differentiable: bool) -> Result<Tensor> {
 /// as upstream runs them under `torch.autocast`: the residual stream, LayerNorms, RoPE, softmax
 /// and the heads stay f32. `F32` everywhere is the CPU default (the parity reference); bf16 is the
 /// GPU default. On a CPU with AMX, bf16 runs the projections, MLPs and attention products on AMX
-/// tiles (much faster than f32); elsewhere candle's CPU bf16/f16 matmuls are slower than f32.
+/// tiles (much faster than f32). Candle's CPU bf16/f16 matmuls are slower than f32, so on the
+/// host backend without AMX a bf16 or f16 request runs its products in f32
+/// ([`MatmulPrecision::products_on`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum MatmulPrecision {
@@ -139,6 +142,17 @@ impl MatmulPrecision {
             Self::F32 => DType::F32,
             Self::Bf16 => DType::BF16,
             Self::F16 => DType::F16,
+        }
+    }
+
+    /// The precision the products of this request run in on `backend`: f32 on the host
+    /// backend without AMX (candle's CPU bf16/f16 matmuls are slower than f32 there, and no
+    /// host kernel takes f16), the request itself elsewhere (the portable backend, which CUDA
+    /// runs, honours bf16 and f16).
+    pub fn products_on(self, backend: Backend) -> Self {
+        match backend.host() {
+            Some(h) if !h.amx => Self::F32,
+            _ => self,
         }
     }
 
@@ -616,15 +630,19 @@ mod tests {
     fn layer_norm_eps_matters_on_low_variance_input() {
         let dev = Device::Cpu;
         let x = (Tensor::randn(0f32, 1.0, (2, 64), &dev).unwrap() * 1e-3).unwrap();
-        let a = LayerNorm::no_affine(1e-6).forward(&x).unwrap();
-        let b = LayerNorm::no_affine(1e-5).forward(&x).unwrap();
+        let a = LayerNorm::no_affine(1e-6, Backend::select(&dev, false))
+            .forward(&x)
+            .unwrap();
+        let b = LayerNorm::no_affine(1e-5, Backend::select(&dev, false))
+            .forward(&x)
+            .unwrap();
         assert!(max_abs(&a, &b) > 1e-3);
         // And the value itself is torch's: (x - mean) / sqrt(var + eps).
         let v: Vec<f32> = Tensor::new(&[1f32, 2.0, 3.0, 4.0], &dev)
             .unwrap()
             .reshape((1, 4))
             .unwrap()
-            .apply(&LayerNorm::no_affine(1e-6))
+            .apply(&LayerNorm::no_affine(1e-6, Backend::select(&dev, false)))
             .unwrap()
             .flatten_all()
             .unwrap()
@@ -632,6 +650,48 @@ mod tests {
             .unwrap();
         let expect = -1.5 / (1.25f32 + 1e-6).sqrt();
         assert!((v[0] - expect).abs() < 1e-6, "{} vs {expect}", v[0]);
+    }
+
+    /// The camera head's adaLN norm on a trainable model: the gradient through it reaches the
+    /// input and matches a central finite difference of the same loss (computed in f64).
+    #[test]
+    fn no_affine_layer_norm_has_a_backward_pass_when_trainable() {
+        let dev = Device::Cpu;
+        let ln = LayerNorm::no_affine(1e-6, Backend::select(&dev, true));
+        let x0 = Tensor::randn(0f32, 2.0, (3, 16), &dev).unwrap();
+        let c = Tensor::randn(0f32, 1.0, (3, 16), &dev).unwrap();
+        // A weighted sum, so the gradient is not the zero that sum(layer_norm(x)) would give.
+        let loss =
+            |x: &Tensor, c: &Tensor| ln.forward(x).unwrap().mul(c).unwrap().sum_all().unwrap();
+        let x = candle_core::Var::from_tensor(&x0).unwrap();
+        let grads = loss(x.as_tensor(), &c).backward().unwrap();
+        let g: Vec<f32> = grads
+            .get(&x)
+            .expect("no gradient reached the input")
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert!(g.iter().any(|v| v.abs() > 1e-3), "gradient is zero: {g:?}");
+        let (x64, c64) = (
+            x0.to_dtype(DType::F64).unwrap(),
+            c.to_dtype(DType::F64).unwrap(),
+        );
+        let h = 1e-5;
+        for i in [0usize, 7, 21, 47] {
+            let bump = |sign: f64| {
+                let mut v: Vec<f64> = x64.flatten_all().unwrap().to_vec1().unwrap();
+                v[i] += sign * h;
+                let xi = Tensor::from_vec(v, (3, 16), &dev).unwrap();
+                loss(&xi, &c64).to_scalar::<f64>().unwrap()
+            };
+            let fd = (bump(1.0) - bump(-1.0)) / (2.0 * h);
+            assert!(
+                (fd - g[i] as f64).abs() < 1e-3 * (1.0 + fd.abs()),
+                "element {i}: backward {} vs finite difference {fd}",
+                g[i]
+            );
+        }
     }
 
     #[test]
