@@ -53,7 +53,11 @@ fn replay_and_check(writer: &str, input_name: &str, over_window: bool) {
     let s = replay(&input, &out, &mut model, &opts).unwrap();
     assert_eq!(s.frames_read, 8, "{s}");
     assert_eq!(s.frames_used, 6, "{s}");
-    assert_eq!(s.dropped.get("unsupported encoding 16UC1"), Some(&2), "{s}");
+    assert_eq!(s.dropped.get("unsupported image encoding"), Some(&2), "{s}");
+    assert!(
+        s.first_drop["unsupported image encoding"].contains("16UC1"),
+        "{s}"
+    );
     assert_eq!(s.windows, 4, "{s}");
     assert_eq!(s.latencies.len(), 4);
     assert!(s.truncated.is_none());

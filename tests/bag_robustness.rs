@@ -5,7 +5,7 @@
 #[path = "python/pyrun.rs"]
 mod pyrun;
 
-use dept3r::bag::{replay, BagWriter, Qos, ReplayOptions};
+use dept3r::bag::{replay, BagError, BagWriter, Qos, ReplayOptions};
 use dept3r::msgs::sensor::{CameraInfo, CompressedImage, Image};
 use dept3r::msgs::{Header, Time};
 use dept3r::pipeline::test_model::PlaneModel;
@@ -29,7 +29,11 @@ fn opts() -> ReplayOptions {
     }
 }
 
-fn run(input: &Path, out: &Path, o: &ReplayOptions) -> anyhow::Result<dept3r::bag::ReplaySummary> {
+fn run(
+    input: &Path,
+    out: &Path,
+    o: &ReplayOptions,
+) -> Result<dept3r::bag::ReplaySummary, BagError> {
     replay(input, out, &mut PlaneModel::new(28), o)
 }
 
@@ -80,6 +84,7 @@ fn corrupt_length_is_an_error_not_an_abort() {
     let e = run(&bad, &out, &opts()).unwrap_err();
     let msg = format!("{e:#}");
     assert!(msg.contains("corrupt"), "{msg}");
+    assert!(matches!(e, BagError::Read(_)), "{e:?}");
     assert!(!out.exists(), "a failed replay left an output");
     assert_eq!(
         std::fs::read_dir(d.path()).unwrap().count(),
@@ -116,7 +121,9 @@ fn empty_bags_are_errors_from_both_writers() {
         let p = d.path().join(name);
         make_bag(w, &p, &["--kind", "empty"]);
         let out = d.path().join("out.mcap");
-        let e = format!("{:#}", run(&p, &out, &opts()).unwrap_err());
+        let err = run(&p, &out, &opts()).unwrap_err();
+        assert!(matches!(err, BagError::NoMessages { .. }), "{err:?}");
+        let e = format!("{err:#}");
         assert!(e.contains("contains no messages"), "{w}: {e}");
         assert!(!out.exists());
     }
@@ -129,7 +136,12 @@ fn topicless_bags_are_errors_naming_the_topics() {
         let p = d.path().join(name);
         make_bag(w, &p, &["--kind", "topicless"]);
         let out = d.path().join("out.mcap");
-        let e = format!("{:#}", run(&p, &out, &opts()).unwrap_err());
+        let err = run(&p, &out, &opts()).unwrap_err();
+        assert!(
+            matches!(err, BagError::NoImageTopic { topic: None, .. }),
+            "{err:?}"
+        );
+        let e = format!("{err:#}");
         assert!(e.contains("has no sensor_msgs/msg/Image"), "{w}: {e}");
         assert!(e.contains("/chatter (std_msgs/msg/String)"), "{w}: {e}");
     }
@@ -168,7 +180,10 @@ fn time_range_and_max_frames() {
         end: Some(0.5),
         ..opts()
     };
-    assert!(run(&p, &d.path().join("c.mcap"), &o).is_err());
+    assert!(matches!(
+        run(&p, &d.path().join("c.mcap"), &o),
+        Err(BagError::Options(_))
+    ));
 }
 
 fn header(i: i64) -> Header {
@@ -245,8 +260,12 @@ fn compressed_images_decode_and_unknown_formats_are_counted() {
     assert_eq!(s.info_topic.as_deref(), Some("/cam/camera_info"));
     assert_eq!((s.frames_read, s.frames_used, s.windows), (6, 5, 3), "{s}");
     assert_eq!(
-        s.dropped.get("unsupported compressed format tiff"),
+        s.dropped.get("unsupported compressed format"),
         Some(&1),
+        "{s}"
+    );
+    assert!(
+        s.first_drop["unsupported compressed format"].contains("tiff"),
         "{s}"
     );
 }
@@ -396,4 +415,118 @@ fn cli_replays_a_bag_with_the_network() {
             "{err}"
         );
     }
+}
+
+/// The node decodes typed messages from DDS, the replay CDR bytes from a bag: the same bad
+/// image must be counted under the same cause on both paths.
+#[test]
+fn node_and_replay_paths_give_the_same_drop_cause() {
+    use dept3r::pipeline::{ImageMessage, Ingest, SyncConfig};
+    let bad_raw = Image {
+        header: header(0),
+        width: 4,
+        height: 2,
+        encoding: "16UC1".into(),
+        step: 8,
+        data: vec![0; 16],
+        ..Default::default()
+    };
+    let bad_compressed = CompressedImage {
+        header: header(1),
+        format: "jpeg".into(),
+        data: vec![0xff, 0xd8, 1, 2],
+    };
+    let d = tempfile::tempdir().unwrap();
+    for (n, msg) in [
+        ImageMessage::Raw(bad_raw),
+        ImageMessage::Compressed(bad_compressed),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let mut node_path = Ingest::new(SyncConfig::default());
+        node_path.push_info(info(0, 4, 2));
+        let out = node_path.push_image(&msg, ());
+        let node_cause = out[0].cause().expect("a bad image is dropped");
+
+        let p = d.path().join(format!("bad{n}.mcap"));
+        let mut w = BagWriter::create(&p).unwrap();
+        let cc = w
+            .add_topic::<CameraInfo>("/cam/camera_info", &Qos::default())
+            .unwrap();
+        w.write(cc, &info(0, 4, 2), 1).unwrap();
+        match &msg {
+            ImageMessage::Raw(m) => {
+                let c = w
+                    .add_topic::<Image>("/cam/image_raw", &Qos::default())
+                    .unwrap();
+                w.write(c, m, 2).unwrap();
+            }
+            ImageMessage::Compressed(m) => {
+                let c = w
+                    .add_topic::<CompressedImage>("/cam/image_raw/compressed", &Qos::default())
+                    .unwrap();
+                w.write(c, m, 2).unwrap();
+            }
+        }
+        w.finish().unwrap();
+        let s = run(&p, &d.path().join(format!("out{n}.mcap")), &opts()).unwrap();
+        assert_eq!(s.dropped.keys().collect::<Vec<_>>(), [node_cause], "{s}");
+    }
+}
+
+/// A replay with outputs off writes no message on their topics, and the rest as before.
+#[test]
+fn disabled_outputs_get_no_messages() {
+    use dept3r::bag::{BagReader, DEFAULT_RECORD_LENGTH_LIMIT};
+    use dept3r::pipeline::OutputSet;
+    use std::collections::BTreeMap;
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path().join("in.mcap");
+    let mut w = BagWriter::create(&p).unwrap();
+    let ci = w
+        .add_topic::<Image>("/cam/image_raw", &Qos::default())
+        .unwrap();
+    let cc = w
+        .add_topic::<CameraInfo>("/cam/camera_info", &Qos::default())
+        .unwrap();
+    for i in 0..4i64 {
+        let t = header(i).stamp.to_nanos() as u64;
+        w.write(cc, &info(i, 56, 42), t).unwrap();
+        let img = Image {
+            header: header(i),
+            width: 56,
+            height: 42,
+            encoding: "rgb8".into(),
+            step: 3 * 56,
+            data: vec![100; 3 * 56 * 42],
+            ..Default::default()
+        };
+        w.write(ci, &img, t + 1).unwrap();
+    }
+    w.finish().unwrap();
+    let counts = |outputs: OutputSet| -> BTreeMap<String, usize> {
+        let out = d.path().join("out.mcap");
+        let _ = std::fs::remove_file(&out);
+        let s = run(&p, &out, &ReplayOptions { outputs, ..opts() }).unwrap();
+        assert_eq!(s.windows, 2, "{s}");
+        let mut r = BagReader::open(&out, DEFAULT_RECORD_LENGTH_LIMIT).unwrap();
+        let mut n = BTreeMap::new();
+        while let Some(m) = r.next_message().unwrap() {
+            *n.entry(m.channel.topic.clone()).or_insert(0) += 1;
+        }
+        n
+    };
+    let all = counts(OutputSet::ALL);
+    assert_eq!(all.get("/dept3r/points"), Some(&2), "{all:?}");
+    assert_eq!(all.get("/tf"), Some(&2), "{all:?}");
+    let some = counts(OutputSet {
+        points: false,
+        tf: false,
+        ..OutputSet::ALL
+    });
+    assert_eq!(some.get("/dept3r/points"), None, "{some:?}");
+    assert_eq!(some.get("/tf"), None, "{some:?}");
+    assert_eq!(some.get("/dept3r/depth"), Some(&2), "{some:?}");
+    assert_eq!(some.get("/dept3r/window_state"), Some(&2), "{some:?}");
 }

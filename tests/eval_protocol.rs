@@ -135,7 +135,7 @@ fn bad_predictions_are_errors_and_each_query_runs_once() {
 /// Returns ground-truth depth and cameras (relative to frame 0, at 2x scale) and point maps.
 struct DepthRoute {
     depth: Vec<f32>,
-    extrinsics: Vec<nalgebra::Matrix3x4<f64>>,
+    extrinsics: Vec<nalgebra::Isometry3<f64>>,
     intrinsics: Vec<nalgebra::Matrix3<f64>>,
     oracle: OraclePredictor,
 }
@@ -165,10 +165,13 @@ fn the_depth_unprojection_route_is_scored_in_frame_0_coordinates() {
     .unwrap();
     let e = from_synth(&s, "depth".into());
     let scale = 2.0;
-    let mut extrinsics = dept3r::geometry::relative_to_first(&s.extrinsics());
+    let mut extrinsics: Vec<nalgebra::Isometry3<f64>> =
+        dept3r::geometry::relative_to_first(&s.extrinsics())
+            .iter()
+            .map(dept3r::geometry::isometry_from_matrix)
+            .collect();
     for x in &mut extrinsics {
-        let t = x.column(3) * scale;
-        x.set_column(3, &t);
+        x.translation.vector *= scale;
     }
     let pred = DepthRoute {
         depth: s

@@ -22,24 +22,21 @@ const T: Duration = Duration::from_secs(20);
 
 /// Digests the sibling must print for each output of a run.
 fn expected(o: &Outputs) -> [(&'static str, u64, usize); 4] {
-    let (len, per) = tracks_layout(&o.tracks);
+    let tracks = o
+        .tracks
+        .as_ref()
+        .expect("the engine builds every output by default");
+    let (len, per) = tracks_layout(tracks);
     let mut tr = vec![std::mem::MaybeUninit::<f32>::uninit(); len];
-    write_tracks(&o.tracks, per, &mut tr).unwrap();
+    write_tracks(tracks, per, &mut tr).unwrap();
     let tr: Vec<f32> = tr.into_iter().map(|v| unsafe { v.assume_init() }).collect();
     let nan = |d: &[u8]| floats(d).iter().filter(|v| v.is_nan()).count();
     let m = o.motion.as_ref().expect("the plane model has motion");
+    let (cloud, depth) = (o.cloud.as_ref().unwrap(), o.depth.as_ref().unwrap());
     [
-        (
-            "points",
-            ipc::bytes_digest(&o.cloud.data),
-            nan(&o.cloud.data),
-        ),
+        ("points", ipc::bytes_digest(&cloud.data), nan(&cloud.data)),
         ("motion", ipc::bytes_digest(&m.data), nan(&m.data)),
-        (
-            "depth",
-            ipc::bytes_digest(&o.depth.data),
-            nan(&o.depth.data),
-        ),
+        ("depth", ipc::bytes_digest(&depth.data), nan(&depth.data)),
         (
             "tracks",
             ipc::payload_digest(&tr),
@@ -79,7 +76,7 @@ fn rust_sibling_gets_exactly_what_the_pipeline_produced() {
             let (name, digest, nan) = expected(o).into_iter().find(|e| e.0 == output).unwrap();
             assert_eq!(name, output);
             assert_eq!(field(line, "seq"), k.to_string(), "{line}");
-            assert_eq!(field(line, "window"), o.state.window_index.to_string());
+            assert_eq!(field(line, "window"), o.window_index.to_string());
             assert_eq!(
                 field(line, "digest"),
                 format!("{digest:016x}"),
@@ -92,7 +89,14 @@ fn rust_sibling_gets_exactly_what_the_pipeline_produced() {
                 "points" => assert_eq!(size, "28x14x5"),
                 "motion" => assert_eq!(size, "28x14x7"),
                 "depth" => assert_eq!(size, "28x14x1"),
-                _ => assert_eq!(size, format!("{}x1x{}", o.tracks.tracks.len(), 3 + 4 * 2)),
+                _ => assert_eq!(
+                    size,
+                    format!(
+                        "{}x1x{}",
+                        o.tracks.as_ref().unwrap().tracks.len(),
+                        3 + 4 * 2
+                    )
+                ),
             }
         }
     }
@@ -149,7 +153,7 @@ fn python_sibling_reads_points_as_numpy() {
         assert_eq!(v["digest"], format!("{digest:016x}"), "{line}");
         assert_eq!(v["nan"], nan as u64);
         // The first valid point: row 0 is masked by the plane model, so pixel (1, 0).
-        let cloud = floats(&o.cloud.data);
+        let cloud = floats(&o.cloud.as_ref().unwrap().data);
         let first = &cloud[28 * 5..28 * 5 + 5];
         let got: Vec<f32> = v["first_valid"]
             .as_array()

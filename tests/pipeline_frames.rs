@@ -7,9 +7,7 @@ use dept3r::msgs::sensor::{CameraInfo, PointCloud2};
 use dept3r::msgs::{Header, Time};
 use dept3r::pipeline::engine::Step;
 use dept3r::pipeline::test_model::PlaneModel;
-use dept3r::pipeline::{
-    Engine, EngineConfig, RgbFrame, WindowInput, WindowModel, WindowPrediction,
-};
+use dept3r::pipeline::{DensePrediction, Engine, EngineConfig, RgbFrame, WindowInput, WindowModel};
 
 /// The plane model, but the query camera is rotated 90° about z and shifted.
 struct Moved(PlaneModel);
@@ -21,10 +19,13 @@ const E: [[f64; 4]; 3] = [
 ];
 
 impl WindowModel for Moved {
-    fn predict(&mut self, input: &WindowInput) -> anyhow::Result<WindowPrediction> {
+    fn predict(&mut self, input: &WindowInput) -> anyhow::Result<DensePrediction> {
         let mut p = self.0.predict(input)?;
         let q = input.query;
-        p.extrinsics[q] = E;
+        p.extrinsics[q] = dept3r::geometry::isometry_from_rows(&[
+            E[0][0], E[0][1], E[0][2], E[0][3], E[1][0], E[1][1], E[1][2], E[1][3], E[2][0],
+            E[2][1], E[2][2], E[2][3],
+        ]);
         Ok(p)
     }
     fn has_motion(&self) -> bool {
@@ -84,7 +85,7 @@ fn outputs_are_in_the_query_camera_frame_and_tf_is_the_inverse() {
     // Pixel (x=20, y=10) of the query frame: world point ((20-13.5)/20, (10-13.5)/20, 1).
     let i = 10 * 28 + 20;
     let world = [(20.0 - 13.5) / 20.0, (10.0 - 13.5) / 20.0, 1.0];
-    let got = xyz(&o.cloud, i, 0);
+    let got = xyz(o.cloud.as_ref().unwrap(), i, 0);
     let want = apply(world);
     for k in 0..3 {
         assert!((got[k] - want[k]).abs() < 1e-6, "{got:?} vs {want:?}");
@@ -98,7 +99,7 @@ fn outputs_are_in_the_query_camera_frame_and_tf_is_the_inverse() {
         "{d:?}"
     );
     // TF: camera pose in the world = inverse of E: R^T, -R^T t.
-    let tf = &o.tf.transforms[0].transform;
+    let tf = &o.tf.as_ref().unwrap().transforms[0].transform;
     assert!((tf.translation.x - 0.25).abs() < 1e-9, "{tf:?}");
     assert!((tf.translation.y - 0.5).abs() < 1e-9, "{tf:?}");
     assert!((tf.translation.z + 2.0).abs() < 1e-9, "{tf:?}");
@@ -108,15 +109,17 @@ fn outputs_are_in_the_query_camera_frame_and_tf_is_the_inverse() {
         (tf.rotation.z + s).abs() < 1e-9 && (tf.rotation.w - s).abs() < 1e-9,
         "{tf:?}"
     );
-    let pose = o.state.camera_poses[1];
+    let state = o.state.as_ref().unwrap();
+    let pose = state.camera_poses[1];
     assert_eq!(pose.position.x, tf.translation.x);
     assert_eq!(pose.orientation, tf.rotation);
     // Frame 0 is the world itself.
-    assert_eq!(o.state.camera_poses[0].position.z, 0.0);
-    assert_eq!(o.state.camera_poses[0].orientation.w, 1.0);
+    assert_eq!(state.camera_poses[0].position.z, 0.0);
+    assert_eq!(state.camera_poses[0].orientation.w, 1.0);
     // Tracks: anchor positions are the oldest frame's points through E.
-    let t = &o.tracks.tracks[0];
-    assert_eq!(o.tracks.header.frame_id, "cam");
+    let tracks = o.tracks.as_ref().unwrap();
+    let t = &tracks.tracks[0];
+    assert_eq!(tracks.header.frame_id, "cam");
     assert_eq!(t.positions.len(), 2);
     assert!(((t.positions[1].y - t.positions[0].y) - 0.01).abs() < 1e-6);
     // The anchor pixel maps back to input pixels (same size here).

@@ -7,11 +7,13 @@
 //! A file cut short yields every complete record before the cut, then an end-of-file error,
 //! which [`reader::BagReader`] reports as truncation rather than failure.
 
+pub mod error;
 pub mod reader;
 pub mod replay;
 pub mod synth_bag;
 pub mod writer;
 
+pub use error::BagError;
 pub use reader::{BagReader, DEFAULT_RECORD_LENGTH_LIMIT};
 pub use replay::{replay, ReplayOptions, ReplaySummary};
 pub use writer::{BagWriter, Qos};

@@ -2,18 +2,19 @@
 //! bag. The library function behind `dept3r replay`, taking the model as `&mut dyn WindowModel`
 //! so tests can drive it with the deterministic test model.
 
+use super::error::BagError;
 use super::reader::{BagReader, DEFAULT_RECORD_LENGTH_LIMIT};
 use super::writer::{BagWriter, Qos};
 use crate::msgs::dept3r::{TrackArray, WindowState};
-use crate::msgs::sensor::{CameraInfo, CompressedImage, Image, PointCloud2};
+use crate::msgs::sensor::{CameraInfo, Image, PointCloud2};
 use crate::msgs::tf2::TFMessage;
 use crate::msgs::visualization::MarkerArray;
-use crate::msgs::{from_cdr, Header, RosMessage};
-use crate::pipeline::engine::{Engine, EngineConfig, Outputs, Step};
-use crate::pipeline::image::{decode_compressed, decode_image, DecodeError, RgbFrame};
-use crate::pipeline::sync::{CameraInfoSync, Paired, SyncConfig};
+use crate::msgs::{from_cdr, RosMessage};
+use crate::pipeline::engine::{Engine, EngineConfig, OutputSet, Outputs, Step};
+use crate::pipeline::ingest::{Frame, ImageKind, Ingest, Ingested, NO_CAMERA_INFO};
+use crate::pipeline::sync::SyncConfig;
 use crate::pipeline::WindowModel;
-use anyhow::{bail, Context};
+use anyhow::Context;
 use std::collections::{BTreeMap, BTreeSet};
 use std::fmt;
 use std::io::IsTerminal;
@@ -41,6 +42,9 @@ pub struct ReplayOptions {
     /// Namespace of the output topics (`/dept3r/points`, ...); `/tf` is global.
     pub namespace: String,
     pub engine: EngineConfig,
+    /// Which outputs are built and written (all by default); a topic that is off gets no
+    /// messages.
+    pub outputs: OutputSet,
     pub sync: SyncConfig,
     /// Also publish every output over iceoryx2 shared memory (`crate::ipc`), written in place.
     pub ipc: Option<IpcTarget>,
@@ -69,6 +73,7 @@ impl Default for ReplayOptions {
             progress: true,
             namespace: "/dept3r".into(),
             engine: EngineConfig::default(),
+            outputs: OutputSet::ALL,
             sync: SyncConfig::default(),
             ipc: None,
         }
@@ -88,8 +93,11 @@ pub struct ReplaySummary {
     pub frames_read: u64,
     /// Images that entered the window.
     pub frames_used: u64,
-    /// Dropped images by reason.
+    /// Dropped images by cause (a [`DecodeError::cause`](crate::pipeline::DecodeError::cause),
+    /// [`NO_CAMERA_INFO`] or an engine rejection reason).
     pub dropped: BTreeMap<String, u64>,
+    /// The first drop of each cause, with the offending value.
+    pub first_drop: BTreeMap<String, String>,
     /// CameraInfo messages that could not be decoded.
     pub bad_camera_infos: u64,
     /// Model runs (one per output set).
@@ -121,8 +129,11 @@ impl ReplaySummary {
         (n > 0).then(|| v[((n as f64 * 0.95).ceil() as usize).clamp(1, n) - 1])
     }
 
-    fn drop_frame(&mut self, reason: impl Into<String>) {
-        *self.dropped.entry(reason.into()).or_insert(0) += 1;
+    fn drop_frame(&mut self, cause: &str, detail: &str) {
+        *self.dropped.entry(cause.to_string()).or_insert(0) += 1;
+        self.first_drop
+            .entry(cause.to_string())
+            .or_insert_with(|| detail.to_string());
     }
 }
 
@@ -147,8 +158,11 @@ impl fmt::Display for ReplaySummary {
             self.frames_used,
             self.frames_dropped()
         )?;
-        for (reason, n) in &self.dropped {
-            writeln!(f, "    dropped {n}: {reason}")?;
+        for (cause, n) in &self.dropped {
+            match self.first_drop.get(cause) {
+                Some(d) => writeln!(f, "    dropped {n}: {cause} (first: {d})")?,
+                None => writeln!(f, "    dropped {n}: {cause}")?,
+            }
         }
         if self.bad_camera_infos > 0 {
             writeln!(
@@ -200,7 +214,11 @@ struct Topics {
 }
 
 impl Topics {
-    fn add(w: &mut BagWriter, ns: &str) -> anyhow::Result<Self> {
+    fn add(w: &mut BagWriter, ns: &str) -> Result<Self, BagError> {
+        Self::try_add(w, ns).map_err(BagError::Write)
+    }
+
+    fn try_add(w: &mut BagWriter, ns: &str) -> anyhow::Result<Self> {
         let ns = ns.trim_end_matches('/');
         let t = |s: &str| format!("{ns}/{s}");
         let q = Qos::default();
@@ -221,21 +239,36 @@ impl Topics {
         })
     }
 
-    fn write(&self, w: &mut BagWriter, o: &Outputs, log_time: u64) -> anyhow::Result<()> {
-        w.write(self.points, &o.cloud, log_time)?;
-        if let Some(m) = &o.motion {
-            w.write(self.motion, m, log_time)?;
+    /// Writes the outputs that are on in `on` (the engine may have built tracks for iceoryx2
+    /// only).
+    fn write(
+        &self,
+        w: &mut BagWriter,
+        o: &Outputs,
+        on: OutputSet,
+        log_time: u64,
+    ) -> anyhow::Result<()> {
+        fn put<M: RosMessage>(
+            w: &mut BagWriter,
+            channel: u16,
+            on: bool,
+            msg: &Option<M>,
+            log_time: u64,
+        ) -> anyhow::Result<()> {
+            match msg {
+                Some(m) if on => w.write(channel, m, log_time),
+                _ => Ok(()),
+            }
         }
-        w.write(self.markers, &o.markers, log_time)?;
-        w.write(self.tracks, &o.tracks, log_time)?;
-        w.write(self.depth, &o.depth, log_time)?;
-        w.write(self.tf, &o.tf, log_time)?;
-        w.write(self.state, &o.state, log_time)
+        put(w, self.points, on.points, &o.cloud, log_time)?;
+        put(w, self.motion, on.motion, &o.motion, log_time)?;
+        put(w, self.markers, on.markers, &o.markers, log_time)?;
+        put(w, self.tracks, on.tracks, &o.tracks, log_time)?;
+        put(w, self.depth, on.depth, &o.depth, log_time)?;
+        put(w, self.tf, on.tf, &o.tf, log_time)?;
+        put(w, self.state, on.state, &o.state, log_time)
     }
 }
-
-/// One image waiting for pairing: header, decoded pixels, log time.
-type Pending = (Header, RgbFrame, u64);
 
 struct Run<'a, 'm> {
     engine: Engine<'m>,
@@ -243,29 +276,45 @@ struct Run<'a, 'm> {
     topics: &'a Topics,
     summary: &'a mut ReplaySummary,
     ipc: Option<crate::ipc::OutputPublisher>,
+    /// What is written to the bag.
+    outputs: OutputSet,
 }
 
 impl Run<'_, '_> {
-    fn handle(&mut self, p: Paired<Pending>) -> anyhow::Result<()> {
+    /// Log time is the tag: outputs are written at the log time of the image that ran them.
+    fn handle(&mut self, p: Ingested<u64>) -> Result<(), BagError> {
         match p {
-            Paired::Unpaired { .. } => self.summary.drop_frame("no camera_info received yet"),
-            Paired::Matched {
-                image: (header, rgb, log_time),
+            Ingested::Unpaired { header, tag } => {
+                let detail = format!("image stamped {:?} at log time {tag}", header.stamp);
+                self.summary.drop_frame(NO_CAMERA_INFO, &detail);
+            }
+            Ingested::Undecodable { header, error, tag } => {
+                let frame = header.map(|h| h.frame_id).unwrap_or_default();
+                let detail = format!("{error} (frame {frame:?}, log time {tag})");
+                tracing::debug!("image dropped: {detail}");
+                self.summary.drop_frame(error.cause(), &detail);
+            }
+            Ingested::Frame(Frame {
+                header,
+                rgb,
                 info,
+                tag: log_time,
                 ..
-            } => match self.engine.push(header, &rgb, &info)? {
+            }) => match self.engine.push(header, &rgb, &info)? {
                 Step::Rejected(r) => {
                     tracing::debug!("frame dropped: {}: {}", r.reason, r.detail);
-                    self.summary.drop_frame(r.reason);
+                    self.summary.drop_frame(r.reason, &r.detail);
                 }
                 Step::Buffered => self.summary.frames_used += 1,
                 Step::Ran(o) => {
                     self.summary.frames_used += 1;
                     self.summary.windows += 1;
                     self.summary.latencies.push(o.latency);
-                    self.topics.write(self.writer, &o, log_time)?;
+                    self.topics
+                        .write(self.writer, &o, self.outputs, log_time)
+                        .map_err(BagError::Write)?;
                     if let Some(p) = &mut self.ipc {
-                        p.publish(&o)?;
+                        p.publish(&o).map_err(BagError::Ipc)?;
                         self.summary.ipc_published += 1;
                     }
                 }
@@ -285,26 +334,31 @@ fn namespace_of(topic: &str) -> &str {
 
 /// Replays `input` (an `.mcap` or a rosbag2 directory) into a new bag at `output`.
 ///
-/// Errors: the input is not MCAP or is corrupt, it has no messages, or no usable image topic, or
-/// the model fails. A truncated input is not an error: it is processed up to the cut and
+/// Errors ([`BagError`]): the input is not MCAP or is corrupt, it has no messages, or no usable
+/// image topic, or the model fails. A truncated input is not an error: it is processed up to the cut and
 /// [`ReplaySummary::truncated`] says so. The output appears only when complete.
 pub fn replay(
     input: &Path,
     output: &Path,
     model: &mut dyn WindowModel,
     opts: &ReplayOptions,
-) -> anyhow::Result<ReplaySummary> {
+) -> Result<ReplaySummary, BagError> {
     if let (Ok(a), Ok(b)) = (input.canonicalize(), output.canonicalize()) {
         if a == b {
-            bail!("output {} would overwrite the input", output.display());
+            return Err(BagError::Options(format!(
+                "output {} would overwrite the input",
+                output.display()
+            )));
         }
     }
     if let (Some(s), Some(e)) = (opts.start, opts.end) {
         if e < s {
-            bail!("--end {e} is before --start {s}");
+            return Err(BagError::Options(format!(
+                "--end {e} is before --start {s}"
+            )));
         }
     }
-    let mut reader = BagReader::open(input, opts.record_length_limit)?;
+    let mut reader = BagReader::open(input, opts.record_length_limit).map_err(BagError::Read)?;
     if reader.profile() != "ros2" {
         tracing::warn!(
             "{} has MCAP profile {:?}, not \"ros2\"; decoding ROS 2 channels anyway",
@@ -319,7 +373,7 @@ pub fn replay(
         info_topic: opts.info_topic.clone(),
         ..Default::default()
     };
-    let mut writer = BagWriter::create(output)?;
+    let mut writer = BagWriter::create(output).map_err(BagError::Write)?;
     let topics = Topics::add(&mut writer, &opts.namespace)?;
     let bar = if opts.progress && std::io::stderr().is_terminal() {
         let b = indicatif::ProgressBar::new(reader.size());
@@ -334,17 +388,26 @@ pub fn replay(
         indicatif::ProgressBar::hidden()
     };
 
+    let mut engine = Engine::new(model, opts.engine.clone())?;
+    // The iceoryx2 tracks service sends the TrackArray, so it is built whenever iceoryx2 is on.
+    engine.set_outputs(OutputSet {
+        tracks: opts.outputs.tracks || opts.ipc.is_some(),
+        ..opts.outputs
+    });
     let mut run = Run {
-        engine: Engine::new(model, opts.engine.clone())?,
+        engine,
+        outputs: opts.outputs,
         writer: &mut writer,
         topics: &topics,
         summary: &mut summary,
         ipc: match &opts.ipc {
-            Some(t) => Some(crate::ipc::OutputPublisher::new(&t.prefix, &t.node)?),
+            Some(t) => {
+                Some(crate::ipc::OutputPublisher::new(&t.prefix, &t.node).map_err(BagError::Ipc)?)
+            }
             None => None,
         },
     };
-    let mut sync: CameraInfoSync<Pending> = CameraInfoSync::new(opts.sync);
+    let mut ingest: Ingest<u64> = Ingest::new(opts.sync);
     let mut topics_seen: BTreeSet<(String, String)> = BTreeSet::new();
     let mut first_log: Option<u64> = None;
     let (start_ns, end_ns) = (
@@ -356,7 +419,7 @@ pub fn replay(
     let mut fallback_info: Option<String> = None;
     let mut last_bar = 0u64;
 
-    while let Some(msg) = reader.next_message()? {
+    while let Some(msg) = reader.next_message().map_err(BagError::Read)? {
         run.summary.messages_read += 1;
         let ch = &msg.channel;
         let schema = ch.schema.as_ref().map(|s| s.name.as_str()).unwrap_or("");
@@ -401,16 +464,17 @@ pub fn replay(
 
         if Some(ch.topic.as_str()) == info_topic.as_deref() {
             if schema != CameraInfo::type_name() || ch.message_encoding != "cdr" {
-                bail!(
-                    "camera_info topic {} has type {schema:?} encoded as {:?}, expected {} as cdr",
-                    ch.topic,
-                    ch.message_encoding,
-                    CameraInfo::type_name()
-                );
+                return Err(BagError::TopicType {
+                    role: "camera_info",
+                    topic: ch.topic.clone(),
+                    found: schema.to_string(),
+                    encoding: ch.message_encoding.clone(),
+                    expected: CameraInfo::type_name().to_string(),
+                });
             }
             match from_cdr::<CameraInfo>(&msg.data) {
                 Ok(info) => {
-                    if let Some(p) = sync.push_info(info) {
+                    if let Some(p) = ingest.push_info(info) {
                         run.handle(p)?;
                     }
                 }
@@ -424,13 +488,18 @@ pub fn replay(
         if Some(ch.topic.as_str()) != image_topic.as_deref() {
             continue;
         }
-        if schema != IMAGE && schema != COMPRESSED || ch.message_encoding != "cdr" {
-            bail!(
-                "image topic {} has type {schema:?} encoded as {:?}, expected {IMAGE} or {COMPRESSED} as cdr",
-                ch.topic,
-                ch.message_encoding
-            );
-        }
+        let kind = match ImageKind::from_type_name(schema) {
+            Some(k) if ch.message_encoding == "cdr" => k,
+            _ => {
+                return Err(BagError::TopicType {
+                    role: "image",
+                    topic: ch.topic.clone(),
+                    found: schema.to_string(),
+                    encoding: ch.message_encoding.clone(),
+                    expected: format!("{IMAGE} or {COMPRESSED}"),
+                })
+            }
+        };
         if end_ns.is_some_and(|e| rel > e) {
             break;
         }
@@ -444,44 +513,11 @@ pub fn replay(
             break;
         }
         run.summary.frames_read += 1;
-        let decoded: Result<(Header, Result<RgbFrame, DecodeError>), String> = if schema == IMAGE {
-            from_cdr::<Image>(&msg.data)
-                .map(|m| (m.header.clone(), decode_image(&m)))
-                .map_err(|e| e.to_string())
-        } else {
-            from_cdr::<CompressedImage>(&msg.data)
-                .map(|m| (m.header.clone(), decode_compressed(&m)))
-                .map_err(|e| e.to_string())
-        };
-        let (header, rgb) = match decoded {
-            Ok((h, Ok(rgb))) => (h, rgb),
-            Ok((_, Err(DecodeError::UnsupportedEncoding(enc)))) => {
-                run.summary
-                    .drop_frame(format!("unsupported encoding {enc}"));
-                continue;
-            }
-            Ok((_, Err(DecodeError::UnsupportedFormat(f)))) => {
-                run.summary
-                    .drop_frame(format!("unsupported compressed format {f}"));
-                continue;
-            }
-            Ok((_, Err(e))) => {
-                tracing::warn!("image at log time {}: {e}", msg.log_time);
-                run.summary.drop_frame("undecodable image data");
-                continue;
-            }
-            Err(e) => {
-                tracing::warn!("image at log time {}: {e}", msg.log_time);
-                run.summary.drop_frame("undecodable CDR");
-                continue;
-            }
-        };
-        let stamp = header.stamp.to_nanos();
-        for p in sync.push_image(stamp, (header, rgb, msg.log_time)) {
+        for p in ingest.push_cdr(kind, &msg.data, msg.log_time) {
             run.handle(p)?;
         }
     }
-    if let Some(p) = sync.flush() {
+    if let Some(p) = ingest.flush() {
         run.handle(p)?;
     }
     run.summary.resets = run.engine.resets();
@@ -501,30 +537,28 @@ pub fn replay(
             .join(", ")
     };
     if summary.messages_read == 0 {
-        match &summary.truncated {
-            Some(t) => bail!("no messages could be read before the cut: {t}"),
-            None => bail!("{} contains no messages", summary.input.display()),
-        }
+        return Err(BagError::NoMessages {
+            path: summary.input.clone(),
+            truncated: summary.truncated.clone(),
+        });
     }
-    match &summary.image_topic {
-        None => bail!(
-            "{} has no {IMAGE} or {COMPRESSED} topic (topics: {})",
-            summary.input.display(),
-            seen()
-        ),
-        Some(t) if !topics_seen.iter().any(|(x, _)| x == t) => {
-            bail!(
-                "image topic {t} is not in {} (topics: {})",
-                summary.input.display(),
-                seen()
-            )
-        }
-        _ => {}
+    let missing = match &summary.image_topic {
+        None => Some(None),
+        Some(t) if !topics_seen.iter().any(|(x, _)| x == t) => Some(Some(t.clone())),
+        _ => None,
+    };
+    if let Some(topic) = missing {
+        return Err(BagError::NoImageTopic {
+            path: summary.input.clone(),
+            topic,
+            topics: seen(),
+        });
     }
     summary.messages_written = writer.messages();
     writer
         .finish()
-        .with_context(|| format!("cannot complete output {}", output.display()))?;
+        .with_context(|| format!("cannot complete output {}", output.display()))
+        .map_err(BagError::Write)?;
     Ok(summary)
 }
 
@@ -539,12 +573,12 @@ mod tests {
         s.latencies = (1..=20).map(Duration::from_millis).collect();
         assert_eq!(s.mean_latency().unwrap(), Duration::from_micros(10_500));
         assert_eq!(s.p95_latency().unwrap(), Duration::from_millis(19));
-        s.drop_frame("x");
-        s.drop_frame("x");
+        s.drop_frame("x", "first x");
+        s.drop_frame("x", "second x");
         assert_eq!(s.frames_dropped(), 2);
         let text = s.to_string();
         assert!(
-            text.contains("dropped 2: x") && text.contains("p95 19.0 ms"),
+            text.contains("dropped 2: x (first: first x)") && text.contains("p95 19.0 ms"),
             "{text}"
         );
     }

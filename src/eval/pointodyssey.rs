@@ -17,6 +17,7 @@ use super::data::{
 };
 use super::npz::Npz;
 use super::spec::LoadOptions;
+use crate::geometry::isometry_from_matrix;
 use crate::geometry::{cam_from_world, world_from_cam};
 use nalgebra::{Matrix3, Matrix3x4, Vector3};
 use std::path::Path;
@@ -87,7 +88,7 @@ pub fn load(dir: &Path, opts: &LoadOptions) -> anyhow::Result<EvalSequence> {
             .iter()
             .map(|v| *v as f64)
             .collect();
-        Matrix3x4::from_row_slice(&d)
+        isometry_from_matrix(&Matrix3x4::from_row_slice(&d))
     };
     let first = read_rgb(&rgbs[idx[0]])?;
     let (w, h) = (first.width() as usize, first.height() as usize);

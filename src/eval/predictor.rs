@@ -32,7 +32,8 @@ pub struct SequencePrediction {
     /// `[S, H, W]` depth, with `extrinsics`/`intrinsics`: the depth-unprojection route,
     /// scored as a second reconstruction row when all three are present.
     pub depth: Option<Vec<f32>>,
-    pub extrinsics: Option<Vec<nalgebra::Matrix3x4<f64>>>,
+    /// Camera-from-world per frame.
+    pub extrinsics: Option<Vec<nalgebra::Isometry3<f64>>>,
     pub intrinsics: Option<Vec<nalgebra::Matrix3<f64>>>,
 }
 

@@ -19,7 +19,9 @@ use super::data::{
 };
 use super::npz::Npz;
 use super::spec::LoadOptions;
-use nalgebra::{Matrix3, Matrix3x4, Matrix4, Vector3};
+use crate::geometry::rigid::is_finite;
+use crate::geometry::{cam_from_world, isometry_from_matrix};
+use nalgebra::{Isometry3, Matrix3, Matrix4, Vector3};
 use std::path::{Path, PathBuf};
 
 /// `.npz` files of a folder (sorted), or the file itself.
@@ -38,8 +40,10 @@ pub fn list(path: &Path) -> anyhow::Result<Vec<PathBuf>> {
     Ok(v)
 }
 
-fn mat4(data: &[f32]) -> Matrix4<f64> {
-    Matrix4::from_row_slice(&data.iter().map(|v| *v as f64).collect::<Vec<_>>())
+/// The rigid camera-from-world pose of a row-major 4x4 `[R | t; 0 0 0 1]`.
+fn pose(data: &[f32]) -> Isometry3<f64> {
+    let m = Matrix4::from_row_slice(&data.iter().map(|v| *v as f64).collect::<Vec<_>>());
+    isometry_from_matrix(&m.fixed_view::<3, 4>(0, 0).into_owned())
 }
 
 /// Loads one TAPVid-3D file.
@@ -130,19 +134,21 @@ pub fn load(path: &Path, opts: &LoadOptions) -> anyhow::Result<EvalSequence> {
     let k_in = scale_intrinsics(&k_src, w, h, nw, nh);
 
     // Camera-t coordinates -> camera-0 coordinates.
-    let to_cam0: Vec<Matrix4<f64>> = match &extr {
+    let to_cam0: Vec<Isometry3<f64>> = match &extr {
         Some(e) => {
-            let e0 = mat4(&e.data[idx[0] * 16..idx[0] * 16 + 16]);
+            let e0 = pose(&e.data[idx[0] * 16..idx[0] * 16 + 16]);
             idx.iter()
                 .map(|&f| {
-                    let et = mat4(&e.data[f * 16..f * 16 + 16]);
-                    et.try_inverse().map(|inv| e0 * inv).ok_or_else(|| {
-                        anyhow::anyhow!("{name}: extrinsics_w2c of frame {f} is singular")
-                    })
+                    let et = pose(&e.data[f * 16..f * 16 + 16]);
+                    anyhow::ensure!(
+                        is_finite(&et) && is_finite(&e0),
+                        "{name}: extrinsics_w2c of frame {f} is not finite"
+                    );
+                    Ok(e0 * et.inverse())
                 })
                 .collect::<anyhow::Result<_>>()?
         }
-        None => vec![Matrix4::identity(); idx.len()],
+        None => vec![Isometry3::identity(); idx.len()],
     };
     let pos = |f: usize, i: usize| {
         let o = (f * n_all + i) * 3;
@@ -165,10 +171,9 @@ pub fn load(path: &Path, opts: &LoadOptions) -> anyhow::Result<EvalSequence> {
     let mut valid = Vec::with_capacity(idx.len() * n);
     let mut visible = Vec::with_capacity(idx.len() * n);
     for (j, &f) in idx.iter().enumerate() {
-        let m: Matrix3x4<f64> = to_cam0[j].fixed_view::<3, 4>(0, 0).into_owned();
         for &i in &chosen {
             let p = pos(f, i);
-            let c = m.fixed_view::<3, 3>(0, 0) * p + m.column(3);
+            let c = cam_from_world(&to_cam0[j], &p);
             positions.push([c.x as f32, c.y as f32, c.z as f32]);
             valid.push(p.iter().all(|v| v.is_finite()));
             visible.push(vis.data[f * n_all + i]);

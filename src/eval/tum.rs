@@ -18,9 +18,9 @@ use super::data::{
 };
 use super::spec::LoadOptions;
 use crate::geometry::pose_encoding::quat_to_rotation;
-use crate::geometry::{cam_from_world, invert_extrinsic};
+use crate::geometry::{cam_from_world, isometry_from_matrix, world_from_cam};
 use anyhow::Context;
-use nalgebra::{Matrix3, Matrix3x4, Vector3, Vector4};
+use nalgebra::{Isometry3, Matrix3, Matrix3x4, Vector3, Vector4};
 use std::path::{Path, PathBuf};
 
 /// Maximum timestamp difference for association, seconds.
@@ -96,7 +96,8 @@ pub fn load(dir: &Path, opts: &LoadOptions) -> anyhow::Result<EvalSequence> {
     let depth = parse_list(&dir.join("depth.txt"), 2)?;
     let gt_path = dir.join("groundtruth.txt");
     let gt = parse_list(&gt_path, 8)?;
-    let mut assoc: Vec<(PathBuf, PathBuf, Matrix3x4<f64>)> = Vec::new();
+    // Colour, depth and the camera-from-world pose.
+    let mut assoc: Vec<(PathBuf, PathBuf, Isometry3<f64>)> = Vec::new();
     for (ts, f) in &rgb {
         let (Some(d), Some(g)) = (nearest(&depth, *ts), nearest(&gt, *ts)) else {
             continue;
@@ -127,7 +128,7 @@ pub fn load(dir: &Path, opts: &LoadOptions) -> anyhow::Result<EvalSequence> {
         assoc.push((
             dir.join(&f[0]),
             dir.join(&depth[d].1[0]),
-            invert_extrinsic(&wc),
+            isometry_from_matrix(&wc).inverse(),
         ));
     }
     anyhow::ensure!(
@@ -167,7 +168,6 @@ pub fn load(dir: &Path, opts: &LoadOptions) -> anyhow::Result<EvalSequence> {
             dp.display(),
             d.dimensions()
         );
-        let wc = invert_extrinsic(e);
         for v in 0..nh {
             let vs = nearest_source(v, h, nh);
             for u in 0..nw {
@@ -176,7 +176,7 @@ pub fn load(dir: &Path, opts: &LoadOptions) -> anyhow::Result<EvalSequence> {
                 let ok = z > DEPTH_RANGE.0 && z < DEPTH_RANGE.1;
                 let zc = z as f64;
                 let cam = Vector3::new((us as f64 - cx) * zc / fx, (vs as f64 - cy) * zc / fy, zc);
-                let world = cam_from_world(&wc, &cam);
+                let world = world_from_cam(e, &cam);
                 let c0 = cam_from_world(&e0, &world);
                 points.push([c0.x as f32, c0.y as f32, c0.z as f32]);
                 valid.push(ok);

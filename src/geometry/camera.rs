@@ -1,20 +1,51 @@
 //! Pinhole camera maths: projection, depth unprojection and changes of reference frame.
 
 use super::GeometryError;
-use nalgebra::{Matrix3, Matrix3x4, Vector3};
+use nalgebra::{Isometry3, Matrix3, Matrix3x4, Point3, Vector3};
 
 /// Depths at or below this are invalid (upstream `unproject_depth_map_to_point_map`: `d > 1e-8`).
 pub const DEPTH_EPS: f32 = 1e-8;
 
-/// `X_cam = R X_w + t`.
-pub fn cam_from_world(ext: &Matrix3x4<f64>, p: &Vector3<f64>) -> Vector3<f64> {
-    ext.fixed_view::<3, 3>(0, 0) * p + ext.column(3)
+/// A camera-from-world pose, `X_cam = R X_w + t`. Predictions and the evaluation hold
+/// `Isometry3<f64>`; the synthetic ground truth stores `[R | t]` matrices, which the camera
+/// maths takes as they are rather than converting every frame.
+pub trait CameraPose {
+    /// `X_cam = R X_w + t`.
+    fn cam_from_world(&self, p: &Vector3<f64>) -> Vector3<f64>;
+    /// `X_w = R^T (X_cam - t)`.
+    fn world_from_cam(&self, p: &Vector3<f64>) -> Vector3<f64>;
 }
 
-/// `X_w = R^T (X_cam - t)`: the closed-form inverse upstream uses (no general matrix inverse,
-/// so a slightly non-orthonormal R from a network behaves the same as upstream).
-pub fn world_from_cam(ext: &Matrix3x4<f64>, p: &Vector3<f64>) -> Vector3<f64> {
-    ext.fixed_view::<3, 3>(0, 0).transpose() * (p - ext.column(3))
+impl CameraPose for Isometry3<f64> {
+    fn cam_from_world(&self, p: &Vector3<f64>) -> Vector3<f64> {
+        (self * Point3::from(*p)).coords
+    }
+
+    fn world_from_cam(&self, p: &Vector3<f64>) -> Vector3<f64> {
+        self.inverse_transform_point(&Point3::from(*p)).coords
+    }
+}
+
+/// The closed-form inverse upstream uses (no general matrix inverse, so a slightly
+/// non-orthonormal stored R behaves the same as upstream).
+impl CameraPose for Matrix3x4<f64> {
+    fn cam_from_world(&self, p: &Vector3<f64>) -> Vector3<f64> {
+        self.fixed_view::<3, 3>(0, 0) * p + self.column(3)
+    }
+
+    fn world_from_cam(&self, p: &Vector3<f64>) -> Vector3<f64> {
+        self.fixed_view::<3, 3>(0, 0).transpose() * (p - self.column(3))
+    }
+}
+
+/// `X_cam = R X_w + t`.
+pub fn cam_from_world(ext: &impl CameraPose, p: &Vector3<f64>) -> Vector3<f64> {
+    ext.cam_from_world(p)
+}
+
+/// `X_w = R^T (X_cam - t)`.
+pub fn world_from_cam(ext: &impl CameraPose, p: &Vector3<f64>) -> Vector3<f64> {
+    ext.world_from_cam(p)
 }
 
 /// `[R^T | -R^T t]`: world-from-camera of a camera-from-world extrinsic (and vice versa).
@@ -51,7 +82,7 @@ pub fn relative_to_first(exts: &[Matrix3x4<f64>]) -> Vec<Matrix3x4<f64>> {
 /// No image-bounds check: callers decide what "in view" means.
 pub fn project(
     intr: &Matrix3<f64>,
-    ext: &Matrix3x4<f64>,
+    ext: &impl CameraPose,
     p: &Vector3<f64>,
 ) -> Option<(f64, f64, f64)> {
     let c = cam_from_world(ext, p);
@@ -77,7 +108,7 @@ pub fn unproject_depth(
     depth: &[f32],
     height: usize,
     width: usize,
-    ext: &Matrix3x4<f64>,
+    ext: &impl CameraPose,
     intr: &Matrix3<f64>,
 ) -> Result<Unprojected, GeometryError> {
     if depth.len() != height * width {
@@ -193,5 +224,17 @@ mod tests {
         assert!((direct - via).norm() < 1e-12);
         let back = world_from_cam(&invert_extrinsic(&e1), &p);
         assert!((back - cam_from_world(&e1, &p)).norm() < 1e-12);
+    }
+
+    #[test]
+    fn isometry_and_matrix_poses_agree() {
+        let m = pose(0.8, [0.3, -0.2, 1.5]);
+        let iso = crate::geometry::isometry_from_matrix(&m);
+        let p = Vector3::new(0.4, -0.3, 2.0);
+        assert!((cam_from_world(&iso, &p) - cam_from_world(&m, &p)).norm() < 1e-12);
+        assert!((world_from_cam(&iso, &p) - world_from_cam(&m, &p)).norm() < 1e-12);
+        let k = Matrix3::new(100.0, 0.0, 32.0, 0.0, 90.0, 64.0, 0.0, 0.0, 1.0);
+        let (a, b) = (project(&k, &iso, &p).unwrap(), project(&k, &m, &p).unwrap());
+        assert!((a.0 - b.0).abs() < 1e-9 && (a.1 - b.1).abs() < 1e-9);
     }
 }

@@ -10,17 +10,19 @@ pub mod camera;
 pub mod metrics;
 pub mod normalize;
 pub mod pose_encoding;
+pub mod rigid;
 
 pub use align::{median, median_scale, umeyama_sim3, Sim3};
 pub use camera::{
     cam_from_world, invert_extrinsic, project, relative_to_first, unproject_depth, world_from_cam,
-    Unprojected, DEPTH_EPS,
+    CameraPose, Unprojected, DEPTH_EPS,
 };
 pub use metrics::{
     global_median_scores, per_trajectory_scores, scores_with_scale, Scores, APD_THRESHOLDS,
 };
 pub use normalize::GtNormalization;
 pub use pose_encoding::{extri_intri_to_pose_encoding, pose_encoding_to_extri_intri, PoseEncoding};
+pub use rigid::{isometry_from_matrix, isometry_from_rows, isometry_to_matrix};
 
 /// Why a geometric computation was refused (shapes that disagree, an empty point set).
 #[derive(Debug, thiserror::Error, PartialEq)]

@@ -4,7 +4,7 @@
 use super::header::{text_field, OutputHeader, OutputMeta, FLAG_RESET};
 use super::{event_id, open_event, open_pubsub, service_name, DEFAULT_PREFIX, TRACK_FIELDS};
 use super::{DepthHeader, MotionHeader, PointsHeader, TracksHeader};
-use crate::msgs::dept3r::TrackArray;
+use crate::msgs::dept3r::{TrackArray, WindowState};
 use crate::msgs::Time;
 use crate::pipeline::output::{MOTION_FIELDS, POINT_FIELDS};
 use crate::pipeline::Outputs;
@@ -123,6 +123,7 @@ pub struct PublishReport {
     /// `None` when the run had no motion field.
     pub motion: Option<usize>,
     pub depth: usize,
+    /// 0 when the run built no tracks.
     pub tracks: usize,
     /// Payload bytes written into shared memory.
     pub bytes: usize,
@@ -174,20 +175,21 @@ impl OutputPublisher {
     }
 
     /// Writes each output of `o` straight into a loaned sample and sends it. The motion service
-    /// gets nothing for a model without a motion head.
+    /// gets nothing for a model without a motion head, the tracks service nothing when the
+    /// engine was told not to build tracks ([`OutputSet::tracks`](crate::pipeline::OutputSet)).
     pub fn publish(&mut self, o: &Outputs) -> anyhow::Result<PublishReport> {
         let d = &o.dense;
         let base = OutputMeta {
             stamp_sec: o.stamp.sec,
             stamp_nanosec: o.stamp.nanosec,
-            window_index: o.state.window_index,
+            window_index: o.window_index,
             width: d.width as u32,
             height: d.height as u32,
-            scale_convention: o.state.scale_convention as u32,
-            flags: if o.state.reset { FLAG_RESET } else { 0 },
+            scale_convention: WindowState::SCALE_UP_TO_FACTOR as u32,
+            flags: if o.reset { FLAG_RESET } else { 0 },
             ref_stamp_sec: o.stamp.sec,
             ref_stamp_nanosec: o.stamp.nanosec,
-            frame_id: text_field(&o.cloud.header.frame_id),
+            frame_id: text_field(&o.header.frame_id),
             ..OutputMeta::default()
         };
         let mut report = PublishReport::default();
@@ -203,12 +205,7 @@ impl OutputPublisher {
         report.bytes += 4 * d.points_len();
 
         if let Some(len) = d.motion_len() {
-            let src: Time = o
-                .state
-                .stamps
-                .get(d.motion_source)
-                .copied()
-                .unwrap_or(o.stamp);
+            let src: Time = o.stamps.get(d.motion_source).copied().unwrap_or(o.stamp);
             let meta = OutputMeta {
                 floats_per_point: MOTION_FIELDS.len() as u32,
                 fields: text_field(&MOTION_FIELDS.join(",")),
@@ -237,20 +234,22 @@ impl OutputPublisher {
         })?;
         report.bytes += 4 * d.depth_len();
 
-        let (len, per_track) = tracks_layout(&o.tracks);
-        let meta = OutputMeta {
-            width: o.tracks.tracks.len() as u32,
-            height: 1,
-            floats_per_point: per_track as u32,
-            fields: text_field(TRACK_FIELDS),
-            ref_stamp_sec: o.tracks.anchor_stamp.sec,
-            ref_stamp_nanosec: o.tracks.anchor_stamp.nanosec,
-            ..base
-        };
-        report.tracks = self
-            .tracks
-            .send_with(len, meta, |out| write_tracks(&o.tracks, per_track, out))?;
-        report.bytes += 4 * len;
+        if let Some(tracks) = &o.tracks {
+            let (len, per_track) = tracks_layout(tracks);
+            let meta = OutputMeta {
+                width: tracks.tracks.len() as u32,
+                height: 1,
+                floats_per_point: per_track as u32,
+                fields: text_field(TRACK_FIELDS),
+                ref_stamp_sec: tracks.anchor_stamp.sec,
+                ref_stamp_nanosec: tracks.anchor_stamp.nanosec,
+                ..base
+            };
+            report.tracks = self
+                .tracks
+                .send_with(len, meta, |out| write_tracks(tracks, per_track, out))?;
+            report.bytes += 4 * len;
+        }
         Ok(report)
     }
 }

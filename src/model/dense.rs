@@ -3,32 +3,115 @@
 
 use anyhow::Context;
 use candle_core::{DType, Tensor};
-use nalgebra::{Matrix3, Matrix3x4};
+use nalgebra::{Isometry3, Matrix3};
 
 use super::Dept3r;
+use crate::geometry::rigid::{is_finite, isometry_from_rows};
 
-/// One window's predictions for batch item 0, row-major host buffers.
-#[derive(Clone, Debug, Default)]
+/// One window's prediction for batch item 0, as row-major host buffers: the single prediction
+/// type of the crate. The network produces it ([`Dept3r::predict_dense`]); the pipeline's
+/// `WindowModel` trait returns it (so a test model produces the same thing), and the engine, the
+/// in-place IPC writers and the evaluation read it. It lives with the model because its layout
+/// is the network's output layout; it holds no tensor, so its readers need no device.
+///
+/// Coordinates are in window frame 0's camera frame ("world"), OpenCV axes (x right, y down,
+/// z forward), at the model's scale (up to an unknown factor).
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct DensePrediction {
+    /// S, H, W of the buffers below.
     pub frames: usize,
     pub height: usize,
     pub width: usize,
-    /// Camera-from-world per frame (world = frame 0's camera, OpenCV axes).
-    pub extrinsics: Vec<Matrix3x4<f64>>,
+    /// Camera-from-world per frame, so frame 0 is (about) the identity.
+    pub extrinsics: Vec<Isometry3<f64>>,
     /// Predicted intrinsics per frame, model-input pixels.
     pub intrinsics: Vec<Matrix3<f64>>,
-    /// [S, H, W]
+    /// `[S, H, W]` depth along the camera z axis.
     pub depth: Vec<f32>,
-    /// [S, H, W]
+    /// `[S, H, W]` depth confidence (>= 1 for VGGT's `expp1` activation; larger is better).
     pub depth_conf: Vec<f32>,
-    /// [S, H, W, 3]
+    /// `[S, H, W, 3]` point map in world coordinates.
     pub world_points: Vec<f32>,
-    /// [S, H, W]
+    /// `[S, H, W]` point-map confidence.
     pub world_points_conf: Vec<f32>,
-    /// [S, H, W, 3] M_{t->query}, when the model has a motion head.
+    /// `[S, H, W, 3]` motion M_{t->q}: where the point seen at a pixel of frame t is at the
+    /// query time, minus where it is at time t, in world coordinates. `None` without a motion
+    /// head.
     pub motion: Option<Vec<f32>>,
-    /// [S, H, W]
+    /// `[S, H, W]` motion confidence.
     pub motion_conf: Option<Vec<f32>>,
+}
+
+/// A prediction whose buffers do not fit its shape, or whose poses are not finite.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum InvalidPrediction {
+    #[error("model output is {got:?} (S, H, W), the input was {want:?}")]
+    Shape {
+        got: (usize, usize, usize),
+        want: (usize, usize, usize),
+    },
+    #[error("model output {name} has {len} values, expected {want} (S, H, W = {shape:?})")]
+    Length {
+        name: &'static str,
+        len: usize,
+        want: usize,
+        shape: (usize, usize, usize),
+    },
+    #[error("model output extrinsics of frame {frame} are not finite: {pose}")]
+    NonFinitePose { frame: usize, pose: String },
+    #[error("model output has motion but no motion_conf")]
+    MotionWithoutConfidence,
+}
+
+impl DensePrediction {
+    /// Checks the shape against the input's `(S, H, W)` and every buffer against the shape, so
+    /// output assembly can index freely and a wrong model fails with the offending length
+    /// instead of a panic.
+    pub fn validate(&self, shape: (usize, usize, usize)) -> Result<(), InvalidPrediction> {
+        let got = (self.frames, self.height, self.width);
+        if got != shape {
+            return Err(InvalidPrediction::Shape { got, want: shape });
+        }
+        let (s, hw) = (shape.0, shape.1 * shape.2);
+        let check = |name: &'static str, len: usize, want: usize| {
+            if len == want {
+                Ok(())
+            } else {
+                Err(InvalidPrediction::Length {
+                    name,
+                    len,
+                    want,
+                    shape,
+                })
+            }
+        };
+        check("extrinsics", self.extrinsics.len(), s)?;
+        check("intrinsics", self.intrinsics.len(), s)?;
+        check("depth", self.depth.len(), s * hw)?;
+        check("depth_conf", self.depth_conf.len(), s * hw)?;
+        check("world_points", self.world_points.len(), s * hw * 3)?;
+        check("world_points_conf", self.world_points_conf.len(), s * hw)?;
+        // Non-finite poses would become NaN quaternions on /tf, which TF rejects.
+        if let Some((frame, e)) = self
+            .extrinsics
+            .iter()
+            .enumerate()
+            .find(|(_, e)| !is_finite(e))
+        {
+            return Err(InvalidPrediction::NonFinitePose {
+                frame,
+                pose: format!("{e:?}"),
+            });
+        }
+        if let Some(m) = &self.motion {
+            check("motion", m.len(), s * hw * 3)?;
+            match &self.motion_conf {
+                Some(c) => check("motion_conf", c.len(), s * hw)?,
+                None => return Err(InvalidPrediction::MotionWithoutConfidence),
+            }
+        }
+        Ok(())
+    }
 }
 
 fn host(t: &Tensor) -> anyhow::Result<Vec<f32>> {
@@ -76,10 +159,8 @@ impl Dept3r {
             height,
             width,
             extrinsics: ext
-                .chunks(12)
-                .map(|c| {
-                    Matrix3x4::from_row_slice(&c.iter().map(|v| *v as f64).collect::<Vec<_>>())
-                })
+                .chunks_exact(12)
+                .map(|c| isometry_from_rows(&std::array::from_fn(|i| c[i] as f64)))
                 .collect(),
             intrinsics: intr
                 .chunks(9)

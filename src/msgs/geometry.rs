@@ -48,6 +48,47 @@ pub struct Pose {
     pub orientation: Quaternion,
 }
 
+impl From<&nalgebra::UnitQuaternion<f64>> for Quaternion {
+    fn from(q: &nalgebra::UnitQuaternion<f64>) -> Self {
+        Quaternion {
+            x: q.i,
+            y: q.j,
+            z: q.k,
+            w: q.w,
+        }
+    }
+}
+
+/// The pose of a frame whose coordinates `iso` maps into the parent frame.
+impl From<&nalgebra::Isometry3<f64>> for Pose {
+    fn from(iso: &nalgebra::Isometry3<f64>) -> Self {
+        let t = &iso.translation.vector;
+        Pose {
+            position: Point {
+                x: t.x,
+                y: t.y,
+                z: t.z,
+            },
+            orientation: (&iso.rotation).into(),
+        }
+    }
+}
+
+/// The transform of a child frame whose coordinates `iso` maps into the parent frame.
+impl From<&nalgebra::Isometry3<f64>> for Transform {
+    fn from(iso: &nalgebra::Isometry3<f64>) -> Self {
+        let t = &iso.translation.vector;
+        Transform {
+            translation: Vector3 {
+                x: t.x,
+                y: t.y,
+                z: t.z,
+            },
+            rotation: (&iso.rotation).into(),
+        }
+    }
+}
+
 /// `geometry_msgs/PoseArray`.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct PoseArray {

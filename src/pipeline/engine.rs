@@ -7,10 +7,11 @@
 //! model's, up to an unknown factor (WindowState says so).
 
 use super::image::RgbFrame;
-use super::output::{self, DenseSource, Rigid};
+use super::output::{self, DenseSource};
 use super::preprocess::{preprocess, Preprocessed};
 use super::window::SlidingWindow;
-use super::{WindowInput, WindowModel, WindowPrediction};
+use super::{DensePrediction, PipelineError, WindowInput, WindowModel};
+use crate::geometry::rigid::transform_point;
 use crate::msgs::dept3r::{Track, TrackArray, WindowState};
 use crate::msgs::geometry::Point;
 use crate::msgs::sensor::{CameraInfo, Image, PointCloud2};
@@ -80,21 +81,76 @@ impl Default for EngineConfig {
     }
 }
 
-/// Everything one run publishes; all stamped with the query image's stamp.
+/// Which output messages a run builds. An output whose publisher is off (a ROS topic disabled
+/// by a parameter, a bag topic not wanted) is not computed at all. The iceoryx2 path writes the
+/// dense outputs from [`Outputs::dense`] in place and needs none of them, except `tracks`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct OutputSet {
+    /// The organized cloud of the query frame.
+    pub points: bool,
+    /// The motion field (only with a motion head).
+    pub motion: bool,
+    /// Track line markers.
+    pub markers: bool,
+    /// The TrackArray (also what the iceoryx2 `tracks` service sends).
+    pub tracks: bool,
+    pub depth: bool,
+    pub tf: bool,
+    /// WindowState.
+    pub state: bool,
+}
+
+impl OutputSet {
+    pub const ALL: OutputSet = OutputSet {
+        points: true,
+        motion: true,
+        markers: true,
+        tracks: true,
+        depth: true,
+        tf: true,
+        state: true,
+    };
+    pub const NONE: OutputSet = OutputSet {
+        points: false,
+        motion: false,
+        markers: false,
+        tracks: false,
+        depth: false,
+        tf: false,
+        state: false,
+    };
+}
+
+impl Default for OutputSet {
+    fn default() -> Self {
+        OutputSet::ALL
+    }
+}
+
+/// Everything one run publishes; all stamped with the query image's stamp. Each message is
+/// `None` when its output is off in the engine's [`OutputSet`] (and `motion` also without a
+/// motion head).
 #[derive(Debug, Clone)]
 pub struct Outputs {
     pub stamp: Time,
-    pub cloud: PointCloud2,
-    /// `None` when the model has no motion head.
+    /// The query image's header: the frame the geometry is published in.
+    pub header: Header,
+    /// Stamps of the window's frames, oldest first.
+    pub stamps: Vec<Time>,
+    /// Index of this run since the engine started.
+    pub window_index: u64,
+    /// Whether the window restarted (new camera) before this run.
+    pub reset: bool,
+    pub cloud: Option<PointCloud2>,
     pub motion: Option<PointCloud2>,
-    pub markers: MarkerArray,
-    pub tracks: TrackArray,
-    pub depth: Image,
-    pub tf: TFMessage,
-    pub state: WindowState,
+    pub markers: Option<MarkerArray>,
+    pub tracks: Option<TrackArray>,
+    pub depth: Option<Image>,
+    pub tf: Option<TFMessage>,
+    pub state: Option<WindowState>,
     /// Wall time of the forward pass(es).
     pub latency: std::time::Duration,
-    /// The prediction and settings the dense outputs were made from, so a transport with its
+    /// The prediction and settings the dense outputs are made from, so a transport with its
     /// own memory (the iceoryx2 publisher, `crate::ipc`) can write them in place.
     pub dense: Arc<DenseSource>,
 }
@@ -140,20 +196,23 @@ pub struct Engine<'m> {
     runs: u64,
     resets: u64,
     reset_pending: bool,
+    outputs: OutputSet,
 }
 
 impl<'m> Engine<'m> {
-    pub fn new(model: &'m mut dyn WindowModel, cfg: EngineConfig) -> anyhow::Result<Self> {
+    pub fn new(model: &'m mut dyn WindowModel, cfg: EngineConfig) -> Result<Self, PipelineError> {
         let window = SlidingWindow::new(cfg.window, cfg.stride)?;
         if cfg.track_step == 0 {
-            anyhow::bail!("track grid step 0 is invalid: it must be at least 1 pixel");
+            return Err(PipelineError::Config(
+                "track grid step 0 is invalid: it must be at least 1 pixel".into(),
+            ));
         }
         let mw = model.input_width();
         if mw == 0 || !mw.is_multiple_of(super::preprocess::PATCH) {
-            anyhow::bail!(
+            return Err(PipelineError::Config(format!(
                 "model input width {mw} is not a positive multiple of {}",
                 super::preprocess::PATCH
-            );
+            )));
         }
         Ok(Engine {
             model,
@@ -164,11 +223,21 @@ impl<'m> Engine<'m> {
             runs: 0,
             resets: 0,
             reset_pending: true,
+            outputs: OutputSet::ALL,
         })
     }
 
     pub fn config(&self) -> &EngineConfig {
         &self.cfg
+    }
+
+    /// Selects the messages the next runs build (all by default).
+    pub fn set_outputs(&mut self, outputs: OutputSet) {
+        self.outputs = outputs;
+    }
+
+    pub fn outputs(&self) -> OutputSet {
+        self.outputs
     }
 
     /// Number of model runs so far.
@@ -187,13 +256,13 @@ impl<'m> Engine<'m> {
     }
 
     /// Adds one decoded image with its CameraInfo. Bad CameraInfo rejects the frame; model
-    /// failures are errors.
+    /// failures and predictions that do not fit the input are errors.
     pub fn push(
         &mut self,
         header: Header,
         image: &RgbFrame,
         info: &CameraInfo,
-    ) -> anyhow::Result<Step> {
+    ) -> Result<Step, PipelineError> {
         if info.k.iter().any(|v| !v.is_finite()) || info.k[0] <= 0.0 || info.k[4] <= 0.0 {
             return Ok(Step::Rejected(Rejected {
                 reason: "camera_info without intrinsics",
@@ -257,7 +326,7 @@ impl<'m> Engine<'m> {
         self.run().map(|o| Step::Ran(Box::new(o)))
     }
 
-    fn run(&mut self) -> anyhow::Result<Outputs> {
+    fn run(&mut self) -> Result<Outputs, PipelineError> {
         let frames = self.window.frames();
         let s = frames.len();
         let (h, w) = (frames[0].pre.height, frames[0].pre.width);
@@ -276,23 +345,28 @@ impl<'m> Engine<'m> {
         };
         let start = Instant::now();
         // Over-window mode: one pass per query time t, kept for the track positions.
-        let mut per_query: Vec<WindowPrediction> = Vec::new();
+        let mut per_query: Vec<DensePrediction> = Vec::new();
         if self.cfg.track_mode == TrackMode::OverWindow && self.model.has_motion() {
             for t in 0..q {
                 input.query = t;
-                let p = self.model.predict(&input)?;
-                p.validate(&input)?;
+                let p = self.model.predict(&input).map_err(PipelineError::Model)?;
+                p.validate((s, h, w))?;
                 per_query.push(p);
             }
             input.query = q;
         }
-        let pred = self.model.predict(&input)?;
-        pred.validate(&input)?;
+        let pred = self.model.predict(&input).map_err(PipelineError::Model)?;
+        pred.validate((s, h, w))?;
         let latency = start.elapsed();
         let reset = std::mem::replace(&mut self.reset_pending, false);
-        let out = assemble(
-            &self.cfg, frames, pred, &per_query, latency, self.runs, reset,
-        );
+        let run = Run {
+            cfg: &self.cfg,
+            on: self.outputs,
+            frames,
+            window_index: self.runs,
+            reset,
+        };
+        let out = run.assemble(pred, &per_query, latency);
         self.runs += 1;
         Ok(out)
     }
@@ -310,178 +384,182 @@ fn to_point(p: [f32; 3]) -> Point {
     }
 }
 
-fn assemble(
-    cfg: &EngineConfig,
-    frames: &std::collections::VecDeque<Frame>,
-    pred: WindowPrediction,
-    per_query: &[WindowPrediction],
-    latency: std::time::Duration,
+/// One model run's context for building its outputs.
+struct Run<'a> {
+    cfg: &'a EngineConfig,
+    on: OutputSet,
+    frames: &'a std::collections::VecDeque<Frame>,
     window_index: u64,
     reset: bool,
-) -> Outputs {
-    let s = frames.len();
-    let q = s - 1;
-    let query = &frames[q];
-    let (h, w) = (query.pre.height, query.pre.width);
-    let hw = h * w;
-    let thr = cfg.conf_threshold;
-    let header = query.header.clone();
-    let cam_from_world = Rigid::from_3x4(&pred.extrinsics[q]);
+}
 
-    // Query-frame cloud in the query camera frame.
-    let qpts: Vec<[f32; 3]> = (0..hw)
-        .map(|i| cam_from_world.apply(vec3(&pred.world_points, q * hw + i)))
-        .collect();
-    let cloud = output::organized_cloud(
-        header.clone(),
-        h,
-        w,
-        &qpts,
-        &query.pre.rgb,
-        &pred.world_points_conf[q * hw..(q + 1) * hw],
-        thr,
-    );
-
-    // Motion field of the source frame.
-    let src = match cfg.motion_source {
-        MotionSource::Oldest => 0,
-        MotionSource::Previous => q.saturating_sub(1),
-    };
-    let motion = match (&pred.motion, &pred.motion_conf) {
-        (Some(m), Some(mc)) => {
-            let pts: Vec<[f32; 3]> = (0..hw)
-                .map(|i| cam_from_world.apply(vec3(&pred.world_points, src * hw + i)))
-                .collect();
-            let d: Vec<[f32; 3]> = (0..hw)
-                .map(|i| cam_from_world.rotate(vec3(m, src * hw + i)))
-                .collect();
-            let conf: Vec<f32> = (0..hw)
-                .map(|i| mc[src * hw + i].min(pred.world_points_conf[src * hw + i]))
-                .collect();
-            Some(output::motion_cloud(
-                header.clone(),
-                h,
-                w,
-                &pts,
-                &d,
-                &conf,
-                thr,
-            ))
-        }
-        _ => None,
-    };
-
-    let depth = output::depth_image(
-        header.clone(),
-        h,
-        w,
-        &pred.depth[q * hw..(q + 1) * hw],
-        &pred.depth_conf[q * hw..(q + 1) * hw],
-        thr,
-    );
-
-    let world_header = Header {
-        stamp: header.stamp,
-        frame_id: cfg.world_frame.clone(),
-    };
-    let world_from_cam = cam_from_world.inverse();
-    let tf = output::transform(world_header.clone(), &header.frame_id, &world_from_cam);
-
-    // Tracks from a grid over the anchor (oldest) frame.
-    let anchor = &frames[0];
-    let step = cfg.track_step;
-    let mut slots: Vec<Option<Vec<Point>>> = Vec::new();
-    let mut tracks = Vec::new();
-    let mut slot = 0u64;
-    for y in (step / 2..h).step_by(step) {
-        for x in (step / 2..w).step_by(step) {
-            let i = y * w + x;
-            let c0 = pred.world_points_conf[i];
-            let p0 = vec3(&pred.world_points, i);
-            if c0 < thr || !p0.iter().all(|v| v.is_finite()) {
-                slots.push(None);
-                slot += 1;
-                continue;
-            }
-            let mut stamps = vec![anchor.header.stamp];
-            let mut positions = vec![to_point(cam_from_world.apply(p0))];
-            let mut confidences = vec![c0];
-            let mut add = |t: usize, p: &WindowPrediction| {
-                if let (Some(m), Some(mc)) = (&p.motion, &p.motion_conf) {
-                    let d = vec3(m, i);
-                    let pt = [p0[0] + d[0], p0[1] + d[1], p0[2] + d[2]];
-                    stamps.push(frames[t].header.stamp);
-                    positions.push(to_point(cam_from_world.apply(pt)));
-                    confidences.push(mc[i]);
-                }
-            };
-            for (t, p) in per_query.iter().enumerate().skip(1) {
-                add(t, p);
-            }
-            if q > 0 {
-                add(q, &pred);
-            }
-            let (u, v) = anchor.pre.to_input_pixel(x as f64, y as f64);
-            slots.push(Some(positions.clone()));
-            tracks.push(Track {
-                id: (anchor.seq << 32) | slot,
-                u: u as f32,
-                v: v as f32,
-                stamps,
-                positions,
-                confidences,
-            });
-            slot += 1;
-        }
-    }
-    let markers = output::track_markers(&header, &slots, reset, cfg.track_line_width);
-    let tracks = TrackArray {
-        header: header.clone(),
-        anchor_stamp: anchor.header.stamp,
-        tracks,
-    };
-
-    let state = WindowState {
-        header: world_header,
-        stamps: frames.iter().map(|f| f.header.stamp).collect(),
-        camera_poses: pred
-            .extrinsics
-            .iter()
-            .map(|e| Rigid::from_3x4(e).inverse().pose())
-            .collect(),
-        intrinsics: pred
-            .intrinsics
-            .iter()
-            .flat_map(|k| k.iter().flatten().copied())
-            .collect(),
-        input_width: w as u32,
-        input_height: h as u32,
-        query_index: q as u32,
-        scale_convention: WindowState::SCALE_UP_TO_FACTOR,
-        inference_latency: latency.into(),
-        window_index,
-        reset,
-    };
-    Outputs {
-        stamp: header.stamp,
-        cloud,
-        motion,
-        markers,
-        tracks,
-        depth,
-        tf,
-        state,
-        latency,
-        dense: Arc::new(DenseSource {
+impl Run<'_> {
+    fn assemble(
+        &self,
+        pred: DensePrediction,
+        per_query: &[DensePrediction],
+        latency: std::time::Duration,
+    ) -> Outputs {
+        let frames = self.frames;
+        let q = frames.len() - 1;
+        let query = &frames[q];
+        let header = query.header.clone();
+        let world_header = Header {
+            stamp: header.stamp,
+            frame_id: self.cfg.world_frame.clone(),
+        };
+        let cam_from_world = pred.extrinsics[q];
+        let on = self.on;
+        let tf = on.tf.then(|| {
+            output::transform(
+                world_header.clone(),
+                &header.frame_id,
+                &cam_from_world.inverse(),
+            )
+        });
+        let (markers, tracks) = if on.markers || on.tracks {
+            let (slots, tracks) = self.tracks(&pred, per_query);
+            (
+                on.markers.then(|| {
+                    output::track_markers(&header, &slots, self.reset, self.cfg.track_line_width)
+                }),
+                on.tracks.then(|| TrackArray {
+                    header: header.clone(),
+                    anchor_stamp: frames[0].header.stamp,
+                    tracks,
+                }),
+            )
+        } else {
+            (None, None)
+        };
+        let state = on
+            .state
+            .then(|| self.state(world_header, &pred, latency, query));
+        let dense = DenseSource {
             query_rgb: query.pre.rgb.clone(),
             cam_from_world,
-            height: h,
-            width: w,
+            height: query.pre.height,
+            width: query.pre.width,
             query: q,
-            motion_source: src,
-            conf_threshold: thr,
+            motion_source: match self.cfg.motion_source {
+                MotionSource::Oldest => 0,
+                MotionSource::Previous => q.saturating_sub(1),
+            },
+            conf_threshold: self.cfg.conf_threshold,
             prediction: pred,
-        }),
+        };
+        Outputs {
+            stamp: header.stamp,
+            stamps: frames.iter().map(|f| f.header.stamp).collect(),
+            window_index: self.window_index,
+            reset: self.reset,
+            cloud: on.points.then(|| dense.points_message(header.clone())),
+            motion: if on.motion {
+                dense.motion_message(header.clone())
+            } else {
+                None
+            },
+            depth: on.depth.then(|| dense.depth_message(header.clone())),
+            header,
+            markers,
+            tracks,
+            tf,
+            state,
+            latency,
+            dense: Arc::new(dense),
+        }
+    }
+
+    /// Tracks from a grid over the anchor (oldest) frame, in the query camera, and each grid
+    /// slot's positions (`None` for a slot without a confident start) for the markers.
+    #[allow(clippy::type_complexity)]
+    fn tracks(
+        &self,
+        pred: &DensePrediction,
+        per_query: &[DensePrediction],
+    ) -> (Vec<Option<Vec<Point>>>, Vec<Track>) {
+        let frames = self.frames;
+        let q = frames.len() - 1;
+        let (h, w) = (frames[q].pre.height, frames[q].pre.width);
+        let cam_from_world = pred.extrinsics[q];
+        let anchor = &frames[0];
+        let step = self.cfg.track_step;
+        let thr = self.cfg.conf_threshold;
+        let mut slots: Vec<Option<Vec<Point>>> = Vec::new();
+        let mut tracks = Vec::new();
+        let mut slot = 0u64;
+        for y in (step / 2..h).step_by(step) {
+            for x in (step / 2..w).step_by(step) {
+                let i = y * w + x;
+                let c0 = pred.world_points_conf[i];
+                let p0 = vec3(&pred.world_points, i);
+                if c0 < thr || !p0.iter().all(|v| v.is_finite()) {
+                    slots.push(None);
+                    slot += 1;
+                    continue;
+                }
+                let mut stamps = vec![anchor.header.stamp];
+                let mut positions = vec![to_point(transform_point(&cam_from_world, p0))];
+                let mut confidences = vec![c0];
+                let mut add = |t: usize, p: &DensePrediction| {
+                    if let (Some(m), Some(mc)) = (&p.motion, &p.motion_conf) {
+                        let d = vec3(m, i);
+                        let pt = [p0[0] + d[0], p0[1] + d[1], p0[2] + d[2]];
+                        stamps.push(frames[t].header.stamp);
+                        positions.push(to_point(transform_point(&cam_from_world, pt)));
+                        confidences.push(mc[i]);
+                    }
+                };
+                for (t, p) in per_query.iter().enumerate().skip(1) {
+                    add(t, p);
+                }
+                if q > 0 {
+                    add(q, pred);
+                }
+                let (u, v) = anchor.pre.to_input_pixel(x as f64, y as f64);
+                slots.push(Some(positions.clone()));
+                tracks.push(Track {
+                    id: (anchor.seq << 32) | slot,
+                    u: u as f32,
+                    v: v as f32,
+                    stamps,
+                    positions,
+                    confidences,
+                });
+                slot += 1;
+            }
+        }
+        (slots, tracks)
+    }
+
+    fn state(
+        &self,
+        header: Header,
+        pred: &DensePrediction,
+        latency: std::time::Duration,
+        query: &Frame,
+    ) -> WindowState {
+        WindowState {
+            header,
+            stamps: self.frames.iter().map(|f| f.header.stamp).collect(),
+            camera_poses: pred
+                .extrinsics
+                .iter()
+                .map(|e| (&e.inverse()).into())
+                .collect(),
+            intrinsics: pred
+                .intrinsics
+                .iter()
+                .flat_map(|k| (0..9).map(|i| k[(i / 3, i % 3)]))
+                .collect(),
+            input_width: query.pre.width as u32,
+            input_height: query.pre.height as u32,
+            query_index: (self.frames.len() - 1) as u32,
+            scale_convention: WindowState::SCALE_UP_TO_FACTOR,
+            inference_latency: latency.into(),
+            window_index: self.window_index,
+            reset: self.reset,
+        }
     }
 }
 
@@ -489,6 +567,7 @@ fn assemble(
 mod tests {
     use super::*;
     use crate::pipeline::test_model::PlaneModel;
+    use crate::pipeline::InvalidPrediction;
 
     fn frame(w: u32, h: u32) -> RgbFrame {
         RgbFrame {
@@ -535,18 +614,24 @@ mod tests {
             [2, 4, 6]
         );
         let o = &ran[0];
+        let (cloud, tf, state) = (
+            o.cloud.as_ref().unwrap(),
+            o.tf.as_ref().unwrap(),
+            o.state.as_ref().unwrap(),
+        );
         // 56x28 scaled to width 28 is 28x14.
-        assert_eq!((o.cloud.width, o.cloud.height), (28, 14));
-        assert_eq!(o.cloud.header, header(2));
-        assert_eq!(o.depth.header.stamp, o.stamp);
-        assert_eq!(o.tf.transforms[0].header.frame_id, "dept3r_world");
-        assert_eq!(o.tf.transforms[0].child_frame_id, "cam");
-        assert_eq!(o.state.stamps.len(), 3);
-        assert_eq!(o.state.query_index, 2);
-        assert!(o.state.reset);
-        assert!(!ran[1].state.reset);
+        assert_eq!((cloud.width, cloud.height), (28, 14));
+        assert_eq!(cloud.header, header(2));
+        assert_eq!(o.depth.as_ref().unwrap().header.stamp, o.stamp);
+        assert_eq!(tf.transforms[0].header.frame_id, "dept3r_world");
+        assert_eq!(tf.transforms[0].child_frame_id, "cam");
+        assert_eq!(state.stamps.len(), 3);
+        assert_eq!(state.stamps, o.stamps);
+        assert_eq!(state.query_index, 2);
+        assert!(state.reset && o.reset);
+        assert!(!ran[1].state.as_ref().unwrap().reset);
         // Plane model: motion 0.01 x per frame, anchor = oldest, query two frames later.
-        let t = &o.tracks.tracks[0];
+        let t = &o.tracks.as_ref().unwrap().tracks[0];
         assert_eq!(t.positions.len(), 2);
         assert!((t.positions[1].x - t.positions[0].x - 0.02).abs() < 1e-6);
         assert_eq!(
@@ -554,7 +639,7 @@ mod tests {
             vec![Time { sec: 0, nanosec: 0 }, Time { sec: 2, nanosec: 0 }]
         );
         assert_eq!(
-            o.markers.markers[0].action,
+            o.markers.as_ref().unwrap().markers[0].action,
             crate::msgs::visualization::Marker::DELETEALL
         );
         assert!(o.motion.is_some());
@@ -614,7 +699,7 @@ mod tests {
             }
         }
         let o = last.unwrap();
-        let t = &o.tracks.tracks[0];
+        let t = &o.tracks.as_ref().unwrap().tracks[0];
         assert_eq!(t.positions.len(), 4);
         assert_eq!(t.stamps.len(), 4);
         for k in 1..4 {
@@ -627,5 +712,101 @@ mod tests {
         let i = 5 * 28 + 5;
         let off = i * 28 + 12;
         assert!((f32::from_le_bytes(c.data[off..off + 4].try_into().unwrap()) - 0.01).abs() < 1e-6);
+    }
+
+    #[test]
+    fn disabled_outputs_are_not_built() {
+        let mut m = PlaneModel::new(28);
+        let cfg = EngineConfig {
+            window: 2,
+            ..Default::default()
+        };
+        let mut e = Engine::new(&mut m, cfg).unwrap();
+        e.set_outputs(OutputSet {
+            points: false,
+            tf: false,
+            markers: false,
+            ..OutputSet::ALL
+        });
+        e.push(header(0), &frame(28, 28), &info(28, 28, 20.0))
+            .unwrap();
+        let Step::Ran(o) = e
+            .push(header(1), &frame(28, 28), &info(28, 28, 20.0))
+            .unwrap()
+        else {
+            panic!("a full window runs");
+        };
+        assert!(o.cloud.is_none() && o.tf.is_none() && o.markers.is_none());
+        assert!(o.motion.is_some() && o.depth.is_some() && o.state.is_some());
+        assert!(!o.tracks.as_ref().unwrap().tracks.is_empty());
+        // The in-place source is still there for the iceoryx2 path.
+        assert!(o.dense.has_motion());
+        e.set_outputs(OutputSet::NONE);
+        let Step::Ran(o) = e
+            .push(header(2), &frame(28, 28), &info(28, 28, 20.0))
+            .unwrap()
+        else {
+            panic!("stride 1 runs every frame");
+        };
+        assert!(o.motion.is_none() && o.depth.is_none() && o.state.is_none());
+        assert!(o.tracks.is_none());
+        assert_eq!(o.header, header(2));
+        assert_eq!(o.window_index, 1);
+    }
+
+    /// The plane model, failing or returning a prediction of the wrong size on request.
+    struct Faulty(PlaneModel, bool);
+
+    impl WindowModel for Faulty {
+        fn predict(&mut self, input: &WindowInput) -> anyhow::Result<DensePrediction> {
+            anyhow::ensure!(!self.1, "out of memory");
+            let mut p = self.0.predict(input)?;
+            p.depth.pop();
+            Ok(p)
+        }
+        fn has_motion(&self) -> bool {
+            true
+        }
+        fn input_width(&self) -> usize {
+            self.0.width
+        }
+    }
+
+    #[test]
+    fn errors_say_what_failed() {
+        let cfg = EngineConfig {
+            window: 2,
+            ..Default::default()
+        };
+        for fails in [true, false] {
+            let mut m = Faulty(PlaneModel::new(28), fails);
+            let mut e = Engine::new(&mut m, cfg.clone()).unwrap();
+            e.push(header(0), &frame(28, 28), &info(28, 28, 20.0))
+                .unwrap();
+            let err = e
+                .push(header(1), &frame(28, 28), &info(28, 28, 20.0))
+                .unwrap_err();
+            if fails {
+                assert!(matches!(err, PipelineError::Model(_)), "{err:?}");
+                assert!(err.to_string().contains("out of memory"), "{err}");
+            } else {
+                assert!(
+                    matches!(
+                        err,
+                        PipelineError::Prediction(InvalidPrediction::Length { name: "depth", .. })
+                    ),
+                    "{err:?}"
+                );
+            }
+        }
+        let mut m = PlaneModel::new(28);
+        let bad = EngineConfig {
+            track_step: 0,
+            ..cfg
+        };
+        assert!(matches!(
+            Engine::new(&mut m, bad),
+            Err(PipelineError::Config(_))
+        ));
     }
 }

@@ -22,10 +22,14 @@ impl RgbFrame {
     }
 }
 
-/// Why an image could not be decoded. `UnsupportedEncoding` is a separate variant so callers can
-/// count it apart from corrupt data.
+/// Why an image message could not be turned into an [`RgbFrame`]. The one decode error of the
+/// node and the replay: both count dropped images by [`cause`](Self::cause), so a bad message is
+/// reported under the same key whichever path read it.
 #[derive(Debug, thiserror::Error)]
 pub enum DecodeError {
+    /// The serialized message itself is malformed (bad CDR), so not even its header is known.
+    #[error("undecodable image message: {0}")]
+    Message(String),
     #[error("unsupported image encoding {0:?} (supported: rgb8, bgr8, rgba8, bgra8, mono8)")]
     UnsupportedEncoding(String),
     #[error("unsupported compressed image format {0:?} (supported: jpeg, png)")]
@@ -50,6 +54,22 @@ pub enum DecodeError {
         format: String,
         source: ::image::ImageError,
     },
+}
+
+impl DecodeError {
+    /// A short stable key for drop counters and diagnostics (the message itself carries the
+    /// offending value).
+    pub fn cause(&self) -> &'static str {
+        match self {
+            DecodeError::Message(_) => "undecodable image message",
+            DecodeError::UnsupportedEncoding(_) => "unsupported image encoding",
+            DecodeError::UnsupportedFormat(_) => "unsupported compressed format",
+            DecodeError::Empty { .. } => "empty image",
+            DecodeError::StepTooShort { .. } => "image step too short",
+            DecodeError::DataTooShort { .. } => "image data too short",
+            DecodeError::Compressed { .. } => "undecodable compressed image",
+        }
+    }
 }
 
 /// Decodes a raw image. `is_bigendian` is irrelevant for these 8-bit encodings.

@@ -1,6 +1,6 @@
 //! The network behind the pipeline's [`WindowModel`] trait.
 
-use super::{WindowInput, WindowModel, WindowPrediction};
+use super::{DensePrediction, WindowInput, WindowModel};
 use crate::model::Dept3r;
 
 /// A loaded network and the input width the pipeline resizes frames to.
@@ -27,41 +27,19 @@ impl NetworkModel {
     }
 }
 
-fn to_array<const R: usize, const C: usize>(m: impl Fn(usize, usize) -> f64) -> [[f64; C]; R] {
-    std::array::from_fn(|r| std::array::from_fn(|c| m(r, c)))
-}
-
 impl WindowModel for NetworkModel {
-    fn predict(&mut self, input: &WindowInput) -> anyhow::Result<WindowPrediction> {
+    fn predict(&mut self, input: &WindowInput) -> anyhow::Result<DensePrediction> {
         let ks: Vec<nalgebra::Matrix3<f64>> = input
             .intrinsics
             .iter()
             .map(|k| nalgebra::Matrix3::from_fn(|r, c| k[r][c]))
             .collect();
-        let p = self.model.predict_dense(
+        self.model.predict_dense(
             &input.images,
             (input.frames, input.height, input.width),
             Some(&ks),
             input.query,
-        )?;
-        Ok(WindowPrediction {
-            extrinsics: p
-                .extrinsics
-                .iter()
-                .map(|e| to_array(|r, c| e[(r, c)]))
-                .collect(),
-            intrinsics: p
-                .intrinsics
-                .iter()
-                .map(|k| to_array(|r, c| k[(r, c)]))
-                .collect(),
-            depth: p.depth,
-            depth_conf: p.depth_conf,
-            world_points: p.world_points,
-            world_points_conf: p.world_points_conf,
-            motion: p.motion,
-            motion_conf: p.motion_conf,
-        })
+        )
     }
 
     fn has_motion(&self) -> bool {

@@ -5,76 +5,15 @@
 //! look a pixel up directly; low-confidence pixels are NaN and `is_dense` is false, the ROS
 //! convention for organized clouds with holes.
 
-use crate::msgs::geometry::{Point, Pose, Quaternion, Transform, TransformStamped, Vector3};
+use crate::geometry::rigid::{rotate_vector, transform_point};
+use crate::msgs::geometry::{Point, TransformStamped, Vector3};
 use crate::msgs::sensor::{Image, PointCloud2, PointField};
 use crate::msgs::tf2::TFMessage;
 use crate::msgs::visualization::{Marker, MarkerArray};
 use crate::msgs::{ColorRGBA, Header};
-use crate::pipeline::WindowPrediction;
-use nalgebra::{Matrix3, Rotation3, UnitQuaternion};
+use crate::pipeline::DensePrediction;
+use nalgebra::Isometry3;
 use std::mem::MaybeUninit;
-
-/// A rigid transform `x' = R x + t`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Rigid {
-    pub r: Matrix3<f64>,
-    pub t: nalgebra::Vector3<f64>,
-}
-
-impl Rigid {
-    /// From a `[R | t]` 3×4 matrix.
-    pub fn from_3x4(e: &[[f64; 4]; 3]) -> Self {
-        Rigid {
-            r: Matrix3::new(
-                e[0][0], e[0][1], e[0][2], e[1][0], e[1][1], e[1][2], e[2][0], e[2][1], e[2][2],
-            ),
-            t: nalgebra::Vector3::new(e[0][3], e[1][3], e[2][3]),
-        }
-    }
-
-    /// The inverse transform, treating R as a rotation (R⁻¹ = Rᵀ).
-    pub fn inverse(&self) -> Self {
-        let rt = self.r.transpose();
-        Rigid {
-            r: rt,
-            t: -(rt * self.t),
-        }
-    }
-
-    pub fn apply(&self, p: [f32; 3]) -> [f32; 3] {
-        let v = self.r * nalgebra::Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64) + self.t;
-        [v.x as f32, v.y as f32, v.z as f32]
-    }
-
-    pub fn rotate(&self, d: [f32; 3]) -> [f32; 3] {
-        let v = self.r * nalgebra::Vector3::new(d[0] as f64, d[1] as f64, d[2] as f64);
-        [v.x as f32, v.y as f32, v.z as f32]
-    }
-
-    /// The rotation as a unit quaternion. A predicted R is only approximately orthonormal, so it
-    /// is projected onto the nearest rotation first; TF rejects unnormalised quaternions.
-    pub fn quaternion(&self) -> Quaternion {
-        let rot = Rotation3::from_matrix_eps(&self.r, 1e-12, 100, Rotation3::identity());
-        let q = UnitQuaternion::from_rotation_matrix(&rot);
-        Quaternion {
-            x: q.i,
-            y: q.j,
-            z: q.k,
-            w: q.w,
-        }
-    }
-
-    pub fn pose(&self) -> Pose {
-        Pose {
-            position: Point {
-                x: self.t.x,
-                y: self.t.y,
-                z: self.t.z,
-            },
-            orientation: self.quaternion(),
-        }
-    }
-}
 
 /// The packed-float `rgb` field of PCL/RViz: the bits of `0x00RRGGBB` reinterpreted as f32.
 pub fn pack_rgb(rgb: [u8; 3]) -> f32 {
@@ -151,18 +90,19 @@ fn write_records<const N: usize>(
     Ok(())
 }
 
-/// What the dense outputs of one run are made from, kept beside the assembled messages so that
-/// a transport with its own memory (iceoryx2 loans) can have the same layouts written straight
-/// into it, with no intermediate buffer. The values written are bit-identical to the data of
-/// the corresponding PointCloud2 / Image messages, which come from the same record functions.
+/// What the dense outputs of one run are made from. Each layout is computed per pixel by one
+/// record function of this type, and either written straight into a transport's own memory
+/// (iceoryx2 loans, the `write_*` methods) or collected into a ROS message (the `*_message`
+/// methods), so both carry bit-identical values and neither goes through an intermediate
+/// point buffer.
 #[derive(Debug, Clone)]
 pub struct DenseSource {
     /// The model's prediction for the window.
-    pub prediction: WindowPrediction,
+    pub prediction: DensePrediction,
     /// `[H, W, 3]` RGB8 of the query frame at the model input size.
     pub query_rgb: Vec<u8>,
     /// Window frame 0 ("world") to the query camera: published geometry is in the query camera.
-    pub cam_from_world: Rigid,
+    pub cam_from_world: Isometry3<f64>,
     pub height: usize,
     pub width: usize,
     /// Query frame index in the window.
@@ -202,48 +142,110 @@ impl DenseSource {
         self.prediction.motion.is_some() && self.prediction.motion_conf.is_some()
     }
 
-    /// Writes the query frame's organized cloud (the layout of [`organized_cloud`]) into `out`.
-    pub fn write_points(&self, out: &mut [MaybeUninit<f32>]) -> Result<(), LengthMismatch> {
-        let (q, hw, thr) = (self.query, self.hw(), self.conf_threshold);
-        let conf = &self.prediction.world_points_conf[q * hw..(q + 1) * hw];
+    /// Pixel `i` of the query frame's organized cloud, in the query camera.
+    fn point_at(&self, i: usize) -> [f32; 5] {
+        let (q, hw) = (self.query, self.hw());
         let rgb = &self.query_rgb;
-        write_records("points", out, hw, |i| {
-            point_record(
-                self.cam_from_world.apply(self.world_point(q, i)),
-                [rgb[3 * i], rgb[3 * i + 1], rgb[3 * i + 2]],
-                conf[i],
-                thr,
-            )
-        })
+        point_record(
+            transform_point(&self.cam_from_world, self.world_point(q, i)),
+            [rgb[3 * i], rgb[3 * i + 1], rgb[3 * i + 2]],
+            self.prediction.world_points_conf[q * hw + i],
+            self.conf_threshold,
+        )
     }
 
-    /// Writes the motion field of the source frame (the layout of [`motion_cloud`]) into `out`.
-    /// Returns `Ok(false)` and writes nothing when the model has no motion head.
+    /// Pixel `i` of the source frame's motion field, in the query camera: the point and its
+    /// displacement, with the lower of the motion and point confidences.
+    fn motion_at(&self, m: &[f32], mc: &[f32], i: usize) -> [f32; 7] {
+        let (src, hw) = (self.motion_source, self.hw());
+        let k = 3 * (src * hw + i);
+        let pc = &self.prediction.world_points_conf;
+        motion_record(
+            transform_point(&self.cam_from_world, self.world_point(src, i)),
+            rotate_vector(&self.cam_from_world, [m[k], m[k + 1], m[k + 2]]),
+            mc[src * hw + i].min(pc[src * hw + i]),
+            self.conf_threshold,
+        )
+    }
+
+    /// Pixel `i` of the query frame's depth.
+    fn depth_at(&self, i: usize) -> [f32; 1] {
+        let k = self.query * self.hw() + i;
+        let p = &self.prediction;
+        [depth_value(
+            p.depth[k],
+            p.depth_conf[k],
+            self.conf_threshold,
+        )]
+    }
+
+    /// Writes the query frame's organized cloud (the layout of [`points_message`]) into `out`.
+    ///
+    /// [`points_message`]: Self::points_message
+    pub fn write_points(&self, out: &mut [MaybeUninit<f32>]) -> Result<(), LengthMismatch> {
+        write_records("points", out, self.hw(), |i| self.point_at(i))
+    }
+
+    /// Writes the motion field of the source frame (the layout of [`motion_message`]) into
+    /// `out`. Returns `Ok(false)` and writes nothing when the model has no motion head.
+    ///
+    /// [`motion_message`]: Self::motion_message
     pub fn write_motion(&self, out: &mut [MaybeUninit<f32>]) -> Result<bool, LengthMismatch> {
         let (Some(m), Some(mc)) = (&self.prediction.motion, &self.prediction.motion_conf) else {
             return Ok(false);
         };
-        let (src, hw, thr) = (self.motion_source, self.hw(), self.conf_threshold);
-        let pc = &self.prediction.world_points_conf;
-        write_records("motion", out, hw, |i| {
-            let k = 3 * (src * hw + i);
-            motion_record(
-                self.cam_from_world.apply(self.world_point(src, i)),
-                self.cam_from_world.rotate([m[k], m[k + 1], m[k + 2]]),
-                mc[src * hw + i].min(pc[src * hw + i]),
-                thr,
-            )
-        })?;
+        write_records("motion", out, self.hw(), |i| self.motion_at(m, mc, i))?;
         Ok(true)
     }
 
-    /// Writes the query frame's depth (the layout of [`depth_image`]) into `out`.
+    /// Writes the query frame's depth (the layout of [`depth_message`]) into `out`.
+    ///
+    /// [`depth_message`]: Self::depth_message
     pub fn write_depth(&self, out: &mut [MaybeUninit<f32>]) -> Result<(), LengthMismatch> {
-        let (q, hw, thr) = (self.query, self.hw(), self.conf_threshold);
-        let d = &self.prediction.depth[q * hw..(q + 1) * hw];
-        let c = &self.prediction.depth_conf[q * hw..(q + 1) * hw];
-        write_records("depth", out, hw, |i| [depth_value(d[i], c[i], thr)])
+        write_records("depth", out, self.hw(), |i| self.depth_at(i))
     }
+
+    /// The organized `x y z rgb confidence` cloud of the query frame (point_step 20);
+    /// low-confidence or non-finite pixels have NaN coordinates.
+    pub fn points_message(&self, header: Header) -> PointCloud2 {
+        let data = le_bytes(self.hw(), |i| self.point_at(i));
+        cloud(header, self.height, self.width, &POINT_FIELDS, data)
+    }
+
+    /// The organized motion field `x y z dx dy dz confidence` (point_step 28) of the source
+    /// frame; `None` without a motion head.
+    pub fn motion_message(&self, header: Header) -> Option<PointCloud2> {
+        let (Some(m), Some(mc)) = (&self.prediction.motion, &self.prediction.motion_conf) else {
+            return None;
+        };
+        let data = le_bytes(self.hw(), |i| self.motion_at(m, mc, i));
+        Some(cloud(header, self.height, self.width, &MOTION_FIELDS, data))
+    }
+
+    /// The query frame's depth as a `32FC1` image (little endian), NaN where the confidence is
+    /// under the threshold.
+    pub fn depth_message(&self, header: Header) -> Image {
+        Image {
+            header,
+            height: self.height as u32,
+            width: self.width as u32,
+            encoding: "32FC1".into(),
+            is_bigendian: 0,
+            step: 4 * self.width as u32,
+            data: le_bytes(self.hw(), |i| self.depth_at(i)),
+        }
+    }
+}
+
+/// `n` records of `N` floats as little-endian bytes.
+fn le_bytes<const N: usize>(n: usize, record: impl Fn(usize) -> [f32; N]) -> Vec<u8> {
+    let mut data = Vec::with_capacity(n * N * 4);
+    for i in 0..n {
+        for v in record(i) {
+            data.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    data
 }
 
 fn cloud(
@@ -272,93 +274,13 @@ fn cloud(
     }
 }
 
-/// Organized `x y z rgb confidence` cloud (point_step 20). `points` are `[H·W·3]` already in the
-/// output frame; pixels with `conf < threshold` (or non-finite points) get NaN coordinates.
-pub fn organized_cloud(
-    header: Header,
-    height: usize,
-    width: usize,
-    points: &[[f32; 3]],
-    rgb: &[u8],
-    conf: &[f32],
-    threshold: f32,
-) -> PointCloud2 {
-    let n = height * width;
-    let mut data = Vec::with_capacity(n * 20);
-    for i in 0..n {
-        let rec = point_record(
-            points[i],
-            [rgb[3 * i], rgb[3 * i + 1], rgb[3 * i + 2]],
-            conf[i],
-            threshold,
-        );
-        for v in rec {
-            data.extend_from_slice(&v.to_le_bytes());
-        }
-    }
-    cloud(header, height, width, &POINT_FIELDS, data)
-}
-
-/// Organized motion field `x y z dx dy dz confidence` (point_step 28): each source-frame point
-/// and its displacement to the query time, both in the output frame.
-pub fn motion_cloud(
-    header: Header,
-    height: usize,
-    width: usize,
-    points: &[[f32; 3]],
-    motion: &[[f32; 3]],
-    conf: &[f32],
-    threshold: f32,
-) -> PointCloud2 {
-    let n = height * width;
-    let mut data = Vec::with_capacity(n * 28);
-    for i in 0..n {
-        for v in motion_record(points[i], motion[i], conf[i], threshold) {
-            data.extend_from_slice(&v.to_le_bytes());
-        }
-    }
-    cloud(header, height, width, &MOTION_FIELDS, data)
-}
-
-/// Depth as a `32FC1` image (little endian), NaN where the confidence is under the threshold.
-pub fn depth_image(
-    header: Header,
-    height: usize,
-    width: usize,
-    depth: &[f32],
-    conf: &[f32],
-    threshold: f32,
-) -> Image {
-    let mut data = Vec::with_capacity(height * width * 4);
-    for i in 0..height * width {
-        data.extend_from_slice(&depth_value(depth[i], conf[i], threshold).to_le_bytes());
-    }
-    Image {
-        header,
-        height: height as u32,
-        width: width as u32,
-        encoding: "32FC1".into(),
-        is_bigendian: 0,
-        step: 4 * width as u32,
-        data,
-    }
-}
-
 /// One TF: the pose of `child` (the camera) in `header.frame_id` (the world).
-pub fn transform(header: Header, child: &str, world_from_camera: &Rigid) -> TFMessage {
-    let p = world_from_camera.pose();
+pub fn transform(header: Header, child: &str, world_from_camera: &Isometry3<f64>) -> TFMessage {
     TFMessage {
         transforms: vec![TransformStamped {
             header,
             child_frame_id: child.into(),
-            transform: Transform {
-                translation: Vector3 {
-                    x: p.position.x,
-                    y: p.position.y,
-                    z: p.position.z,
-                },
-                rotation: p.orientation,
-            },
+            transform: world_from_camera.into(),
         }],
     }
 }
@@ -438,31 +360,6 @@ mod tests {
         f32::from_le_bytes(c.data[o..o + 4].try_into().unwrap())
     }
 
-    #[test]
-    fn organized_cloud_layout_and_masking() {
-        let pts = [[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]];
-        let c = organized_cloud(
-            Header::default(),
-            1,
-            2,
-            &pts,
-            &[255, 0, 0, 0, 0, 255],
-            &[2.0, 0.5],
-            1.0,
-        );
-        assert_eq!((c.point_step, c.row_step, c.data.len()), (20, 40, 40));
-        assert_eq!(
-            c.fields.iter().map(|f| f.name.as_str()).collect::<Vec<_>>(),
-            ["x", "y", "z", "rgb", "confidence"]
-        );
-        assert!(!c.is_dense);
-        assert_eq!(f32_at(&c, 0, 2), 3.0);
-        assert_eq!(f32_at(&c, 0, 3).to_bits(), 0x00ff0000);
-        assert!(f32_at(&c, 1, 0).is_nan());
-        assert_eq!(f32_at(&c, 1, 3).to_bits(), 0x000000ff);
-        assert_eq!(f32_at(&c, 1, 4), 0.5);
-    }
-
     fn dense_source() -> DenseSource {
         use crate::pipeline::test_model::PlaneModel;
         use crate::pipeline::{WindowInput, WindowModel};
@@ -482,10 +379,8 @@ mod tests {
             prediction,
             query_rgb: (0..(h * w * 3) as u8).collect(),
             // 90° about z plus a shift, so the in-place writers must transform like the cloud.
-            cam_from_world: Rigid::from_3x4(&[
-                [0.0, -1.0, 0.0, 0.5],
-                [1.0, 0.0, 0.0, 0.0],
-                [0.0, 0.0, 1.0, 0.25],
+            cam_from_world: crate::geometry::isometry_from_rows(&[
+                0.0, -1.0, 0.0, 0.5, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.25,
             ]),
             height: h,
             width: w,
@@ -506,63 +401,63 @@ mod tests {
     #[test]
     fn in_place_writers_match_the_message_data_bit_for_bit() {
         let d = dense_source();
-        let (h, w, hw) = (d.height, d.width, d.height * d.width);
-        let p = &d.prediction;
-        let pts = |f: usize| -> Vec<[f32; 3]> {
-            (0..hw)
-                .map(|i| {
-                    let k = 3 * (f * hw + i);
-                    d.cam_from_world.apply([
-                        p.world_points[k],
-                        p.world_points[k + 1],
-                        p.world_points[k + 2],
-                    ])
-                })
-                .collect()
-        };
-        let cloud = organized_cloud(
-            Header::default(),
-            h,
-            w,
-            &pts(1),
-            &d.query_rgb,
-            &p.world_points_conf[hw..],
-            1.5,
-        );
+        let cloud = d.points_message(Header::default());
         assert_eq!(
             written(d.points_len(), |b| d.write_points(b).unwrap()),
             cloud.data
         );
-        let m = p.motion.as_ref().unwrap();
-        let mc = p.motion_conf.as_ref().unwrap();
-        let disp: Vec<[f32; 3]> = (0..hw)
-            .map(|i| {
-                d.cam_from_world
-                    .rotate([m[3 * i], m[3 * i + 1], m[3 * i + 2]])
-            })
-            .collect();
-        let conf: Vec<f32> = (0..hw).map(|i| mc[i].min(p.world_points_conf[i])).collect();
-        let motion = motion_cloud(Header::default(), h, w, &pts(0), &disp, &conf, 1.5);
+        let motion = d.motion_message(Header::default()).unwrap();
         let got = written(d.motion_len().unwrap(), |b| {
             assert!(d.write_motion(b).unwrap())
         });
         assert_eq!(got, motion.data);
-        // The infinite point of frame 0 is masked in the motion field.
-        assert!(f32_at(&motion, 7, 0).is_nan() && f32_at(&motion, 7, 6) == 3.0);
-        let depth = depth_image(
-            Header::default(),
-            h,
-            w,
-            &p.depth[hw..],
-            &p.depth_conf[hw..],
-            1.5,
-        );
+        let depth = d.depth_message(Header::default());
         assert_eq!(
             written(d.depth_len(), |b| d.write_depth(b).unwrap()),
             depth.data
         );
-        // Row 0 is low confidence: NaN holes in both paths.
-        assert!(f32::from_le_bytes(depth.data[0..4].try_into().unwrap()).is_nan());
+    }
+
+    #[test]
+    fn messages_are_in_the_query_camera_and_masked() {
+        let d = dense_source();
+        let (w, hw) = (d.width, d.height * d.width);
+        let p = &d.prediction;
+        let c = d.points_message(Header::default());
+        assert_eq!((c.point_step, c.row_step), (20, 80));
+        assert_eq!((c.width, c.height, c.data.len()), (4, 3, 20 * hw));
+        assert_eq!(
+            c.fields.iter().map(|f| f.name.as_str()).collect::<Vec<_>>(),
+            ["x", "y", "z", "rgb", "confidence"]
+        );
+        assert!(!c.is_dense);
+        // Pixel (x=1, y=1) of the query frame: world (x, y, 1) becomes (0.5 - y, x, 1.25).
+        let i = w + 1;
+        let k = 3 * (hw + i);
+        let (x, y) = (p.world_points[k], p.world_points[k + 1]);
+        assert!((f32_at(&c, i, 0) - (0.5 - y)).abs() < 1e-6);
+        assert!((f32_at(&c, i, 1) - x).abs() < 1e-6);
+        assert!((f32_at(&c, i, 2) - 1.25).abs() < 1e-6);
+        let rgb = &d.query_rgb[3 * i..3 * i + 3];
+        let packed = ((rgb[0] as u32) << 16) | ((rgb[1] as u32) << 8) | rgb[2] as u32;
+        assert_eq!(f32_at(&c, i, 3).to_bits(), packed);
+        // Row 0 is low confidence: NaN coordinates, the confidence kept.
+        assert!(f32_at(&c, 1, 0).is_nan());
+        assert_eq!(f32_at(&c, 1, 4), 1.0);
+
+        let m = d.motion_message(Header::default()).unwrap();
+        assert_eq!(m.point_step, 28);
+        assert_eq!(m.fields[3].name, "dx");
+        // The plane model's motion is +0.01 x per step; rotated 90° about z it is +0.01 y.
+        assert!(f32_at(&m, i, 3).abs() < 1e-7 && (f32_at(&m, i, 4) - 0.01).abs() < 1e-7);
+        // The infinite point of frame 0 is masked in the motion field.
+        assert!(f32_at(&m, 7, 0).is_nan() && f32_at(&m, 7, 6) == 3.0);
+
+        let depth = d.depth_message(Header::default());
+        assert_eq!((depth.encoding.as_str(), depth.step), ("32FC1", 16));
+        let px = |j: usize| f32::from_le_bytes(depth.data[4 * j..4 * j + 4].try_into().unwrap());
+        assert!(px(0).is_nan());
+        assert_eq!(px(i), 1.0);
     }
 
     #[test]
@@ -575,47 +470,23 @@ mod tests {
         d.prediction.motion = None;
         assert_eq!(d.motion_len(), None);
         assert!(!d.write_motion(&mut buf).unwrap());
+        assert!(d.motion_message(Header::default()).is_none());
     }
 
     #[test]
-    fn motion_cloud_has_seven_fields() {
-        let c = motion_cloud(
-            Header::default(),
-            1,
-            1,
-            &[[0.0, 0.0, 1.0]],
-            &[[0.1, 0.0, 0.0]],
-            &[3.0],
-            1.0,
+    fn tf_is_the_camera_pose_with_a_unit_quaternion() {
+        // 90° about z, then a translation: what a predicted pose becomes on /tf.
+        let pose = crate::geometry::isometry_from_rows(&[
+            0.0, -1.0, 0.0, 1.0, 1.0, 0.0, 0.0, 2.0, 0.0, 0.0, 1.0, 3.0,
+        ]);
+        let tf = transform(Header::default(), "cam", &pose);
+        let t = &tf.transforms[0];
+        assert_eq!(t.child_frame_id, "cam");
+        assert_eq!(
+            (t.transform.translation.x, t.transform.translation.z),
+            (1.0, 3.0)
         );
-        assert_eq!(c.point_step, 28);
-        assert_eq!(c.fields[3].name, "dx");
-        assert_eq!(f32_at(&c, 0, 3), 0.1);
-        assert_eq!(f32_at(&c, 0, 6), 3.0);
-    }
-
-    #[test]
-    fn depth_is_32fc1_with_nan_holes() {
-        let d = depth_image(Header::default(), 1, 2, &[1.5, 2.0], &[2.0, 0.0], 1.0);
-        assert_eq!((d.encoding.as_str(), d.step), ("32FC1", 8));
-        assert_eq!(f32::from_le_bytes(d.data[0..4].try_into().unwrap()), 1.5);
-        assert!(f32::from_le_bytes(d.data[4..8].try_into().unwrap()).is_nan());
-    }
-
-    #[test]
-    fn rigid_inverse_and_quaternion() {
-        // 90° about z, then a translation.
-        let e = [
-            [0.0, -1.0, 0.0, 1.0],
-            [1.0, 0.0, 0.0, 2.0],
-            [0.0, 0.0, 1.0, 3.0],
-        ];
-        let t = Rigid::from_3x4(&e);
-        let p = t.apply([1.0, 0.0, 0.0]);
-        assert_eq!(p, [1.0, 3.0, 3.0]);
-        let back = t.inverse().apply(p);
-        assert!((back[0] - 1.0).abs() < 1e-6 && back[1].abs() < 1e-6 && back[2].abs() < 1e-6);
-        let q = t.quaternion();
+        let q = t.transform.rotation;
         let s = std::f64::consts::FRAC_1_SQRT_2;
         assert!((q.z - s).abs() < 1e-9 && (q.w - s).abs() < 1e-9, "{q:?}");
         let n = (q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w).sqrt();

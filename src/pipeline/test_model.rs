@@ -3,7 +3,8 @@
 //! every point moves by a constant vector per frame of distance to the query. Row 0 of each frame
 //! gets a low confidence so the NaN masking of the outputs is exercised.
 
-use super::{WindowInput, WindowModel, WindowPrediction};
+use super::{DensePrediction, WindowInput, WindowModel};
+use nalgebra::{Isometry3, Matrix3};
 
 /// Plane at depth 1, identity poses, constant motion.
 #[derive(Debug, Clone)]
@@ -33,7 +34,7 @@ impl PlaneModel {
 }
 
 impl WindowModel for PlaneModel {
-    fn predict(&mut self, input: &WindowInput) -> anyhow::Result<WindowPrediction> {
+    fn predict(&mut self, input: &WindowInput) -> anyhow::Result<DensePrediction> {
         self.calls += 1;
         let (s, h, w) = (input.frames, input.height, input.width);
         if input.images.len() != s * 3 * h * w {
@@ -69,14 +70,16 @@ impl WindowModel for PlaneModel {
                 }
             }
         }
-        let identity = [
-            [1.0, 0.0, 0.0, 0.0],
-            [0.0, 1.0, 0.0, 0.0],
-            [0.0, 0.0, 1.0, 0.0],
-        ];
-        Ok(WindowPrediction {
-            extrinsics: vec![identity; s],
-            intrinsics: input.intrinsics.clone(),
+        Ok(DensePrediction {
+            frames: s,
+            height: h,
+            width: w,
+            extrinsics: vec![Isometry3::identity(); s],
+            intrinsics: input
+                .intrinsics
+                .iter()
+                .map(|k| Matrix3::from_fn(|r, c| k[r][c]))
+                .collect(),
             depth,
             depth_conf: conf.clone(),
             world_points: points,
@@ -112,7 +115,8 @@ mod tests {
             query: 1,
         };
         let p = m.predict(&input).unwrap();
-        p.validate(&input).unwrap();
+        let shape = (2, 14, 28);
+        p.validate(shape).unwrap();
         // Pixel (x=24, y=7) of frame 0: ((24-14)/10, 0, 1), moving by one step to the query.
         let i = 7 * 28 + 24;
         assert_eq!(&p.world_points[3 * i..3 * i + 3], &[1.0, 0.0, 1.0]);
@@ -122,12 +126,16 @@ mod tests {
         assert_eq!(p.motion.as_ref().unwrap()[3 * iq], 0.0);
         assert_eq!(p.depth_conf[0], PlaneModel::LOW_CONF);
         let mut nan = p.clone();
-        nan.extrinsics[1][0][3] = f64::NAN;
-        let e = nan.validate(&input).unwrap_err();
+        nan.extrinsics[1].translation.x = f64::NAN;
+        let e = nan.validate(shape).unwrap_err();
         assert!(e.to_string().contains("frame 1"), "{e}");
         let mut short = p.clone();
         short.depth.pop();
-        assert!(short.validate(&input).is_err());
+        assert!(short.validate(shape).is_err());
+        assert!(matches!(
+            p.validate((2, 14, 14)),
+            Err(crate::pipeline::InvalidPrediction::Shape { .. })
+        ));
         let bad = WindowInput {
             images: vec![0.0; 3],
             ..input

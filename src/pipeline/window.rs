@@ -4,6 +4,7 @@
 //! model's input length fixed, which is what it was trained and benchmarked with; a reset (new
 //! resolution or intrinsics) empties it and the warm-up starts again.
 
+use super::PipelineError;
 use std::collections::VecDeque;
 
 /// A bounded window of frames with a run stride.
@@ -19,12 +20,16 @@ pub struct SlidingWindow<F> {
 impl<F> SlidingWindow<F> {
     /// A window of `size` frames (at least 2: one forward pass needs a reference and a query)
     /// that runs every `stride` frames (at least 1).
-    pub fn new(size: usize, stride: usize) -> anyhow::Result<Self> {
+    pub fn new(size: usize, stride: usize) -> Result<Self, PipelineError> {
         if size < 2 {
-            anyhow::bail!("window size {size} is too small: the model needs at least 2 frames");
+            return Err(PipelineError::Config(format!(
+                "window size {size} is too small: the model needs at least 2 frames"
+            )));
         }
         if stride == 0 {
-            anyhow::bail!("window stride 0 is invalid: it must be at least 1");
+            return Err(PipelineError::Config(
+                "window stride 0 is invalid: it must be at least 1".into(),
+            ));
         }
         Ok(SlidingWindow {
             size,
@@ -103,7 +108,10 @@ mod tests {
 
     #[test]
     fn invalid_settings_are_errors() {
-        assert!(SlidingWindow::<u8>::new(1, 1).is_err());
+        assert!(matches!(
+            SlidingWindow::<u8>::new(1, 1),
+            Err(PipelineError::Config(_))
+        ));
         assert!(SlidingWindow::<u8>::new(4, 0).is_err());
     }
 }

@@ -20,8 +20,9 @@ use crate::msgs::tf2::TFMessage;
 use crate::msgs::visualization::MarkerArray;
 use crate::msgs::{Header, RosMessage, Time};
 use crate::pipeline::engine::{Engine, Step};
-use crate::pipeline::image::{decode_compressed, decode_image, DecodeError, RgbFrame};
-use crate::pipeline::sync::{CameraInfoSync, Paired, SyncConfig};
+use crate::pipeline::image::{DecodeError, RgbFrame};
+use crate::pipeline::ingest::{ImageMessage, Ingest, Ingested};
+use crate::pipeline::sync::SyncConfig;
 use crate::pipeline::WindowModel;
 use anyhow::{anyhow, Context as _};
 use ros2_client::dds::rustdds::mio1;
@@ -229,9 +230,6 @@ type Shared<T> = Arc<Mutex<T>>;
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|p| p.into_inner())
 }
-
-/// One image taken from DDS: its header and decode result, or a CDR error.
-type Taken = Result<(Header, Result<RgbFrame, DecodeError>), String>;
 
 /// One paired frame for the worker.
 struct Work {
@@ -491,14 +489,12 @@ pub fn run(
             .register(c, COMPRESSED, mio1::Interest::READABLE)?;
     }
 
-    let mut sync: CameraInfoSync<(Header, RgbFrame, Duration)> = CameraInfoSync::new(SyncConfig {
+    let mut ingest: Ingest<()> = Ingest::new(SyncConfig {
         slop_ns: s.sync_slop_ns,
         ..Default::default()
     });
-    let handle = |p: Paired<(Header, RgbFrame, Duration)>| match p {
-        Paired::Unpaired {
-            image: (h, _, _), ..
-        } => {
+    let handle = |p: Ingested<()>| match p {
+        Ingested::Unpaired { header: h, .. } => {
             let mut st = lock(&stats);
             st.no_camera_info += 1;
             if st.no_camera_info == 1 {
@@ -512,16 +508,22 @@ pub fn run(
                 );
             }
         }
-        Paired::Matched {
-            image: (header, rgb, decode),
-            info,
-            ..
-        } => {
+        Ingested::Undecodable { header, error, .. } => {
+            let detail = match header {
+                Some(h) => format!("{error} (frame {:?})", h.frame_id),
+                None => error.to_string(),
+            };
+            lock(&stats).bad(error.cause(), &detail);
+        }
+        Ingested::Frame(f) => {
+            lock(&stats)
+                .decode_ms
+                .push(f.decode_time.as_secs_f64() * 1e3);
             let dropped = queue.push(Work {
-                header,
-                rgb,
-                info,
-                decode,
+                header: f.header,
+                rgb: f.rgb,
+                info: f.info,
+                decode: f.decode_time,
             });
             if dropped > 0 {
                 lock(&stats).queue_dropped += dropped;
@@ -553,7 +555,7 @@ pub fn run(
                         st.camera_infos += 1;
                         st.last_camera_info = Some(Instant::now());
                     }
-                    if let Some(p) = sync.push_info(info) {
+                    if let Some(p) = ingest.push_info(info) {
                         handle(p);
                     }
                 }
@@ -563,48 +565,34 @@ pub fn run(
                     lock(&stats).bad("undecodable camera_info", &format!("{e:?}"));
                 }
             }
-            let mut got: Option<Taken> = None;
-            let t0 = Instant::now();
+            let mut got: Option<Result<ImageMessage, DecodeError>> = None;
             match image_sub.take() {
-                Ok(Some((img, _))) => got = Some(Ok((img.header.clone(), decode_image(&img)))),
+                Ok(Some((img, _))) => got = Some(Ok(ImageMessage::Raw(img))),
                 Ok(None) => {}
-                Err(e) => got = Some(Err(format!("{e:?}"))),
+                Err(e) => got = Some(Err(DecodeError::Message(format!("{e:?}")))),
             }
             if got.is_none() {
                 if let Some(c) = compressed_sub.as_ref() {
                     match c.take() {
-                        Ok(Some((img, _))) => {
-                            got = Some(Ok((img.header.clone(), decode_compressed(&img))))
-                        }
+                        Ok(Some((img, _))) => got = Some(Ok(ImageMessage::Compressed(img))),
                         Ok(None) => {}
-                        Err(e) => got = Some(Err(format!("{e:?}"))),
+                        Err(e) => got = Some(Err(DecodeError::Message(format!("{e:?}")))),
                     }
                 }
             }
             if let Some(g) = got {
                 any = true;
                 lock(&stats).images += 1;
-                match g {
-                    Ok((header, Ok(rgb))) => {
-                        let stamp = header.stamp.to_nanos();
-                        let cost = t0.elapsed();
-                        lock(&stats).decode_ms.push(cost.as_secs_f64() * 1e3);
-                        for p in sync.push_image(stamp, (header, rgb, cost)) {
-                            handle(p);
-                        }
-                    }
-                    Ok((h, Err(e))) => {
-                        let cause = match &e {
-                            DecodeError::UnsupportedEncoding(_) => "unsupported image encoding",
-                            DecodeError::UnsupportedFormat(_) => "unsupported compressed format",
-                            DecodeError::Empty { .. } => "empty image",
-                            DecodeError::StepTooShort { .. } => "image step too short",
-                            DecodeError::DataTooShort { .. } => "image data too short",
-                            DecodeError::Compressed { .. } => "undecodable compressed image",
-                        };
-                        lock(&stats).bad(cause, &format!("{e} (frame {:?})", h.frame_id));
-                    }
-                    Err(e) => lock(&stats).bad("undecodable image message", &e),
+                let out = match g {
+                    Ok(msg) => ingest.push_image(&msg, ()),
+                    Err(error) => vec![Ingested::Undecodable {
+                        header: None,
+                        error,
+                        tag: (),
+                    }],
+                };
+                for p in out {
+                    handle(p);
                 }
             }
             if !any {
@@ -825,6 +813,7 @@ fn worker(
                 }
                 s = next;
             }
+            engine.set_outputs(output_set(s.publish, ipc.is_some()));
             let t0 = Instant::now();
             let resets_before = engine.resets();
             let step = engine.push(w.header, &w.rgb, &w.info);
@@ -862,7 +851,7 @@ fn worker(
                         break;
                     }
                 }
-                Err(e) => lock(&stats).model_error(&e),
+                Err(e) => lock(&stats).model_error(&e.into()),
             }
             let mut st = lock(&stats);
             st.window_fill = fill;
@@ -875,6 +864,20 @@ fn worker(
     }
 }
 
+/// The messages the engine builds: those whose topic is on, and the tracks the iceoryx2
+/// `tracks` service sends.
+fn output_set(on: params::Publish, ipc: bool) -> crate::pipeline::OutputSet {
+    crate::pipeline::OutputSet {
+        points: on.points,
+        motion: on.motion,
+        markers: on.tracks,
+        tracks: on.track_array || ipc,
+        depth: on.depth,
+        tf: on.tf,
+        state: on.window,
+    }
+}
+
 /// Publishes one run's outputs; returns the number of failed publishes.
 fn publish(out: &Outputs, o: crate::pipeline::Outputs, on: params::Publish) -> u64 {
     let mut errors = 0;
@@ -883,28 +886,26 @@ fn publish(out: &Outputs, o: crate::pipeline::Outputs, on: params::Publish) -> u
             errors += 1;
         }
     };
-    if on.points {
-        count(out.points.publish(o.cloud).is_ok());
+    if let (true, Some(m)) = (on.points, o.cloud) {
+        count(out.points.publish(m).is_ok());
     }
-    if on.motion {
-        if let Some(m) = o.motion {
-            count(out.motion.publish(m).is_ok());
-        }
+    if let (true, Some(m)) = (on.motion, o.motion) {
+        count(out.motion.publish(m).is_ok());
     }
-    if on.tracks {
-        count(out.tracks.publish(o.markers).is_ok());
+    if let (true, Some(m)) = (on.tracks, o.markers) {
+        count(out.tracks.publish(m).is_ok());
     }
-    if on.track_array {
-        count(out.track_array.publish(o.tracks).is_ok());
+    if let (true, Some(m)) = (on.track_array, o.tracks) {
+        count(out.track_array.publish(m).is_ok());
     }
-    if on.depth {
-        count(out.depth.publish(o.depth).is_ok());
+    if let (true, Some(m)) = (on.depth, o.depth) {
+        count(out.depth.publish(m).is_ok());
     }
-    if on.window {
-        count(out.window.publish(o.state).is_ok());
+    if let (true, Some(m)) = (on.window, o.state) {
+        count(out.window.publish(m).is_ok());
     }
-    if on.tf {
-        count(out.tf.publish(o.tf).is_ok());
+    if let (true, Some(m)) = (on.tf, o.tf) {
+        count(out.tf.publish(m).is_ok());
     }
     if errors > 0 {
         tracing::debug!("{errors} publishes failed");

@@ -144,6 +144,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             node,
             linger: std::time::Duration::from_millis(args.ipc_linger_ms),
         }),
+        ..ReplayOptions::default()
     };
     let summary = replay(&args.input, &args.out, model.as_mut(), &opts)
         .with_context(|| format!("replay of {} failed", args.input.display()))?;
