@@ -1,5 +1,6 @@
-//! Building the output messages from predicted arrays: organized point clouds, the motion field,
-//! depth, TF and track markers. Pure functions of plain data, so each layout is tested here.
+//! Building the output messages from the prediction: organized point clouds, the motion field,
+//! depth ([`DenseSource`]), TF and track markers. Plain data in, messages out, so each layout is
+//! tested here.
 //!
 //! Point clouds are organized (one point per model-input pixel, `height × width`) so a consumer can
 //! look a pixel up directly; low-confidence pixels are NaN and `is_dense` is false, the ROS
