@@ -21,6 +21,27 @@ use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
+#[cfg(feature = "ipc")]
+use crate::ipc::OutputPublisher;
+
+/// A build without the `ipc` feature has no iceoryx2: asking for its outputs is an error at
+/// start-up rather than a replay that silently publishes nothing.
+#[cfg(not(feature = "ipc"))]
+enum OutputPublisher {}
+
+#[cfg(not(feature = "ipc"))]
+impl OutputPublisher {
+    fn new(prefix: &str, node: &str) -> anyhow::Result<Self> {
+        anyhow::bail!(
+            "iceoryx2 outputs ({prefix}/{node}) need the `ipc` feature, which this build lacks"
+        )
+    }
+
+    fn publish(&mut self, _outputs: &Outputs) -> anyhow::Result<()> {
+        match *self {}
+    }
+}
+
 /// Replay settings.
 #[derive(Debug, Clone)]
 pub struct ReplayOptions {
@@ -275,7 +296,7 @@ struct Run<'a, 'm> {
     writer: &'a mut BagWriter,
     topics: &'a Topics,
     summary: &'a mut ReplaySummary,
-    ipc: Option<crate::ipc::OutputPublisher>,
+    ipc: Option<OutputPublisher>,
     /// What is written to the bag.
     outputs: OutputSet,
 }
@@ -402,7 +423,7 @@ pub fn replay(
         summary: &mut summary,
         ipc: match &opts.ipc {
             Some(t) => {
-                Some(crate::ipc::OutputPublisher::new(&t.prefix, &t.node).map_err(BagError::Ipc)?)
+                Some(OutputPublisher::new(&t.prefix, &t.node).map_err(BagError::Ipc)?)
             }
             None => None,
         },
