@@ -265,7 +265,10 @@ impl Checkpoint {
         }
         let path = path.to_path_buf();
         Err(match last_err {
-            Some(source) => LoadError::Pickle { path, source },
+            Some(source) => LoadError::Pickle {
+                path,
+                source: Box::new(source),
+            },
             None => LoadError::NoTensors { path },
         })
     }
@@ -311,7 +314,7 @@ impl Checkpoint {
         LoadError::Tensor {
             path: self.path.clone(),
             name: name.to_string(),
-            source,
+            source: Box::new(source),
         }
     }
 

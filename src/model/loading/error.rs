@@ -4,7 +4,8 @@
 
 use std::path::PathBuf;
 
-/// Why a checkpoint could not be opened or turned into a model.
+/// Why a checkpoint could not be opened or turned into a model. (candle's errors are boxed:
+/// they would make every `Result` of the loaders several times larger.)
 #[derive(Debug, thiserror::Error)]
 pub enum LoadError {
     #[error("weights file {} does not exist", .path.display())]
@@ -25,7 +26,7 @@ pub enum LoadError {
     Pickle {
         path: PathBuf,
         #[source]
-        source: candle_core::Error,
+        source: Box<candle_core::Error>,
     },
     #[error("PyTorch checkpoint {} holds no tensors", .path.display())]
     NoTensors { path: PathBuf },
@@ -81,7 +82,7 @@ pub enum LoadError {
     #[error(
         "{} carries no model config and its shapes match no preset; pass one with --config (a preset: {} or a JSON file)",
         .path.display(),
-        super::super::config::PRESETS.join(", ")
+        crate::model::config::PRESETS.join(", ")
     )]
     NoConfig { path: PathBuf },
     #[error("cannot read tensor {name} from {}", .path.display())]
@@ -89,7 +90,7 @@ pub enum LoadError {
         path: PathBuf,
         name: String,
         #[source]
-        source: candle_core::Error,
+        source: Box<candle_core::Error>,
     },
     /// The network could not be built from the checkpoint for a reason other than the above.
     #[error("loading {}", .path.display())]
