@@ -1,0 +1,133 @@
+//! What the node decides from the command line before any DDS traffic: its name, parameters
+//! and resolved topic names.
+
+use super::super::args::RosArgs;
+use super::super::names::NodeId;
+use super::super::params::{self, Settings};
+use ros2_client::ParameterValue;
+use std::collections::BTreeMap;
+
+/// Default node name and namespace.
+pub const DEFAULT_NAME: &str = "dept3r";
+pub const DEFAULT_NAMESPACE: &str = "/";
+
+/// Resolved topic names (all absolute).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Topics {
+    pub image: String,
+    pub image_compressed: String,
+    pub camera_info: String,
+    pub points: String,
+    pub motion: String,
+    pub tracks: String,
+    pub track_array: String,
+    pub depth: String,
+    pub window: String,
+    pub tf: String,
+    pub diagnostics: String,
+}
+
+/// Everything decided from the command line before any DDS traffic.
+#[derive(Debug, Clone)]
+pub struct Launch {
+    pub id: NodeId,
+    pub ros: RosArgs,
+    pub values: BTreeMap<String, ParameterValue>,
+    pub settings: Settings,
+    pub topics: Topics,
+}
+
+impl Launch {
+    /// Resolves the node name, namespace, parameters and topic names.
+    pub fn new(ros: RosArgs) -> anyhow::Result<Self> {
+        let name = ros.node_name(DEFAULT_NAME);
+        let ns = ros.namespace(DEFAULT_NAME, DEFAULT_NAMESPACE);
+        let id = NodeId::new(&ns, &name)?;
+        let values = params::initial_values(&ros, &id.fully_qualified())?;
+        let settings = Settings::from_values(&values);
+        let r = |n: &str| id.resolve(n, &ros.remaps);
+        let image = r("image")?;
+        // image_transport convention: the compressed stream is <image>/compressed, unless
+        // `image/compressed` itself is remapped.
+        let image_compressed = {
+            let direct = id.expand("image/compressed")?;
+            let remapped = r("image/compressed")?;
+            if remapped != direct {
+                remapped
+            } else {
+                format!("{image}/compressed")
+            }
+        };
+        let topics = Topics {
+            camera_info: r("camera_info")?,
+            points: r("~/points")?,
+            motion: r("~/motion")?,
+            tracks: r("~/tracks")?,
+            track_array: r("~/track_array")?,
+            depth: r("~/depth")?,
+            window: r("~/window")?,
+            tf: r("/tf")?,
+            diagnostics: r("/diagnostics")?,
+            image,
+            image_compressed,
+        };
+        Ok(Launch {
+            id,
+            ros,
+            values,
+            settings,
+            topics,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn launch(args: &[&str]) -> anyhow::Result<Launch> {
+        let argv: Vec<String> = args.iter().map(|s| s.to_string()).collect();
+        let (_, ros) = super::super::super::args::split(&argv)?;
+        Launch::new(ros)
+    }
+
+    #[test]
+    fn default_topics_are_absolute_and_private() {
+        let l = launch(&[]).unwrap();
+        assert_eq!(l.id.fully_qualified(), "/dept3r");
+        assert_eq!(l.topics.image, "/image");
+        assert_eq!(l.topics.image_compressed, "/image/compressed");
+        assert_eq!(l.topics.camera_info, "/camera_info");
+        assert_eq!(l.topics.points, "/dept3r/points");
+        assert_eq!(l.topics.tracks, "/dept3r/tracks");
+        assert_eq!(l.topics.window, "/dept3r/window");
+        assert_eq!(l.topics.tf, "/tf");
+        assert_eq!(l.topics.diagnostics, "/diagnostics");
+    }
+
+    #[test]
+    fn remaps_name_and_namespace() {
+        let l = launch(&[
+            "--ros-args",
+            "-r",
+            "__node:=recon",
+            "-r",
+            "__ns:=/cam0",
+            "-r",
+            "image:=/camera/image_raw",
+            "-r",
+            "~/points:=cloud",
+            "-p",
+            "window_size:=4",
+        ])
+        .unwrap();
+        assert_eq!(l.id.fully_qualified(), "/cam0/recon");
+        assert_eq!(l.topics.image, "/camera/image_raw");
+        assert_eq!(l.topics.image_compressed, "/camera/image_raw/compressed");
+        assert_eq!(l.topics.camera_info, "/cam0/camera_info");
+        assert_eq!(l.topics.points, "/cam0/cloud");
+        assert_eq!(l.topics.depth, "/cam0/recon/depth");
+        assert_eq!(l.settings.window_size, 4);
+        assert!(launch(&["--ros-args", "-p", "window_size:=0"]).is_err());
+    }
+}

@@ -1,0 +1,291 @@
+//! The worker thread: owns the model and the [`Engine`], takes paired frames from a bounded
+//! latest-wins [`Queue`], runs the model and publishes. Live parameter changes reach it through
+//! [`Live`] and apply from the next window.
+
+use super::diagnostics::Stats;
+use super::io::Outputs;
+use super::{lock, now_ns, Shared};
+use crate::msgs::sensor::CameraInfo;
+use crate::msgs::Header;
+use crate::pipeline::engine::{Engine, Step};
+use crate::pipeline::image::RgbFrame;
+use crate::pipeline::WindowModel;
+use crate::ros::params::{self, Settings};
+use ros2_client::ParameterValue;
+use std::collections::{BTreeMap, VecDeque};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+/// One paired frame for the worker.
+pub(super) struct Work {
+    pub(super) header: Header,
+    pub(super) rgb: RgbFrame,
+    pub(super) info: Box<CameraInfo>,
+    /// Reader-side cost (decode, pairing), counted into the window overhead.
+    pub(super) decode: Duration,
+}
+
+/// A bounded queue that drops its oldest entry when full.
+pub(super) struct Queue {
+    items: Mutex<(VecDeque<Work>, bool)>,
+    ready: Condvar,
+    cap: usize,
+}
+
+impl Queue {
+    pub(super) fn new(cap: usize) -> Self {
+        Queue {
+            items: Mutex::new((VecDeque::new(), false)),
+            ready: Condvar::new(),
+            cap: cap.max(1),
+        }
+    }
+
+    /// Returns how many entries were dropped to make room.
+    pub(super) fn push(&self, w: Work) -> u64 {
+        let mut g = lock(&self.items);
+        let mut dropped = 0;
+        while g.0.len() >= self.cap {
+            g.0.pop_front();
+            dropped += 1;
+        }
+        g.0.push_back(w);
+        self.ready.notify_one();
+        dropped
+    }
+
+    /// The next entry; `None` once closed (queued work is abandoned).
+    pub(super) fn pop(&self) -> Option<Work> {
+        let mut g = lock(&self.items);
+        loop {
+            if g.1 {
+                return None;
+            }
+            if let Some(w) = g.0.pop_front() {
+                return Some(w);
+            }
+            g = self.ready.wait(g).unwrap_or_else(|p| p.into_inner());
+        }
+    }
+
+    pub(super) fn close(&self) {
+        lock(&self.items).1 = true;
+        self.ready.notify_all();
+    }
+}
+
+/// The live-changeable parameters, as last set.
+pub(super) struct Live {
+    pub(super) values: Mutex<BTreeMap<String, ParameterValue>>,
+    pub(super) generation: AtomicU64,
+}
+
+/// Starts [`worker`] on its own thread. A panic in the pipeline does not take the node down
+/// silently: it is logged, reported in `/diagnostics`, and the queue keeps being drained.
+pub(super) fn spawn(
+    model: Box<dyn WindowModel>,
+    s: Settings,
+    outputs: Outputs,
+    queue: Arc<Queue>,
+    stats: Shared<Stats>,
+    live: Arc<Live>,
+    ipc_node: Option<String>,
+) -> std::io::Result<std::thread::JoinHandle<()>> {
+    std::thread::Builder::new()
+        .name("dept3r-worker".into())
+        .spawn(move || {
+            let st = stats.clone();
+            let q = queue.clone();
+            let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                worker(model, s, outputs, queue, stats, live, ipc_node)
+            }));
+            if let Err(p) = r {
+                let msg = p
+                    .downcast_ref::<String>()
+                    .cloned()
+                    .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
+                    .unwrap_or_else(|| "panic".into());
+                tracing::error!("worker stopped: {msg}");
+                lock(&st).worker_error = Some(msg);
+                while q.pop().is_some() {}
+            }
+        })
+}
+
+fn worker(
+    mut model: Box<dyn WindowModel>,
+    mut s: Settings,
+    out: Outputs,
+    queue: Arc<Queue>,
+    stats: Shared<Stats>,
+    live: Arc<Live>,
+    ipc_node: Option<String>,
+) {
+    // iceoryx2 ports are not Send, so the publisher lives on this thread.
+    let mut ipc = ipc_node.and_then(|name| {
+        match crate::ipc::OutputPublisher::new(crate::ipc::DEFAULT_PREFIX, &name) {
+            Ok(p) => {
+                tracing::info!(
+                    "iceoryx2 outputs under {}/{}",
+                    crate::ipc::DEFAULT_PREFIX,
+                    name.trim_matches('/')
+                );
+                Some(p)
+            }
+            Err(e) => {
+                tracing::error!("ipc.enable: cannot create the iceoryx2 publisher: {e:#}");
+                lock(&stats).worker_error = Some(format!("iceoryx2: {e:#}"));
+                None
+            }
+        }
+    });
+    let mut seen_gen = live.generation.load(Ordering::SeqCst);
+    loop {
+        let cfg = s.engine();
+        let mut engine = match Engine::new(model.as_mut(), cfg.clone()) {
+            Ok(e) => e,
+            Err(e) => {
+                tracing::error!("cannot start the engine: {e:#}");
+                lock(&stats).worker_error = Some(format!("{e:#}"));
+                // Keep draining so the reader side stays responsive until shutdown.
+                while queue.pop().is_some() {}
+                return;
+            }
+        };
+        {
+            let mut st = lock(&stats);
+            st.window_size = cfg.window;
+            st.window_fill = 0;
+        }
+        let mut carried = Duration::ZERO;
+        let mut rebuild = false;
+        loop {
+            let Some(w) = queue.pop() else { return };
+            let g = live.generation.load(Ordering::SeqCst);
+            if g != seen_gen {
+                seen_gen = g;
+                let next = Settings::from_values(&lock(&live.values));
+                if next.engine() != cfg {
+                    tracing::info!("window settings changed: they apply from the next window");
+                    rebuild = true;
+                }
+                s = next;
+            }
+            let t0 = Instant::now();
+            let resets_before = engine.resets();
+            let step = engine.push(w.header, &w.rgb, &w.info);
+            let fill = engine.window_len();
+            let resets = engine.resets() - resets_before;
+            match step {
+                Ok(Step::Rejected(r)) => lock(&stats).bad(r.reason, &r.detail),
+                Ok(Step::Buffered) => {
+                    let pre = t0.elapsed();
+                    carried += w.decode + pre;
+                    lock(&stats).preprocess_ms.push(pre.as_secs_f64() * 1e3);
+                }
+                Ok(Step::Ran(o)) => {
+                    let forward = o.latency;
+                    let stamp = o.stamp;
+                    let mut ipc_errors = 0;
+                    if let Some(p) = ipc.as_mut() {
+                        if let Err(e) = p.publish(&o) {
+                            tracing::warn!("iceoryx2 publish failed: {e:#}");
+                            ipc_errors = 1;
+                        }
+                    }
+                    let errors = publish(&out, *o, s.publish) + ipc_errors;
+                    let total = carried + w.decode + t0.elapsed();
+                    carried = Duration::ZERO;
+                    let e2e = (now_ns() - stamp.to_nanos()) as f64 / 1e6;
+                    let mut st = lock(&stats);
+                    st.windows += 1;
+                    st.publish_errors += errors;
+                    st.inference_ms.push(forward.as_secs_f64() * 1e3);
+                    st.overhead_ms
+                        .push(total.saturating_sub(forward).as_secs_f64() * 1e3);
+                    st.end_to_end_ms.push(e2e);
+                    if rebuild {
+                        break;
+                    }
+                }
+                Err(e) => lock(&stats).model_error(&e),
+            }
+            let mut st = lock(&stats);
+            st.window_fill = fill;
+            st.resets += resets;
+            drop(st);
+            if rebuild && fill == 0 {
+                break;
+            }
+        }
+    }
+}
+
+/// Publishes one run's outputs; returns the number of failed publishes.
+fn publish(out: &Outputs, o: crate::pipeline::Outputs, on: params::Publish) -> u64 {
+    let mut errors = 0;
+    let mut count = |r: bool| {
+        if !r {
+            errors += 1;
+        }
+    };
+    if on.points {
+        count(out.points.publish(o.cloud).is_ok());
+    }
+    if on.motion {
+        if let Some(m) = o.motion {
+            count(out.motion.publish(m).is_ok());
+        }
+    }
+    if on.tracks {
+        count(out.tracks.publish(o.markers).is_ok());
+    }
+    if on.track_array {
+        count(out.track_array.publish(o.tracks).is_ok());
+    }
+    if on.depth {
+        count(out.depth.publish(o.depth).is_ok());
+    }
+    if on.window {
+        count(out.window.publish(o.state).is_ok());
+    }
+    if on.tf {
+        count(out.tf.publish(o.tf).is_ok());
+    }
+    if errors > 0 {
+        tracing::debug!("{errors} publishes failed");
+    }
+    errors
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::msgs::Time;
+
+    #[test]
+    fn queue_drops_the_oldest() {
+        let q = Queue::new(2);
+        let w = |sec| Work {
+            header: Header {
+                stamp: Time { sec, nanosec: 0 },
+                frame_id: String::new(),
+            },
+            rgb: RgbFrame {
+                width: 1,
+                height: 1,
+                data: vec![0; 3],
+            },
+            info: Box::default(),
+            decode: Duration::ZERO,
+        };
+        assert_eq!(q.push(w(1)), 0);
+        assert_eq!(q.push(w(2)), 0);
+        assert_eq!(q.push(w(3)), 1);
+        assert_eq!(q.pop().unwrap().header.stamp.sec, 2);
+        assert_eq!(q.pop().unwrap().header.stamp.sec, 3);
+        q.close();
+        assert!(q.pop().is_none());
+    }
+}
