@@ -1,4 +1,5 @@
-# Parameters of dept3r_node (ros2 param describe /dept3r <name> for each). Used by
+# Parameters of dept3r_node at their defaults (ros2 param describe /dept3r <name> for each;
+# docs/ros.md lists them). A unit test keeps every value equal to the declared default. Used by
 # dept3r.launch.xml / dept3r.launch.py; pass to a plain run with
 #   ros2 run dept3r dept3r_node --ros-args --params-file dept3r.yaml
 /**:
@@ -12,6 +13,7 @@
     window_size: 8         # frames per window; changes apply from the next window
     stride: 1              # run the model every `stride` frames
     track_mode: query      # query | over_window
+    track_step: 16         # track grid spacing in model-input pixels
     motion_source: oldest  # oldest | previous
     confidence_threshold: 1.5
     world_frame: dept3r_world
@@ -24,9 +26,9 @@
     publish_tf: true
     publish_points: true
     publish_motion: true
-    publish_tracks: true
-    publish_track_array: true
+    publish_tracks: true         # ~/tracks (dept3r_msgs/TrackArray)
+    publish_track_markers: true  # ~/track_markers (visualization_msgs/MarkerArray)
     publish_depth: true
-    publish_window: true
+    publish_window_state: true   # ~/window_state (dept3r_msgs/WindowState)
     ipc:
       enable: false        # also publish the dense outputs over iceoryx2 (dept3r/<node>/...)

@@ -338,7 +338,14 @@ fn cli_replays_a_bag_with_the_network() {
             out.as_os_str(),
         ])
         .args(["--weights".as_ref(), weights.as_os_str()])
-        .args(["--config", "tiny", "--input-width", "70", "--window", "2"])
+        .args([
+            "--config",
+            "tiny",
+            "--input-width",
+            "70",
+            "--window-size",
+            "2",
+        ])
         .output()
         .unwrap();
     let text = format!(

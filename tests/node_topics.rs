@@ -60,9 +60,9 @@ fn inner_outputs_match_inputs() {
     let points = peer.subscription::<PointCloud2>("/dept3r/points");
     let motion = peer.subscription::<PointCloud2>("/dept3r/motion");
     let depth = peer.subscription::<Image>("/dept3r/depth");
-    let tracks = peer.subscription::<MarkerArray>("/dept3r/tracks");
-    let track_array = peer.subscription::<TrackArray>("/dept3r/track_array");
-    let window = peer.subscription::<WindowState>("/dept3r/window");
+    let tracks = peer.subscription::<MarkerArray>("/dept3r/track_markers");
+    let track_array = peer.subscription::<TrackArray>("/dept3r/tracks");
+    let window = peer.subscription::<WindowState>("/dept3r/window_state");
     let tf = peer.subscription::<TFMessage>("/tf");
     let diag = peer.subscription::<DiagnosticArray>("/diagnostics");
     // The relative-name bug of ros2-client would put outputs on rt//...; nothing may arrive
@@ -120,9 +120,9 @@ fn inner_outputs_match_inputs() {
         ("points", p.len()),
         ("motion", m.len()),
         ("depth", d.len()),
-        ("tracks", t.len()),
-        ("track_array", ta.len()),
-        ("window", w.len()),
+        ("track_markers", t.len()),
+        ("tracks", ta.len()),
+        ("window_state", w.len()),
         ("tf", f.len()),
         ("diagnostics", g.len()),
     ] {
@@ -238,7 +238,7 @@ fn inner_parameter_services() {
     let mut peer = Peer::new(domain, "param_tester");
     let img_pub = peer.publisher::<Image>("/image");
     let info_pub = peer.publisher::<CameraInfo>("/camera_info");
-    let window = peer.subscription::<WindowState>("/dept3r/window");
+    let window = peer.subscription::<WindowState>("/dept3r/window_state");
     let qos = ros2_client::QosProfile::publisher_default()
         .history(ros2_client::qos::History::KeepLast { depth: 10 });
     let client = peer

@@ -12,6 +12,7 @@ use crate::msgs::{from_cdr, Header, RosMessage};
 use crate::pipeline::engine::{Engine, EngineConfig, Outputs, Step};
 use crate::pipeline::image::{decode_compressed, decode_image, DecodeError, RgbFrame};
 use crate::pipeline::sync::{CameraInfoSync, Paired, SyncConfig};
+use crate::pipeline::topics::{default_node_fqn, OutputTopic};
 use crate::pipeline::WindowModel;
 use anyhow::{bail, Context};
 use std::collections::{BTreeMap, BTreeSet};
@@ -38,7 +39,8 @@ pub struct ReplayOptions {
     pub record_length_limit: usize,
     /// Show a progress bar (only drawn when stderr is a terminal).
     pub progress: bool,
-    /// Namespace of the output topics (`/dept3r/points`, ...); `/tf` is global.
+    /// The node name the output topics are resolved under (`/dept3r/points`, ...), as
+    /// `dept3r_node` would publish them; `/tf` is global.
     pub namespace: String,
     pub engine: EngineConfig,
     pub sync: SyncConfig,
@@ -67,7 +69,7 @@ impl Default for ReplayOptions {
             max_frames: None,
             record_length_limit: DEFAULT_RECORD_LENGTH_LIMIT,
             progress: true,
-            namespace: "/dept3r".into(),
+            namespace: default_node_fqn(),
             engine: EngineConfig::default(),
             sync: SyncConfig::default(),
             ipc: None,
@@ -201,23 +203,22 @@ struct Topics {
 
 impl Topics {
     fn add(w: &mut BagWriter, ns: &str) -> anyhow::Result<Self> {
-        let ns = ns.trim_end_matches('/');
-        let t = |s: &str| format!("{ns}/{s}");
+        let t = |o: OutputTopic| o.resolve(ns);
         let q = Qos::default();
         Ok(Topics {
-            points: w.add_topic::<PointCloud2>(&t("points"), &q)?,
-            motion: w.add_topic::<PointCloud2>(&t("motion"), &q)?,
-            markers: w.add_topic::<MarkerArray>(&t("tracks/markers"), &q)?,
-            tracks: w.add_topic::<TrackArray>(&t("tracks"), &q)?,
-            depth: w.add_topic::<Image>(&t("depth"), &q)?,
+            points: w.add_topic::<PointCloud2>(&t(OutputTopic::Points), &q)?,
+            motion: w.add_topic::<PointCloud2>(&t(OutputTopic::Motion), &q)?,
+            markers: w.add_topic::<MarkerArray>(&t(OutputTopic::TrackMarkers), &q)?,
+            tracks: w.add_topic::<TrackArray>(&t(OutputTopic::Tracks), &q)?,
+            depth: w.add_topic::<Image>(&t(OutputTopic::Depth), &q)?,
             tf: w.add_topic::<TFMessage>(
-                "/tf",
+                &t(OutputTopic::Tf),
                 &Qos {
                     depth: 100,
                     ..Qos::default()
                 },
             )?,
-            state: w.add_topic::<WindowState>(&t("window_state"), &q)?,
+            state: w.add_topic::<WindowState>(&t(OutputTopic::WindowState), &q)?,
         })
     }
 

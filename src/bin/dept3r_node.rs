@@ -15,9 +15,8 @@ usage: dept3r_node [--ros-args [-r from:=to] [-p name:=value] [--params-file FIL
                    [--log-level LEVEL] [--]]
 
 Subscribes image (sensor_msgs/Image), camera_info (sensor_msgs/CameraInfo) and optionally
-<image>/compressed; publishes ~/points, ~/motion, ~/tracks, ~/track_array, ~/depth, ~/window,
-/tf and /diagnostics. Environment: ROS_DOMAIN_ID, ROS_AUTOMATIC_DISCOVERY_RANGE,
-ROS_LOCALHOST_ONLY. Parameters (ros2 param list /dept3r for all):
+<image>/compressed. Environment: ROS_DOMAIN_ID, ROS_AUTOMATIC_DISCOVERY_RANGE,
+ROS_LOCALHOST_ONLY.
 ";
 
 fn main() {
@@ -37,6 +36,11 @@ fn real_main() -> anyhow::Result<()> {
     let (user, ros) = args::split(&argv)?;
     if user.iter().any(|a| a == "-h" || a == "--help") {
         print!("{HELP}");
+        println!("\nPublishes:");
+        for t in dept3r::pipeline::topics::OutputTopic::ALL {
+            println!("  {:<24} {}", t.name(), t.type_name());
+        }
+        println!("\nParameters (ros2 param list /dept3r for all):");
         for d in dept3r::ros::params::declarations() {
             println!("  {:<24} {:?}  {}", d.name, d.default, d.description);
         }

@@ -38,7 +38,8 @@ pub enum TrackMode {
     #[default]
     Query,
     /// One forward pass per window time (about N times the cost): tracks have a position at every
-    /// time from the anchor to the query.
+    /// time from the anchor to the query. Spelled as the node parameter value, `over_window`.
+    #[value(name = "over_window")]
     OverWindow,
 }
 
@@ -79,6 +80,9 @@ impl Default for EngineConfig {
         }
     }
 }
+
+/// Where the model runs unless told otherwise (the node's `device`, `dept3r replay --device`).
+pub const DEFAULT_DEVICE: &str = "cpu";
 
 /// Everything one run publishes; all stamped with the query image's stamp.
 #[derive(Debug, Clone)]

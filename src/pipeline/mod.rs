@@ -17,6 +17,7 @@ pub mod output;
 pub mod preprocess;
 pub mod sync;
 pub mod test_model;
+pub mod topics;
 pub mod window;
 
 pub use engine::{Engine, EngineConfig, MotionSource, Outputs, TrackMode};

@@ -7,6 +7,7 @@
 //! token and `**` any number (`/**` matches every node). Nested maps flatten to dotted names.
 
 use super::args::RosArgs;
+use crate::pipeline::{EngineConfig, MotionSource, SyncConfig, TrackMode};
 use anyhow::{anyhow, bail, Context};
 use ros2_client::ParameterValue;
 use serde_yaml::Value;
@@ -94,8 +95,31 @@ fn device(v: &ParameterValue) -> Result<(), String> {
 
 use ParameterValue as P;
 
-/// Every parameter the node declares.
+/// The spelling of an enum value, shared by the parameter and the `dept3r replay` flag.
+pub fn value_name<E: clap::ValueEnum>(v: &E) -> String {
+    v.to_possible_value()
+        .map(|p| p.get_name().to_string())
+        .unwrap_or_default()
+}
+
+fn value_names<E: clap::ValueEnum>() -> Vec<String> {
+    E::value_variants().iter().map(value_name).collect()
+}
+
+fn one_of_enum<E: clap::ValueEnum>(v: &ParameterValue) -> Result<(), String> {
+    let names = value_names::<E>();
+    let names: Vec<&str> = names.iter().map(String::as_str).collect();
+    one_of(v, &names)
+}
+
+fn parse_enum<E: clap::ValueEnum>(s: &str) -> Option<E> {
+    E::from_str(s, false).ok()
+}
+
+/// Every parameter the node declares. The defaults are [`Settings::default`], so the engine
+/// and pairing ones are [`EngineConfig::default`] and [`SyncConfig::default`].
 pub fn declarations() -> Vec<Decl> {
+    let d = Settings::default();
     let b = |name, default: bool, description| Decl {
         name,
         default: P::Boolean(default),
@@ -103,6 +127,7 @@ pub fn declarations() -> Vec<Decl> {
         description,
         check: any,
     };
+    let int = |v: usize| P::Integer(v as i64);
     vec![
         Decl {
             name: "model.weights",
@@ -148,98 +173,113 @@ pub fn declarations() -> Vec<Decl> {
         },
         Decl {
             name: "device",
-            default: P::String("cpu".into()),
+            default: P::String(d.device.clone()),
             change: Change::Startup,
             description: "cpu, cuda or cuda:N",
             check: device,
         },
         Decl {
             name: "window_size",
-            default: P::Integer(8),
+            default: int(d.window_size),
             change: Change::Live,
             description: "frames per window (>= 2); a change applies from the next window",
             check: |v| int_in(v, 2, 64),
         },
         Decl {
             name: "stride",
-            default: P::Integer(1),
+            default: int(d.stride),
             change: Change::Live,
             description: "run the model every `stride` frames",
             check: |v| int_in(v, 1, 64),
         },
         Decl {
             name: "track_mode",
-            default: P::String("query".into()),
+            default: P::String(value_name(&d.track_mode)),
             change: Change::Live,
             description: "query (one pass per window) or over_window (one pass per frame time)",
-            check: |v| one_of(v, &["query", "over_window"]),
+            check: one_of_enum::<TrackMode>,
+        },
+        Decl {
+            name: "track_step",
+            default: int(d.track_step),
+            change: Change::Live,
+            description: "spacing of the track grid in model-input pixels",
+            check: |v| int_in(v, 1, 512),
         },
         Decl {
             name: "motion_source",
-            default: P::String("oldest".into()),
+            default: P::String(value_name(&d.motion_source)),
             change: Change::Live,
             description: "frame whose motion ~/motion shows: oldest or previous",
-            check: |v| one_of(v, &["oldest", "previous"]),
+            check: one_of_enum::<MotionSource>,
         },
         Decl {
             name: "confidence_threshold",
-            default: P::Double(1.5),
+            default: P::Double(d.confidence_threshold.into()),
             change: Change::Live,
             description: "pixels under this confidence are NaN and start no track",
             check: non_negative,
         },
         Decl {
             name: "world_frame",
-            default: P::String("dept3r_world".into()),
+            default: P::String(d.world_frame.clone()),
             change: Change::Live,
             description: "TF parent frame of the camera (the window's reference camera)",
             check: frame_id,
         },
         Decl {
             name: "sync_slop",
-            default: P::Double(0.02),
+            default: P::Double(d.sync_slop_ns as f64 / 1e9),
             change: Change::Startup,
             description: "largest image/camera_info stamp difference for a nearest match, s",
             check: non_negative,
         },
         Decl {
             name: "queue_size",
-            default: P::Integer(2),
+            default: int(d.queue_size),
             change: Change::Startup,
             description: "paired frames waiting for the worker; when full the oldest is dropped",
             check: |v| int_in(v, 1, 1000),
         },
         Decl {
             name: "subscribe_compressed",
-            default: P::Boolean(false),
+            default: P::Boolean(d.subscribe_compressed),
             change: Change::Startup,
             description: "also subscribe <image>/compressed (sensor_msgs/CompressedImage)",
             check: any,
         },
         Decl {
             name: "output_qos.reliability",
-            default: P::String("best_effort".into()),
+            default: P::String(if d.output_reliable { "reliable" } else { "best_effort" }.into()),
             change: Change::Startup,
-            description: "QoS of the large outputs (points, motion, depth, track_array)",
+            description: "QoS of the large outputs (points, motion, depth, tracks)",
             check: |v| one_of(v, &["best_effort", "reliable"]),
         },
         Decl {
             name: "output_qos.depth",
-            default: P::Integer(2),
+            default: int(d.output_depth),
             change: Change::Startup,
             description: "history depth of the large outputs",
             check: |v| int_in(v, 1, 1000),
         },
-        b("publish_tf", true, "publish world_frame -> camera on /tf"),
-        b("publish_points", true, "publish ~/points"),
-        b("publish_motion", true, "publish ~/motion"),
-        b("publish_tracks", true, "publish ~/tracks (MarkerArray)"),
-        b("publish_track_array", true, "publish ~/track_array"),
-        b("publish_depth", true, "publish ~/depth"),
-        b("publish_window", true, "publish ~/window (WindowState)"),
+        b("publish_tf", d.publish.tf, "publish world_frame -> camera on /tf"),
+        b("publish_points", d.publish.points, "publish ~/points"),
+        b("publish_motion", d.publish.motion, "publish ~/motion"),
+        b("publish_tracks", d.publish.tracks, "publish ~/tracks (TrackArray)"),
+        b(
+            "publish_track_markers",
+            d.publish.track_markers,
+            "publish ~/track_markers (MarkerArray)",
+        ),
+        b("publish_depth", d.publish.depth, "publish ~/depth"),
+        b(
+            "publish_window_state",
+            d.publish.window_state,
+            "publish ~/window_state (WindowState)",
+        ),
         Decl {
             name: "ipc.enable",
-            default: P::Boolean(false),
+            default: P::Boolean(d.ipc_enable),
             change: Change::Startup,
             description: "also publish points, motion, depth and tracks over iceoryx2 shared memory (services dept3r/<node>/...)",
             check: any,
@@ -439,6 +479,7 @@ pub struct Settings {
     pub window_size: usize,
     pub stride: usize,
     pub track_mode: crate::pipeline::TrackMode,
+    pub track_step: usize,
     pub motion_source: crate::pipeline::MotionSource,
     pub confidence_threshold: f32,
     pub world_frame: String,
@@ -458,9 +499,52 @@ pub struct Publish {
     pub points: bool,
     pub motion: bool,
     pub tracks: bool,
-    pub track_array: bool,
+    pub track_markers: bool,
     pub depth: bool,
-    pub window: bool,
+    pub window_state: bool,
+}
+
+impl Default for Publish {
+    fn default() -> Self {
+        Publish {
+            tf: true,
+            points: true,
+            motion: true,
+            tracks: true,
+            track_markers: true,
+            depth: true,
+            window_state: true,
+        }
+    }
+}
+
+impl Default for Settings {
+    /// The one source of the node's defaults: the engine and pairing settings are the
+    /// pipeline's own defaults (which `dept3r replay` uses too); the rest is the node's.
+    fn default() -> Self {
+        let e = EngineConfig::default();
+        Settings {
+            model_weights: None,
+            model_config: None,
+            model_input_width: None,
+            model_precision: None,
+            device: crate::pipeline::engine::DEFAULT_DEVICE.into(),
+            window_size: e.window,
+            stride: e.stride,
+            track_mode: e.track_mode,
+            track_step: e.track_step,
+            motion_source: e.motion_source,
+            confidence_threshold: e.conf_threshold,
+            world_frame: e.world_frame,
+            sync_slop_ns: SyncConfig::default().slop_ns,
+            queue_size: 2,
+            subscribe_compressed: false,
+            output_reliable: false,
+            output_depth: 2,
+            publish: Publish::default(),
+            ipc_enable: false,
+        }
+    }
 }
 
 impl Settings {
@@ -503,19 +587,13 @@ impl Settings {
             device: s("device"),
             window_size: i("window_size"),
             stride: i("stride"),
-            track_mode: if s("track_mode") == "over_window" {
-                crate::pipeline::TrackMode::OverWindow
-            } else {
-                crate::pipeline::TrackMode::Query
-            },
-            motion_source: if s("motion_source") == "previous" {
-                crate::pipeline::MotionSource::Previous
-            } else {
-                crate::pipeline::MotionSource::Oldest
-            },
+            // Checked by the declarations, so the fallbacks are not reached.
+            track_mode: parse_enum(&s("track_mode")).unwrap_or_default(),
+            track_step: i("track_step").max(1),
+            motion_source: parse_enum(&s("motion_source")).unwrap_or_default(),
             confidence_threshold: f("confidence_threshold") as f32,
             world_frame: s("world_frame"),
-            sync_slop_ns: (f("sync_slop") * 1e9) as i64,
+            sync_slop_ns: (f("sync_slop") * 1e9).round() as i64,
             queue_size: i("queue_size").max(1),
             subscribe_compressed: b("subscribe_compressed"),
             output_reliable: s("output_qos.reliability") == "reliable",
@@ -525,9 +603,9 @@ impl Settings {
                 points: b("publish_points"),
                 motion: b("publish_motion"),
                 tracks: b("publish_tracks"),
-                track_array: b("publish_track_array"),
+                track_markers: b("publish_track_markers"),
                 depth: b("publish_depth"),
-                window: b("publish_window"),
+                window_state: b("publish_window_state"),
             },
             ipc_enable: b("ipc.enable"),
         }
@@ -541,6 +619,7 @@ impl Settings {
             conf_threshold: self.confidence_threshold,
             motion_source: self.motion_source,
             track_mode: self.track_mode,
+            track_step: self.track_step,
             world_frame: self.world_frame.clone(),
             ..Default::default()
         }
@@ -550,6 +629,80 @@ impl Settings {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn defaults_are_the_pipeline_defaults() {
+        let s = Settings::from_values(&BTreeMap::new());
+        assert_eq!(s, Settings::default());
+        assert_eq!(s.engine(), EngineConfig::default());
+        assert_eq!(s.sync_slop_ns, SyncConfig::default().slop_ns);
+        let decl = |n: &str| {
+            declarations()
+                .into_iter()
+                .find(|d| d.name == n)
+                .unwrap()
+                .default
+        };
+        assert_eq!(decl("sync_slop"), P::Double(0.02));
+        assert_eq!(decl("track_mode"), P::String("query".into()));
+        assert_eq!(
+            value_name(&TrackMode::OverWindow),
+            "over_window",
+            "the node's spelling"
+        );
+    }
+
+    #[test]
+    fn launch_yaml_holds_every_parameter_at_its_default() {
+        let text = include_str!("../../launch/dept3r.yaml");
+        let pairs = params_from_str(text, "/dept3r").unwrap();
+        let mut seen = std::collections::BTreeSet::new();
+        for (name, v) in &pairs {
+            let d = declarations().into_iter().find(|d| d.name == name);
+            let d = d.unwrap_or_else(|| panic!("launch/dept3r.yaml: {name} is not declared"));
+            let v = validate(name, &from_yaml(v).unwrap()).unwrap();
+            assert_eq!(v, d.default, "launch/dept3r.yaml: {name}");
+            assert!(
+                seen.insert(name.clone()),
+                "launch/dept3r.yaml: {name} twice"
+            );
+        }
+        for d in declarations() {
+            assert!(seen.contains(d.name), "launch/dept3r.yaml lacks {}", d.name);
+        }
+    }
+
+    #[test]
+    fn docs_list_every_parameter_and_output_topic() {
+        let doc = include_str!("../../docs/ros.md");
+        for d in declarations() {
+            assert!(
+                doc.contains(&format!("| `{}` |", d.name)),
+                "docs/ros.md lacks {}",
+                d.name
+            );
+        }
+        for t in crate::pipeline::topics::OutputTopic::ALL {
+            let row = format!("| `{}` | `{}` |", t.name(), t.type_name());
+            assert!(doc.contains(&row), "docs/ros.md lacks {row}");
+        }
+    }
+
+    #[test]
+    fn enum_values_are_checked_and_parsed() {
+        assert!(validate("track_mode", &P::String("over_window".into())).is_ok());
+        assert!(validate("track_mode", &P::String("over-window".into())).is_err());
+        let values = BTreeMap::from([
+            ("track_mode".to_string(), P::String("over_window".into())),
+            ("motion_source".to_string(), P::String("previous".into())),
+            ("track_step".to_string(), P::Integer(7)),
+        ]);
+        let e = Settings::from_values(&values).engine();
+        assert_eq!(
+            (e.track_mode, e.motion_source, e.track_step),
+            (TrackMode::OverWindow, MotionSource::Previous, 7)
+        );
+    }
 
     #[test]
     fn yaml_typing() {

@@ -31,7 +31,7 @@ def main():
     ns = exp["namespace"]
     types = {
         ns + "/points": "sensor_msgs/msg/PointCloud2",
-        ns + "/tracks/markers": "visualization_msgs/msg/MarkerArray",
+        ns + "/track_markers": "visualization_msgs/msg/MarkerArray",
         ns + "/tracks": "dept3r_msgs/msg/TrackArray",
         ns + "/depth": "sensor_msgs/msg/Image",
         "/tf": "tf2_msgs/msg/TFMessage",
@@ -101,7 +101,7 @@ def main():
         check(len(s.camera_poses) == exp["window"] and len(s.intrinsics) == 9 * exp["window"], "window poses")
         check((s.input_width, s.input_height) == (w, h), "window input size")
         check(s.reset == (i == 0), "window reset flag")
-    for i, m in enumerate(by_topic.get(ns + "/tracks/markers", [])):
+    for i, m in enumerate(by_topic.get(ns + "/track_markers", [])):
         ms = m.ros_msg.markers
         check(len(ms) > 0, "no markers")
         if i == 0:

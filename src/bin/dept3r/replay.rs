@@ -1,10 +1,16 @@
 //! `dept3r replay IN.mcap --out OUT.mcap`: run the pipeline over a ROS 2 bag and write its
 //! outputs to a new bag. Argument parsing only; the work is `dept3r::bag::replay`.
+//!
+//! A flag that sets what a `dept3r_node` parameter sets is that parameter's name in kebab case
+//! (dots and underscores become `-`: `model.input_width` is `--model-input-width`), in the
+//! same unit, with the same default (both come from the pipeline's `Default` impls).
 
 use anyhow::Context;
 use dept3r::bag::replay::IpcTarget;
 use dept3r::bag::{replay, ReplayOptions, DEFAULT_RECORD_LENGTH_LIMIT};
+use dept3r::pipeline::engine::DEFAULT_DEVICE;
 use dept3r::pipeline::model::NetworkModel;
+use dept3r::pipeline::topics::default_node_fqn;
 use dept3r::pipeline::{EngineConfig, MotionSource, SyncConfig, TrackMode, WindowModel};
 use std::path::{Path, PathBuf};
 
@@ -22,30 +28,32 @@ pub struct Args {
     #[arg(long)]
     pub info_topic: Option<String>,
     /// Window size N (frames per forward pass).
-    #[arg(long, default_value_t = 8)]
-    pub window: usize,
+    #[arg(long, default_value_t = EngineConfig::default().window)]
+    pub window_size: usize,
     /// Run the model every K frames.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = EngineConfig::default().stride)]
     pub stride: usize,
-    /// Model weights (safetensors).
-    #[arg(long)]
-    pub weights: Option<PathBuf>,
+    /// Model weights (safetensors). `--weights`, as in `dept3r infer`, is accepted too.
+    #[arg(long, alias = "weights")]
+    pub model_weights: Option<PathBuf>,
     /// Model config: a preset (vggt-1b, dept3r-1b, tiny) or a JSON file; optional for
-    /// checkpoints that carry their config.
-    #[arg(long)]
-    pub config: Option<String>,
+    /// checkpoints that carry their config. `--config` is accepted too.
+    #[arg(long, alias = "config")]
+    pub model_config: Option<String>,
     /// Model input width in pixels (a multiple of 14); default: the config's img_size.
-    #[arg(long)]
-    pub input_width: Option<usize>,
+    /// `--input-width` is accepted too.
+    #[arg(long, alias = "input-width")]
+    pub model_input_width: Option<usize>,
     /// Where the network runs: cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
-    #[arg(long, default_value = "cpu")]
+    #[arg(long, default_value = DEFAULT_DEVICE)]
     pub device: String,
     /// Precision of the transformer blocks' matrix products: f32, bf16 or f16. Default: bf16 on
     /// CUDA (upstream's autocast), f32 on the CPU. On a CPU with AMX (Sapphire Rapids and
     /// later) bf16 runs them on AMX tiles, ~1.8x faster for VGGT-1B, with outputs that move by
-    /// a few 1e-3 relative; f16, and bf16 without AMX, are slower there.
-    #[arg(long)]
-    pub precision: Option<dept3r::model::MatmulPrecision>,
+    /// a few 1e-3 relative; f16, and bf16 without AMX, are slower there. `--precision` is
+    /// accepted too.
+    #[arg(long, alias = "precision")]
+    pub model_precision: Option<dept3r::model::MatmulPrecision>,
     /// Start this many seconds after the bag's first message.
     #[arg(long)]
     pub start: Option<f64>,
@@ -56,25 +64,27 @@ pub struct Args {
     #[arg(long)]
     pub max_frames: Option<usize>,
     /// Confidence under which points are NaN and no track starts.
-    #[arg(long, default_value_t = 1.5)]
-    pub conf_threshold: f32,
+    #[arg(long, default_value_t = EngineConfig::default().conf_threshold)]
+    pub confidence_threshold: f32,
     /// Source frame of the motion field.
-    #[arg(long, value_enum, default_value_t = MotionSource::Oldest)]
+    #[arg(long, value_enum, default_value_t = EngineConfig::default().motion_source)]
     pub motion_source: MotionSource,
-    /// `over-window` runs the model once per window time for full tracks (about N times slower).
-    #[arg(long, value_enum, default_value_t = TrackMode::Query)]
-    pub tracks: TrackMode,
+    /// `over_window` runs the model once per window time for full tracks (about N times slower).
+    #[arg(long, value_enum, default_value_t = EngineConfig::default().track_mode)]
+    pub track_mode: TrackMode,
     /// Grid spacing of the tracks in model-input pixels.
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, default_value_t = EngineConfig::default().track_step)]
     pub track_step: usize,
-    /// Largest stamp difference (ms) for pairing an image with a CameraInfo of another stamp.
-    #[arg(long, default_value_t = 20.0)]
-    pub slop_ms: f64,
+    /// Largest stamp difference, in seconds, for pairing an image with a CameraInfo of another
+    /// stamp.
+    #[arg(long, default_value_t = SyncConfig::default().slop_ns as f64 / 1e9)]
+    pub sync_slop: f64,
     /// World frame name announced on /tf.
-    #[arg(long, default_value = "dept3r_world")]
+    #[arg(long, default_value_t = EngineConfig::default().world_frame)]
     pub world_frame: String,
-    /// Namespace of the output topics.
-    #[arg(long, default_value = "/dept3r")]
+    /// Node name the output topics are resolved under, as `dept3r_node` would publish them
+    /// (`<namespace>/points`, ...).
+    #[arg(long, default_value_t = default_node_fqn())]
     pub namespace: String,
     /// Largest input MCAP record in MiB (protects against corrupt length fields).
     #[arg(long, default_value_t = DEFAULT_RECORD_LENGTH_LIMIT >> 20)]
@@ -110,11 +120,11 @@ fn load_model(
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let mut model = load_model(
-        args.weights.as_deref(),
-        args.config.as_deref(),
-        args.input_width,
+        args.model_weights.as_deref(),
+        args.model_config.as_deref(),
+        args.model_input_width,
         &args.device,
-        args.precision,
+        args.model_precision,
     )?;
     let opts = ReplayOptions {
         image_topic: args.image_topic,
@@ -126,17 +136,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         progress: true,
         namespace: args.namespace,
         engine: EngineConfig {
-            window: args.window,
+            window: args.window_size,
             stride: args.stride,
-            conf_threshold: args.conf_threshold,
+            conf_threshold: args.confidence_threshold,
             motion_source: args.motion_source,
-            track_mode: args.tracks,
+            track_mode: args.track_mode,
             world_frame: args.world_frame,
             track_step: args.track_step,
             ..EngineConfig::default()
         },
         sync: SyncConfig {
-            slop_ns: (args.slop_ms.max(0.0) * 1e6) as i64,
+            slop_ns: (args.sync_slop.max(0.0) * 1e9).round() as i64,
             ..SyncConfig::default()
         },
         ipc: args.ipc.map(|node| IpcTarget {
@@ -149,4 +159,93 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .with_context(|| format!("replay of {} failed", args.input.display()))?;
     eprint!("{summary}");
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Args;
+    use clap::{CommandFactory, Parser};
+    use dept3r::ros::params::declarations;
+    use ros2_client::ParameterValue as P;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: Args,
+    }
+
+    /// The node parameters that `dept3r replay` takes as flags too.
+    const SHARED: [&str; 13] = [
+        "model.weights",
+        "model.config",
+        "model.input_width",
+        "model.precision",
+        "device",
+        "window_size",
+        "stride",
+        "track_mode",
+        "track_step",
+        "motion_source",
+        "confidence_threshold",
+        "world_frame",
+        "sync_slop",
+    ];
+
+    #[test]
+    fn shared_flags_are_the_parameters_in_kebab_case_with_their_defaults() {
+        let cmd = Cli::command();
+        for d in declarations()
+            .into_iter()
+            .filter(|d| SHARED.contains(&d.name))
+        {
+            let flag = d.name.replace(['.', '_'], "-");
+            let arg = cmd
+                .get_arguments()
+                .find(|a| a.get_long() == Some(flag.as_str()))
+                .unwrap_or_else(|| panic!("no --{flag} for parameter {}", d.name));
+            let default: Vec<String> = arg
+                .get_default_values()
+                .iter()
+                .map(|v| v.to_string_lossy().into_owned())
+                .collect();
+            match &d.default {
+                // Empty and 0 mean "unset" for the node; the flag is then simply absent.
+                P::String(s) if s.is_empty() => assert!(default.is_empty(), "--{flag}"),
+                P::Integer(0) if d.name == "model.input_width" => {
+                    assert!(default.is_empty(), "--{flag}")
+                }
+                P::String(s) => assert_eq!(default, [s.clone()], "--{flag}"),
+                P::Integer(i) => assert_eq!(default, [i.to_string()], "--{flag}"),
+                P::Double(x) => {
+                    assert_eq!(default.len(), 1, "--{flag}");
+                    assert_eq!(default[0].parse::<f64>().unwrap(), *x, "--{flag}");
+                }
+                other => panic!("{}: unexpected default {other:?}", d.name),
+            }
+        }
+    }
+
+    #[test]
+    fn values_parse_in_the_node_spelling_and_units() {
+        let cli = Cli::try_parse_from([
+            "replay",
+            "in.mcap",
+            "--out",
+            "out.mcap",
+            "--track-mode",
+            "over_window",
+            "--sync-slop",
+            "0.005",
+        ])
+        .unwrap();
+        assert_eq!(cli.args.track_mode, dept3r::pipeline::TrackMode::OverWindow);
+        assert_eq!(cli.args.sync_slop, 0.005);
+        assert_eq!(
+            cli.args.window_size,
+            dept3r::pipeline::EngineConfig::default().window
+        );
+        assert!(
+            Cli::try_parse_from(["replay", "in.mcap", "--out", "o", "--slop-ms", "5"]).is_err()
+        );
+    }
 }

@@ -85,10 +85,10 @@ fn subscription<M: RosMessage + 'static>(
 pub(super) struct Outputs {
     pub(super) points: Publisher<PointCloud2>,
     pub(super) motion: Publisher<PointCloud2>,
-    pub(super) tracks: Publisher<MarkerArray>,
-    pub(super) track_array: Publisher<TrackArray>,
+    pub(super) tracks: Publisher<TrackArray>,
+    pub(super) track_markers: Publisher<MarkerArray>,
     pub(super) depth: Publisher<Image>,
-    pub(super) window: Publisher<WindowState>,
+    pub(super) window_state: Publisher<WindowState>,
     pub(super) tf: Publisher<TFMessage>,
 }
 
@@ -97,10 +97,10 @@ impl Outputs {
         Ok(Outputs {
             points: publisher(node, &t.points, large_qos(s))?,
             motion: publisher(node, &t.motion, large_qos(s))?,
-            tracks: publisher(node, &t.tracks, reliable_qos(10))?,
-            track_array: publisher(node, &t.track_array, large_qos(s))?,
+            tracks: publisher(node, &t.tracks, large_qos(s))?,
+            track_markers: publisher(node, &t.track_markers, reliable_qos(10))?,
             depth: publisher(node, &t.depth, large_qos(s))?,
-            window: publisher(node, &t.window, reliable_qos(10))?,
+            window_state: publisher(node, &t.window_state, reliable_qos(10))?,
             tf: publisher(node, &t.tf, reliable_qos(100))?,
         })
     }

@@ -4,11 +4,12 @@
 use super::super::args::RosArgs;
 use super::super::names::NodeId;
 use super::super::params::{self, Settings};
+use crate::pipeline::topics::{OutputTopic, DEFAULT_NODE_NAME};
 use ros2_client::ParameterValue;
 use std::collections::BTreeMap;
 
 /// Default node name and namespace.
-pub const DEFAULT_NAME: &str = "dept3r";
+pub const DEFAULT_NAME: &str = DEFAULT_NODE_NAME;
 pub const DEFAULT_NAMESPACE: &str = "/";
 
 /// Resolved topic names (all absolute).
@@ -20,9 +21,9 @@ pub struct Topics {
     pub points: String,
     pub motion: String,
     pub tracks: String,
-    pub track_array: String,
+    pub track_markers: String,
     pub depth: String,
-    pub window: String,
+    pub window_state: String,
     pub tf: String,
     pub diagnostics: String,
 }
@@ -60,14 +61,14 @@ impl Launch {
         };
         let topics = Topics {
             camera_info: r("camera_info")?,
-            points: r("~/points")?,
-            motion: r("~/motion")?,
-            tracks: r("~/tracks")?,
-            track_array: r("~/track_array")?,
-            depth: r("~/depth")?,
-            window: r("~/window")?,
-            tf: r("/tf")?,
-            diagnostics: r("/diagnostics")?,
+            points: r(OutputTopic::Points.name())?,
+            motion: r(OutputTopic::Motion.name())?,
+            tracks: r(OutputTopic::Tracks.name())?,
+            track_markers: r(OutputTopic::TrackMarkers.name())?,
+            depth: r(OutputTopic::Depth.name())?,
+            window_state: r(OutputTopic::WindowState.name())?,
+            tf: r(OutputTopic::Tf.name())?,
+            diagnostics: r(OutputTopic::Diagnostics.name())?,
             image,
             image_compressed,
         };
@@ -100,7 +101,24 @@ mod tests {
         assert_eq!(l.topics.camera_info, "/camera_info");
         assert_eq!(l.topics.points, "/dept3r/points");
         assert_eq!(l.topics.tracks, "/dept3r/tracks");
-        assert_eq!(l.topics.window, "/dept3r/window");
+        assert_eq!(l.topics.track_markers, "/dept3r/track_markers");
+        assert_eq!(l.topics.window_state, "/dept3r/window_state");
+        for t in OutputTopic::ALL {
+            assert!(
+                [
+                    &l.topics.points,
+                    &l.topics.motion,
+                    &l.topics.tracks,
+                    &l.topics.track_markers,
+                    &l.topics.depth,
+                    &l.topics.window_state,
+                    &l.topics.tf,
+                    &l.topics.diagnostics
+                ]
+                .contains(&&t.resolve(&crate::pipeline::topics::default_node_fqn())),
+                "{t:?}"
+            );
+        }
         assert_eq!(l.topics.tf, "/tf");
         assert_eq!(l.topics.diagnostics, "/diagnostics");
     }

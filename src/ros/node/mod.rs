@@ -165,9 +165,9 @@ pub fn run(
         t.points,
         t.motion,
         t.tracks,
-        t.track_array,
+        t.track_markers,
         t.depth,
-        t.window,
+        t.window_state,
         t.tf
     );
 

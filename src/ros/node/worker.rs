@@ -239,16 +239,16 @@ fn publish(out: &Outputs, o: crate::pipeline::Outputs, on: params::Publish) -> u
         }
     }
     if on.tracks {
-        count(out.tracks.publish(o.markers).is_ok());
+        count(out.tracks.publish(o.tracks).is_ok());
     }
-    if on.track_array {
-        count(out.track_array.publish(o.tracks).is_ok());
+    if on.track_markers {
+        count(out.track_markers.publish(o.markers).is_ok());
     }
     if on.depth {
         count(out.depth.publish(o.depth).is_ok());
     }
-    if on.window {
-        count(out.window.publish(o.state).is_ok());
+    if on.window_state {
+        count(out.window_state.publish(o.state).is_ok());
     }
     if on.tf {
         count(out.tf.publish(o.tf).is_ok());
