@@ -2,7 +2,7 @@
 dept3r_node under the ROS 2 type names.
 
 Publishes sensor_msgs Image + CameraInfo on rt/image and rt/camera_info, subscribes to the
-node's rt/dept3r/points, rt/dept3r/depth, rt/dept3r/tracks, rt/tf and rt/diagnostics, and
+node's rt/dept3r/points, rt/dept3r/depth, rt/dept3r/track_markers, rt/tf and rt/diagnostics, and
 checks contents. Cyclone matches readers and writers by type name, so a wrong name fails here.
 Cyclone is restricted to lo without multicast, peer 127.0.0.1, with a 4 MB receive buffer.
 Run by tests/node_cyclone.rs inside a private network namespace; prints one JSON line.
@@ -247,7 +247,7 @@ info_w = DataWriter(dp, Topic(dp, "rt/camera_info", CameraInfo), qos=reliable)
 readers = {
     "points": DataReader(dp, Topic(dp, "rt/dept3r/points", PointCloud2), qos=best_effort),
     "depth": DataReader(dp, Topic(dp, "rt/dept3r/depth", Image), qos=best_effort),
-    "tracks": DataReader(dp, Topic(dp, "rt/dept3r/tracks", MarkerArray), qos=reliable),
+    "tracks": DataReader(dp, Topic(dp, "rt/dept3r/track_markers", MarkerArray), qos=reliable),
     "tf": DataReader(dp, Topic(dp, "rt/tf", TFMessage), qos=reliable),
     "diagnostics": DataReader(dp, Topic(dp, "rt/diagnostics", DiagnosticArray), qos=reliable),
 }
