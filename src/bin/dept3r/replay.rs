@@ -214,7 +214,7 @@ mod tests {
                 P::Integer(0) if d.name == "model.input_width" => {
                     assert!(default.is_empty(), "--{flag}")
                 }
-                P::String(s) => assert_eq!(default, [s.clone()], "--{flag}"),
+                P::String(s) => assert_eq!(default, std::slice::from_ref(s), "--{flag}"),
                 P::Integer(i) => assert_eq!(default, [i.to_string()], "--{flag}"),
                 P::Double(x) => {
                     assert_eq!(default.len(), 1, "--{flag}");

@@ -158,6 +158,9 @@ impl Reader {
             compressed_sub,
             sync,
         } = self;
+        // An owned handle, as the reader thread holds it, so that `lock(&stats)` below takes
+        // the Arc itself.
+        let stats = stats.clone();
         let handle = |p: Paired<(Header, RgbFrame, Duration)>| match p {
             Paired::Unpaired {
                 image: (h, _, _), ..
