@@ -1,6 +1,7 @@
 //! Inference loading and the trainer's `--init` share one loader: a checkpoint laid out like the
 //! released VGGT-1B one (with its 394 `track_head.*` tensors, no config in the metadata) loads
 //! both ways with the track head skipped, while an unknown tensor is refused by name.
+#![cfg(feature = "train")]
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};

@@ -13,6 +13,7 @@ use crate::msgs::{from_cdr, RosMessage};
 use crate::pipeline::engine::{Engine, EngineConfig, OutputSet, Outputs, Step};
 use crate::pipeline::ingest::{Frame, ImageKind, Ingest, Ingested, NO_CAMERA_INFO};
 use crate::pipeline::sync::SyncConfig;
+use crate::pipeline::topics::{default_node_fqn, OutputTopic};
 use crate::pipeline::WindowModel;
 use anyhow::Context;
 use std::collections::{BTreeMap, BTreeSet};
@@ -60,7 +61,8 @@ pub struct ReplayOptions {
     pub record_length_limit: usize,
     /// Show a progress bar (only drawn when stderr is a terminal).
     pub progress: bool,
-    /// Namespace of the output topics (`/dept3r/points`, ...); `/tf` is global.
+    /// The node name the output topics are resolved under (`/dept3r/points`, ...), as
+    /// `dept3r_node` would publish them; `/tf` is global.
     pub namespace: String,
     pub engine: EngineConfig,
     /// Which outputs are built and written (all by default); a topic that is off gets no
@@ -92,7 +94,7 @@ impl Default for ReplayOptions {
             max_frames: None,
             record_length_limit: DEFAULT_RECORD_LENGTH_LIMIT,
             progress: true,
-            namespace: "/dept3r".into(),
+            namespace: default_node_fqn(),
             engine: EngineConfig::default(),
             outputs: OutputSet::ALL,
             sync: SyncConfig::default(),
@@ -240,23 +242,22 @@ impl Topics {
     }
 
     fn try_add(w: &mut BagWriter, ns: &str) -> anyhow::Result<Self> {
-        let ns = ns.trim_end_matches('/');
-        let t = |s: &str| format!("{ns}/{s}");
+        let t = |o: OutputTopic| o.resolve(ns);
         let q = Qos::default();
         Ok(Topics {
-            points: w.add_topic::<PointCloud2>(&t("points"), &q)?,
-            motion: w.add_topic::<PointCloud2>(&t("motion"), &q)?,
-            markers: w.add_topic::<MarkerArray>(&t("tracks/markers"), &q)?,
-            tracks: w.add_topic::<TrackArray>(&t("tracks"), &q)?,
-            depth: w.add_topic::<Image>(&t("depth"), &q)?,
+            points: w.add_topic::<PointCloud2>(&t(OutputTopic::Points), &q)?,
+            motion: w.add_topic::<PointCloud2>(&t(OutputTopic::Motion), &q)?,
+            markers: w.add_topic::<MarkerArray>(&t(OutputTopic::TrackMarkers), &q)?,
+            tracks: w.add_topic::<TrackArray>(&t(OutputTopic::Tracks), &q)?,
+            depth: w.add_topic::<Image>(&t(OutputTopic::Depth), &q)?,
             tf: w.add_topic::<TFMessage>(
-                "/tf",
+                &t(OutputTopic::Tf),
                 &Qos {
                     depth: 100,
                     ..Qos::default()
                 },
             )?,
-            state: w.add_topic::<WindowState>(&t("window_state"), &q)?,
+            state: w.add_topic::<WindowState>(&t(OutputTopic::WindowState), &q)?,
         })
     }
 
@@ -422,9 +423,7 @@ pub fn replay(
         topics: &topics,
         summary: &mut summary,
         ipc: match &opts.ipc {
-            Some(t) => {
-                Some(OutputPublisher::new(&t.prefix, &t.node).map_err(BagError::Ipc)?)
-            }
+            Some(t) => Some(OutputPublisher::new(&t.prefix, &t.node).map_err(BagError::Ipc)?),
             None => None,
         },
     };

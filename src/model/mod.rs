@@ -231,12 +231,13 @@ impl Dept3r {
         };
         let dtype = opts.dtype.unwrap_or(DType::F32);
         let (vb, log) = loading::strict_var_builder(ckpt.clone(), missing, dtype, device);
-        let model = Self::new_with(vb, &config, Backend::select(device, false)).map_err(|source| {
-            log.take_error().unwrap_or_else(|| LoadError::Build {
-                path: path.into(),
-                source,
-            })
-        })?;
+        let model =
+            Self::new_with(vb, &config, Backend::select(device, false)).map_err(|source| {
+                log.take_error().unwrap_or_else(|| LoadError::Build {
+                    path: path.into(),
+                    source,
+                })
+            })?;
         loading::check_unexpected(&ckpt, &log)?;
         Ok(model)
     }

@@ -39,7 +39,8 @@ pub enum TrackMode {
     #[default]
     Query,
     /// One forward pass per window time (about N times the cost): tracks have a position at every
-    /// time from the anchor to the query.
+    /// time from the anchor to the query. Spelled as the node parameter value, `over_window`.
+    #[value(name = "over_window")]
     OverWindow,
 }
 
@@ -80,6 +81,9 @@ impl Default for EngineConfig {
         }
     }
 }
+
+/// Where the model runs unless told otherwise (the node's `device`, `dept3r replay --device`).
+pub const DEFAULT_DEVICE: &str = "cpu";
 
 /// Which output messages a run builds. An output whose publisher is off (a ROS topic disabled
 /// by a parameter, a bag topic not wanted) is not computed at all. The iceoryx2 path writes the
