@@ -30,7 +30,11 @@ fn expected(o: &Outputs) -> [(&'static str, u64, usize); 4] {
     let (len, per) = tracks_layout(tracks);
     let mut tr = vec![std::mem::MaybeUninit::<f32>::uninit(); len];
     write_tracks(tracks, per, &mut tr).unwrap();
-    let tr: Vec<f32> = tr.into_iter().map(|v| unsafe { v.assume_init() }).collect();
+    let tr: Vec<f32> = tr
+        .into_iter()
+        // SAFETY: write_tracks returned Ok, which means it wrote every one of the `len` floats.
+        .map(|v| unsafe { v.assume_init() })
+        .collect();
     let nan = |d: &[u8]| floats(d).iter().filter(|v| v.is_nan()).count();
     let m = o.motion.as_ref().expect("the plane model has motion");
     let (cloud, depth) = (o.cloud.as_ref().unwrap(), o.depth.as_ref().unwrap());

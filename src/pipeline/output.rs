@@ -395,6 +395,8 @@ mod tests {
         let mut buf = vec![MaybeUninit::<f32>::uninit(); len];
         f(&mut buf);
         buf.iter()
+            // SAFETY: each writer under test documents that it fills its whole buffer, which
+            // is the contract the iceoryx2 loans rely on.
             .flat_map(|v| unsafe { v.assume_init() }.to_le_bytes())
             .collect()
     }
