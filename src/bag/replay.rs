@@ -336,7 +336,7 @@ impl Run<'_, '_> {
                         .write(self.writer, &o, self.outputs, log_time)
                         .map_err(BagError::Write)?;
                     if let Some(p) = &mut self.ipc {
-                        p.publish(&o).map_err(BagError::Ipc)?;
+                        p.publish(&o).map_err(|e| BagError::Ipc(e.into()))?;
                         self.summary.ipc_published += 1;
                     }
                 }
@@ -423,7 +423,9 @@ pub fn replay(
         topics: &topics,
         summary: &mut summary,
         ipc: match &opts.ipc {
-            Some(t) => Some(OutputPublisher::new(&t.prefix, &t.node).map_err(BagError::Ipc)?),
+            Some(t) => Some(
+                OutputPublisher::new(&t.prefix, &t.node).map_err(|e| BagError::Ipc(e.into()))?,
+            ),
             None => None,
         },
     };

@@ -21,17 +21,18 @@
 //! noticed. Every process, in any language, must apply the QoS of [`qos`]: the first process to
 //! create a service fixes its QoS and later ones only check minimums.
 
+pub mod error;
 pub mod header;
 pub mod publisher;
 pub mod subscriber;
 
+pub use error::IpcError;
 pub use header::{
     DepthHeader, MotionHeader, OutputHeader, OutputMeta, PointsHeader, TracksHeader, LAYOUT_VERSION,
 };
 pub use publisher::{OutputPublisher, PublishReport};
 pub use subscriber::{Event, OutputSample, OutputSubscriber};
 
-use anyhow::{anyhow, Context};
 use iceoryx2::prelude::*;
 use iceoryx2::service::static_config::StaticConfig;
 
@@ -87,8 +88,12 @@ pub fn service_name(prefix: &str, node: &str, output: &str) -> String {
     }
 }
 
-pub(crate) fn iox_service_name(name: &str) -> anyhow::Result<ServiceName> {
-    ServiceName::new(name).map_err(|e| anyhow!("invalid iceoryx2 service name {name:?}: {e:?}"))
+pub(crate) fn iox_service_name(name: &str) -> error::Result<ServiceName> {
+    ServiceName::new(name).map_err(|e| IpcError::InvalidName {
+        what: "service",
+        name: name.into(),
+        detail: format!("{e:?}"),
+    })
 }
 
 /// The publish-subscribe service of one output with the shared QoS applied: opened when it
@@ -97,7 +102,7 @@ pub(crate) fn iox_service_name(name: &str) -> anyhow::Result<ServiceName> {
 pub(crate) fn open_pubsub<H: OutputHeader>(
     node: &Node<ipc::Service>,
     name: &str,
-) -> anyhow::Result<
+) -> error::Result<
     iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [f32], H>,
 > {
     let sname = iox_service_name(name)?;
@@ -112,11 +117,10 @@ pub(crate) fn open_pubsub<H: OutputHeader>(
         .subscriber_max_borrowed_samples(qos::SUBSCRIBER_MAX_BORROWED_SAMPLES)
         .enable_safe_overflow(qos::SAFE_OVERFLOW)
         .open_or_create()
-        .map_err(|e| {
-            anyhow!(
-                "cannot open service {name}: {e:?}; {}",
-                describe_mismatch::<H>(&sname)
-            )
+        .map_err(|e| IpcError::Service {
+            what: "publish-subscribe",
+            service: name.into(),
+            detail: format!("{e:?}; {}", describe_mismatch::<H>(&sname)),
         })
 }
 
@@ -124,7 +128,7 @@ pub(crate) fn open_pubsub<H: OutputHeader>(
 pub(crate) fn open_event(
     node: &Node<ipc::Service>,
     name: &str,
-) -> anyhow::Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>> {
+) -> error::Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>> {
     let sname = iox_service_name(name)?;
     node.service_builder(&sname)
         .event()
@@ -136,7 +140,11 @@ pub(crate) fn open_event(
         .notifier_dropped_event(EventId::new(event_id::PUBLISHER_DROPPED))
         .notifier_dead_event(EventId::new(event_id::PUBLISHER_DEAD))
         .open_or_create()
-        .map_err(|e| anyhow!("cannot open event service {name}: {e:?}"))
+        .map_err(|e| IpcError::Service {
+            what: "event",
+            service: name.into(),
+            detail: format!("{e:?}"),
+        })
 }
 
 /// What this side asks for versus what the existing service `name` was created with.
@@ -194,15 +202,22 @@ fn existing_config(name: &ServiceName) -> Option<StaticConfig> {
 /// Creates an iceoryx2 node. iceoryx2's own log is limited to errors unless `IOX2_LOG_LEVEL`
 /// says otherwise (it warns on every start that no config file was found). Creating a node
 /// also removes the resources of dead nodes (the iceoryx2 default).
-pub fn create_node(name: &str) -> anyhow::Result<Node<ipc::Service>> {
+pub fn create_node(name: &str) -> error::Result<Node<ipc::Service>> {
     set_log_level_from_env_or(LogLevel::Error);
-    let node_name = NodeName::new(name.trim_matches('/'))
-        .map_err(|e| anyhow!("invalid iceoryx2 node name {name:?}: {e:?}"))?;
+    let node_name = NodeName::new(name.trim_matches('/')).map_err(|e| IpcError::InvalidName {
+        what: "node",
+        name: name.into(),
+        detail: format!("{e:?}"),
+    })?;
     NodeBuilder::new()
         .name(&node_name)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<ipc::Service>()
-        .map_err(|e| anyhow!("cannot create iceoryx2 node {name:?}: {e:?}"))
+        .map_err(|e| IpcError::Port {
+            what: "node",
+            service: name.into(),
+            detail: format!("{e:?}"),
+        })
 }
 
 /// Result of a sweep for dead nodes.
@@ -216,7 +231,7 @@ pub struct CleanupReport {
 
 /// Removes the shared memory and files of nodes whose process died (SIGKILL, crash). Listeners
 /// on the dead publishers' event services receive [`event_id::PUBLISHER_DEAD`].
-pub fn cleanup_stale_resources() -> anyhow::Result<CleanupReport> {
+pub fn cleanup_stale_resources() -> error::Result<CleanupReport> {
     let mut dead = Vec::new();
     Node::<ipc::Service>::list(Config::global_config(), |state| {
         if let NodeState::Dead(view) = state {
@@ -224,7 +239,7 @@ pub fn cleanup_stale_resources() -> anyhow::Result<CleanupReport> {
         }
         CallbackProgression::Continue
     })
-    .map_err(|e| anyhow!("cannot list iceoryx2 nodes: {e:?}"))?;
+    .map_err(|e| IpcError::Nodes(format!("{e:?}")))?;
     let mut report = CleanupReport::default();
     for view in dead {
         use iceoryx2::node::NodeView;
@@ -245,7 +260,7 @@ pub fn cleanup_stale_resources() -> anyhow::Result<CleanupReport> {
 }
 
 /// Names of the live and dead iceoryx2 nodes, as `(name, alive)`.
-pub fn list_nodes() -> anyhow::Result<Vec<(String, bool)>> {
+pub fn list_nodes() -> error::Result<Vec<(String, bool)>> {
     use iceoryx2::node::NodeView;
     let mut out = Vec::new();
     Node::<ipc::Service>::list(Config::global_config(), |state| {
@@ -257,19 +272,23 @@ pub fn list_nodes() -> anyhow::Result<Vec<(String, bool)>> {
         out.extend(entry);
         CallbackProgression::Continue
     })
-    .map_err(|e| anyhow!("cannot list iceoryx2 nodes: {e:?}"))?;
+    .map_err(|e| IpcError::Nodes(format!("{e:?}")))?;
     Ok(out)
 }
 
 /// Whether a publish-subscribe service of that name exists.
-pub fn service_exists(name: &str) -> anyhow::Result<bool> {
+pub fn service_exists(name: &str) -> error::Result<bool> {
     let sname = iox_service_name(name)?;
     ipc::Service::does_exist(
         &sname,
         Config::global_config(),
         MessagingPattern::PublishSubscribe,
     )
-    .with_context(|| format!("cannot look up service {name}"))
+    .map_err(|e| IpcError::Service {
+        what: "publish-subscribe",
+        service: name.into(),
+        detail: format!("cannot look it up: {e:?}"),
+    })
 }
 
 /// FNV-1a (64 bit) over the little-endian bytes of the floats: equal to the same hash over the
@@ -316,5 +335,31 @@ mod tests {
         );
         assert_eq!(service_name("", "n", "depth"), "n/depth");
         assert_eq!(service_name("/t1/", "n/", "tracks"), "t1/n/tracks");
+    }
+
+    /// Callers match on the kind: a refused name, and a destination of the wrong size.
+    #[test]
+    fn errors_say_their_kind_and_the_offending_value() {
+        match iox_service_name("") {
+            Err(IpcError::InvalidName { what, name, .. }) => {
+                assert_eq!((what, name.as_str()), ("service", ""));
+            }
+            other => panic!("an empty service name gave {other:?}"),
+        }
+        let tracks = crate::msgs::dept3r::TrackArray {
+            tracks: vec![Default::default(); 2],
+            ..Default::default()
+        };
+        let mut out = vec![std::mem::MaybeUninit::<f32>::uninit(); 5];
+        match publisher::write_tracks(&tracks, 7, &mut out) {
+            Err(
+                e @ IpcError::TracksLayout {
+                    have: 5, want: 14, ..
+                },
+            ) => {
+                assert!(e.to_string().contains("needs 14"), "{e}");
+            }
+            other => panic!("a 5-float buffer for 2 tracks of 7 gave {other:?}"),
+        }
     }
 }

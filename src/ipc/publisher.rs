@@ -1,6 +1,7 @@
 //! Publishing the pipeline's outputs: each one is written by the pipeline straight into a loaned
 //! shared-memory sample, then a wake-up goes out on the paired event service.
 
+use super::error::{IpcError, Result};
 use super::header::{text_field, OutputHeader, OutputMeta, FLAG_RESET};
 use super::{event_id, open_event, open_pubsub, service_name, DEFAULT_PREFIX, TRACK_FIELDS};
 use super::{DepthHeader, MotionHeader, PointsHeader, TracksHeader};
@@ -8,7 +9,9 @@ use crate::msgs::dept3r::{TrackArray, WindowState};
 use crate::msgs::Time;
 use crate::pipeline::output::{MOTION_FIELDS, POINT_FIELDS};
 use crate::pipeline::Outputs;
-use anyhow::{anyhow, Context};
+
+/// What a payload writer returns when the outputs do not fit its layout.
+type BoxError = Box<dyn std::error::Error + Send + Sync>;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::prelude::*;
@@ -30,7 +33,7 @@ pub struct ChannelPublisher<H: OutputHeader> {
 
 impl<H: OutputHeader> ChannelPublisher<H> {
     /// Opens (or creates) the service `name` and its event service with the shared QoS.
-    pub fn new(node: &Node<ipc::Service>, name: &str) -> anyhow::Result<Self> {
+    pub fn new(node: &Node<ipc::Service>, name: &str) -> Result<Self> {
         let service = open_pubsub::<H>(node, name)?;
         let publisher = service
             .publisher_builder()
@@ -38,13 +41,21 @@ impl<H: OutputHeader> ChannelPublisher<H> {
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .max_loaned_samples(1)
             .create()
-            .map_err(|e| anyhow!("cannot create a publisher on {name}: {e:?}"))?;
+            .map_err(|e| IpcError::Port {
+                what: "publisher",
+                service: name.into(),
+                detail: format!("{e:?}"),
+            })?;
         let event = open_event(node, name)?;
         let notifier = event
             .notifier_builder()
             .default_event_id(EventId::new(event_id::SAMPLE))
             .create()
-            .map_err(|e| anyhow!("cannot create a notifier on {name}: {e:?}"))?;
+            .map_err(|e| IpcError::Port {
+                what: "notifier",
+                service: name.into(),
+                detail: format!("{e:?}"),
+            })?;
         Ok(ChannelPublisher {
             name: name.to_string(),
             publisher,
@@ -74,13 +85,20 @@ impl<H: OutputHeader> ChannelPublisher<H> {
         &mut self,
         len: usize,
         meta: OutputMeta,
-        fill: impl FnOnce(&mut [MaybeUninit<f32>]) -> anyhow::Result<()>,
-    ) -> anyhow::Result<usize> {
+        fill: impl FnOnce(&mut [MaybeUninit<f32>]) -> std::result::Result<(), BoxError>,
+    ) -> Result<usize> {
         let mut sample = self
             .publisher
             .loan_slice_uninit(len)
-            .map_err(|e| anyhow!("cannot loan {len} floats on {}: {e:?}", self.name))?;
-        fill(sample.payload_mut()).with_context(|| format!("writing a sample of {}", self.name))?;
+            .map_err(|e| IpcError::Transfer {
+                op: "loaning a sample",
+                service: self.name.clone(),
+                detail: format!("{len} floats: {e:?}"),
+            })?;
+        fill(sample.payload_mut()).map_err(|source| IpcError::Payload {
+            service: self.name.clone(),
+            source,
+        })?;
         // SAFETY: `fill` returned Ok, and every writer used with it initialises the whole slice
         // (the DenseSource writers check the length and write every element).
         let mut sample = unsafe { sample.assume_init() };
@@ -88,9 +106,11 @@ impl<H: OutputHeader> ChannelPublisher<H> {
         *h.meta_mut() = meta;
         h.meta_mut().sequence = self.sequence;
         h.meta_mut().publish_time_ns = super::now_ns();
-        let delivered = sample
-            .send()
-            .map_err(|e| anyhow!("cannot send on {}: {e:?}", self.name))?;
+        let delivered = sample.send().map_err(|e| IpcError::Transfer {
+            op: "sending",
+            service: self.name.clone(),
+            detail: format!("{e:?}"),
+        })?;
         self.sequence += 1;
         if let Err(e) = self.notifier.notify() {
             tracing::warn!("cannot notify listeners of {}: {e:?}", self.name);
@@ -106,7 +126,7 @@ impl<H: OutputHeader> ChannelPublisher<H> {
         len: usize,
         meta: OutputMeta,
         mut value: impl FnMut(usize) -> f32,
-    ) -> anyhow::Result<usize> {
+    ) -> Result<usize> {
         self.send_with(len, meta, |out| {
             for (k, d) in out.iter_mut().enumerate() {
                 d.write(value(k));
@@ -150,7 +170,7 @@ impl OutputPublisher {
     /// Opens the four services; `prefix` is usually [`DEFAULT_PREFIX`] and `node_name` the ROS
     /// node's name (leading slashes are dropped). Fails with both sides' types and QoS when a
     /// service of that name exists with another header type or QoS.
-    pub fn new(prefix: &str, node_name: &str) -> anyhow::Result<Self> {
+    pub fn new(prefix: &str, node_name: &str) -> Result<Self> {
         let node = super::create_node(&format!("{}_pub", node_name.trim_matches('/')))?;
         let n = |o: &str| service_name(prefix, node_name, o);
         Ok(OutputPublisher {
@@ -165,7 +185,7 @@ impl OutputPublisher {
     }
 
     /// With the default prefix.
-    pub fn for_node(node_name: &str) -> anyhow::Result<Self> {
+    pub fn for_node(node_name: &str) -> Result<Self> {
         Self::new(DEFAULT_PREFIX, node_name)
     }
 
@@ -177,7 +197,7 @@ impl OutputPublisher {
     /// Writes each output of `o` straight into a loaned sample and sends it. The motion service
     /// gets nothing for a model without a motion head, the tracks service nothing when the
     /// engine was told not to build tracks ([`OutputSet::tracks`](crate::pipeline::OutputSet)).
-    pub fn publish(&mut self, o: &Outputs) -> anyhow::Result<PublishReport> {
+    pub fn publish(&mut self, o: &Outputs) -> Result<PublishReport> {
         let d = &o.dense;
         let base = OutputMeta {
             stamp_sec: o.stamp.sec,
@@ -218,7 +238,7 @@ impl OutputPublisher {
                     self.motion
                         .send_with(len, meta, |out| match d.write_motion(out)? {
                             true => Ok(()),
-                            false => Err(anyhow!("the prediction lost its motion field")),
+                            false => Err("the prediction lost its motion field".into()),
                         })?,
                 );
             report.bytes += 4 * len;
@@ -245,9 +265,9 @@ impl OutputPublisher {
                 ref_stamp_nanosec: tracks.anchor_stamp.nanosec,
                 ..base
             };
-            report.tracks = self
-                .tracks
-                .send_with(len, meta, |out| write_tracks(tracks, per_track, out))?;
+            report.tracks = self.tracks.send_with(len, meta, |out| {
+                write_tracks(tracks, per_track, out).map_err(Into::into)
+            })?;
             report.bytes += 4 * len;
         }
         Ok(report)
@@ -272,14 +292,15 @@ pub fn write_tracks(
     tracks: &TrackArray,
     per_track: usize,
     out: &mut [MaybeUninit<f32>],
-) -> anyhow::Result<()> {
+) -> Result<()> {
     let want = per_track * tracks.tracks.len();
     if out.len() != want || per_track < 3 || !(per_track - 3).is_multiple_of(4) {
-        anyhow::bail!(
-            "tracks: destination holds {} floats, the layout needs {want} ({} tracks of {per_track})",
-            out.len(),
-            tracks.tracks.len()
-        );
+        return Err(IpcError::TracksLayout {
+            have: out.len(),
+            want,
+            tracks: tracks.tracks.len(),
+            per_track,
+        });
     }
     let times = (per_track - 3) / 4;
     for (t, dst) in tracks.tracks.iter().zip(out.chunks_exact_mut(per_track)) {

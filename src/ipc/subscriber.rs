@@ -2,9 +2,9 @@
 //! a WaitSet with a deadline so that a silent or dead publisher is reported instead of blocking
 //! forever.
 
+use super::error::{IpcError, Result};
 use super::header::{OutputHeader, OutputMeta, LAYOUT_VERSION};
 use super::{event_id, open_event, open_pubsub};
-use anyhow::anyhow;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
@@ -84,23 +84,31 @@ pub struct OutputSubscriber<H: OutputHeader> {
 impl<H: OutputHeader> OutputSubscriber<H> {
     /// Subscribes to `<prefix>/<node>/<H::OUTPUT>`, creating the service if no publisher has
     /// yet. `deadline`: longest silence before [`Event::Silent`].
-    pub fn new(prefix: &str, node: &str, deadline: Duration) -> anyhow::Result<Self> {
+    pub fn new(prefix: &str, node: &str, deadline: Duration) -> Result<Self> {
         Self::open(&super::service_name(prefix, node, H::OUTPUT), deadline)
     }
 
     /// Subscribes to the service of that exact name.
-    pub fn open(service: &str, deadline: Duration) -> anyhow::Result<Self> {
+    pub fn open(service: &str, deadline: Duration) -> Result<Self> {
         let node = super::create_node(&format!("dept3r_sub_{}", std::process::id()))?;
         let svc = open_pubsub::<H>(&node, service)?;
         let subscriber = svc
             .subscriber_builder()
             .create()
-            .map_err(|e| anyhow!("cannot create a subscriber on {service}: {e:?}"))?;
+            .map_err(|e| IpcError::Port {
+                what: "subscriber",
+                service: service.into(),
+                detail: format!("{e:?}"),
+            })?;
         let event = open_event(&node, service)?;
         let listener = event
             .listener_builder()
             .create()
-            .map_err(|e| anyhow!("cannot create a listener on {service}: {e:?}"))?;
+            .map_err(|e| IpcError::Port {
+                what: "listener",
+                service: service.into(),
+                detail: format!("{e:?}"),
+            })?;
         Ok(OutputSubscriber {
             name: service.to_string(),
             subscriber,
@@ -125,18 +133,18 @@ impl<H: OutputHeader> OutputSubscriber<H> {
     }
 
     /// Blocks until the next event: a sample, or [`Event::Silent`] after the deadline.
-    pub fn wait(&mut self) -> anyhow::Result<Event<H>> {
+    pub fn wait(&mut self) -> Result<Event<H>> {
         let mut first = None;
         self.run(|e| {
             first = Some(e);
             ControlFlow::Break(())
         })?;
-        first.ok_or_else(|| anyhow!("no event on {}", self.name))
+        first.ok_or_else(|| IpcError::NoEvent(self.name.clone()))
     }
 
     /// Calls `f` for each event until it breaks (or on a termination request), blocking in one
     /// WaitSet in between: no polling.
-    pub fn run(&mut self, mut f: impl FnMut(Event<H>) -> ControlFlow<()>) -> anyhow::Result<()> {
+    pub fn run(&mut self, mut f: impl FnMut(Event<H>) -> ControlFlow<()>) -> Result<()> {
         let mode = if self.handle_signals {
             SignalHandlingMode::HandleTerminationRequests
         } else {
@@ -145,10 +153,18 @@ impl<H: OutputHeader> OutputSubscriber<H> {
         let ws = WaitSetBuilder::new()
             .signal_handling_mode(mode)
             .create::<ipc::Service>()
-            .map_err(|e| anyhow!("cannot create a WaitSet: {e:?}"))?;
+            .map_err(|e| IpcError::Port {
+                what: "WaitSet",
+                service: self.name.clone(),
+                detail: format!("{e:?}"),
+            })?;
         let guard = ws
             .attach_deadline(&self.listener, self.deadline)
-            .map_err(|e| anyhow!("cannot attach {} to a WaitSet: {e:?}", self.name))?;
+            .map_err(|e| IpcError::Transfer {
+                op: "attaching to a WaitSet",
+                service: self.name.clone(),
+                detail: format!("{e:?}"),
+            })?;
         let mut pending = std::mem::take(&mut self.pending);
         let result = self.run_loop(&ws, &guard, &mut pending, &mut f);
         drop(guard);
@@ -162,7 +178,7 @@ impl<H: OutputHeader> OutputSubscriber<H> {
         guard: &WaitSetGuard<ipc::Service>,
         pending: &mut VecDeque<Event<H>>,
         f: &mut impl FnMut(Event<H>) -> ControlFlow<()>,
-    ) -> anyhow::Result<()> {
+    ) -> Result<()> {
         loop {
             // Events left from the last wake-up, then whatever is queued.
             while let Some(e) = pending.pop_front() {
@@ -188,7 +204,11 @@ impl<H: OutputHeader> OutputSubscriber<H> {
                     }
                     CallbackProgression::Continue
                 })
-                .map_err(|e| anyhow!("waiting on {} failed: {e:?}", self.name))?;
+                .map_err(|e| IpcError::Transfer {
+                    op: "waiting",
+                    service: self.name.clone(),
+                    detail: format!("{e:?}"),
+                })?;
             if matches!(
                 result,
                 WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt
@@ -220,11 +240,12 @@ impl<H: OutputHeader> OutputSubscriber<H> {
     }
 
     /// The next queued sample without waiting, checked against its header.
-    pub fn receive(&self) -> anyhow::Result<Option<Event<H>>> {
-        let Some(sample) = self
-            .subscriber
-            .receive()
-            .map_err(|e| anyhow!("receive on {} failed: {e:?}", self.name))?
+    pub fn receive(&self) -> Result<Option<Event<H>>> {
+        let Some(sample) = self.subscriber.receive().map_err(|e| IpcError::Transfer {
+            op: "receiving",
+            service: self.name.clone(),
+            detail: format!("{e:?}"),
+        })?
         else {
             return Ok(None);
         };
