@@ -4,10 +4,14 @@
 //! --log-level L`); see `dept3r::ros`. SIGINT/SIGTERM stop it cleanly; a second one exits at
 //! once.
 
+#[cfg(feature = "ros")]
 use dept3r::ros::{args, dds::DdsEnv, node};
+#[cfg(feature = "ros")]
 use std::sync::atomic::AtomicBool;
+#[cfg(feature = "ros")]
 use std::sync::Arc;
 
+#[cfg(feature = "ros")]
 const HELP: &str = "\
 dept3r_node: dense 3D reconstruction and point tracking as a ROS 2 node
 
@@ -19,6 +23,7 @@ Subscribes image (sensor_msgs/Image), camera_info (sensor_msgs/CameraInfo) and o
 ROS_LOCALHOST_ONLY.
 ";
 
+#[cfg(feature = "ros")]
 fn main() {
     dept3r::model::tune_allocator();
     dept3r::model::pin_thread_count();
@@ -31,6 +36,7 @@ fn main() {
     })
 }
 
+#[cfg(feature = "ros")]
 fn real_main() -> anyhow::Result<()> {
     let argv: Vec<String> = std::env::args().skip(1).collect();
     let (user, ros) = args::split(&argv)?;
@@ -79,4 +85,15 @@ fn real_main() -> anyhow::Result<()> {
     }
     node::run(&launch, &env, Box::new(model), shutdown)?;
     Ok(())
+}
+
+/// A build without the `ros` feature has no node; saying so beats a missing binary that ROS
+/// packaging (cargo-ament-build installs every binary of the manifest) would trip over.
+#[cfg(not(feature = "ros"))]
+fn main() {
+    eprintln!(
+        "dept3r_node: this build has no ROS 2 support; rebuild with the `ros` feature (on by \
+         default)"
+    );
+    std::process::exit(2);
 }
