@@ -58,9 +58,9 @@ fn synthetic_bag_carries_frames_intrinsics_and_exact_poses() {
                 let p = Vector3::new(t.translation.x, t.translation.y, t.translation.z);
                 // world-from-camera composed with camera-from-world is the identity.
                 let e = seq.extrinsics()[tfs];
-                let r = e.fixed_view::<3, 3>(0, 0).into_owned();
+                let r = e.rotation.to_rotation_matrix().into_inner();
                 let back = r * (q.to_rotation_matrix().matrix() * Vector3::new(0.3, -0.2, 1.0) + p)
-                    + e.column(3);
+                    + e.translation.vector;
                 assert!((back - Vector3::new(0.3, -0.2, 1.0)).norm() < 1e-9);
                 tfs += 1;
             }

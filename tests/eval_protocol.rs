@@ -166,10 +166,7 @@ fn the_depth_unprojection_route_is_scored_in_frame_0_coordinates() {
     let e = from_synth(&s, "depth".into());
     let scale = 2.0;
     let mut extrinsics: Vec<nalgebra::Isometry3<f64>> =
-        dept3r::geometry::relative_to_first(&s.extrinsics())
-            .iter()
-            .map(dept3r::geometry::isometry_from_matrix)
-            .collect();
+        dept3r::geometry::relative_to_first(&s.extrinsics());
     for x in &mut extrinsics {
         x.translation.vector *= scale;
     }

@@ -79,7 +79,7 @@ fn synth_writes_frames_ground_truth_and_cameras() {
     assert_eq!(cams["frames"], 4);
     assert_eq!(cams["query"], 2);
     let e = &cams["extrinsics"][3];
-    let truth = seq.extrinsics()[3];
+    let truth = dept3r::geometry::isometry_to_matrix(&seq.extrinsics()[3]);
     for r in 0..3 {
         for c in 0..4 {
             assert!((e[r][c].as_f64().unwrap() - truth[(r, c)]).abs() < 1e-12);
@@ -139,7 +139,7 @@ fn sequence_folders_read_back_and_evaluate() {
     assert_eq!(f.world_points[..42 * 28], seq.frames[0].points[..]);
     // JSON keeps the cameras to within an ulp or so (serde_json's float parsing).
     for (a, b) in f.extrinsics.iter().zip(seq.extrinsics()) {
-        assert!((a - b).norm() < 1e-12);
+        assert!((a.to_homogeneous() - b.to_homogeneous()).norm() < 1e-12);
     }
     assert_eq!(f.track_uv.len(), 10 * 7);
 

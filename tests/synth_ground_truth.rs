@@ -161,11 +161,11 @@ fn cameras_round_trip_through_the_pose_encoding() {
     let seq = render(4, Preset::Default);
     let (h, w) = (seq.height(), seq.width());
     for (e, k) in seq.extrinsics().iter().zip(seq.intrinsics()) {
-        let r = e.fixed_view::<3, 3>(0, 0);
+        let r = e.rotation.to_rotation_matrix().into_inner();
         assert!((r.transpose() * r - nalgebra::Matrix3::identity()).norm() < 1e-9);
         let enc = extri_intri_to_pose_encoding(e, &k, h, w);
         let (e2, k2) = pose_encoding_to_extri_intri(&enc, h, w);
-        assert!((e - e2).norm() < 1e-9);
+        assert!((e.to_homogeneous() - e2.to_homogeneous()).norm() < 1e-9);
         assert!((k - k2).norm() < 1e-9);
     }
 }
@@ -253,7 +253,7 @@ fn normalised_ground_truth_has_unit_mean_distance_and_stays_consistent() {
         assert!((moved - truth).norm() < 1e-4);
     }
     let e0 = n.extrinsic(&seq.extrinsics()[0]);
-    assert!(e0.column(3).norm() < 1e-9);
+    assert!(e0.translation.vector.norm() < 1e-9);
 }
 
 #[test]

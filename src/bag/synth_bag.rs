@@ -8,7 +8,7 @@
 
 use std::path::Path;
 
-use nalgebra::{Matrix3, Rotation3, UnitQuaternion};
+use nalgebra::Matrix3;
 
 use super::{BagWriter, Qos};
 use crate::msgs::geometry::{Quaternion, Transform, TransformStamped, Vector3};
@@ -106,12 +106,9 @@ pub fn write_synthetic_bag(
             t_ns,
         )?;
         // The extrinsic is camera-from-world; TF wants the camera's pose in the world.
-        let e = &exts[k];
-        let r = Rotation3::from_matrix_unchecked(e.fixed_view::<3, 3>(0, 0).into_owned());
-        let t = e.column(3).into_owned();
-        let r_wc = r.inverse();
-        let p = -(r_wc * t);
-        let q = UnitQuaternion::from_rotation_matrix(&r_wc);
+        let world_from_cam = exts[k].inverse();
+        let p = world_from_cam.translation.vector;
+        let q = world_from_cam.rotation;
         bag.write(
             tf,
             &TFMessage {

@@ -1,88 +1,41 @@
 //! Pinhole camera maths: projection, depth unprojection and changes of reference frame.
 
 use super::GeometryError;
-use nalgebra::{Isometry3, Matrix3, Matrix3x4, Point3, Vector3};
+use nalgebra::{Isometry3, Matrix3, Point3, Vector3};
 
 /// Depths at or below this are invalid (upstream `unproject_depth_map_to_point_map`: `d > 1e-8`).
 pub const DEPTH_EPS: f32 = 1e-8;
 
-/// A camera-from-world pose, `X_cam = R X_w + t`. Predictions and the evaluation hold
-/// `Isometry3<f64>`; the synthetic ground truth stores `[R | t]` matrices, which the camera
-/// maths takes as they are rather than converting every frame.
-pub trait CameraPose {
-    /// `X_cam = R X_w + t`.
-    fn cam_from_world(&self, p: &Vector3<f64>) -> Vector3<f64>;
-    /// `X_w = R^T (X_cam - t)`.
-    fn world_from_cam(&self, p: &Vector3<f64>) -> Vector3<f64>;
+/// `X_cam = R X_w + t` of a camera-from-world pose.
+pub fn cam_from_world(ext: &Isometry3<f64>, p: &Vector3<f64>) -> Vector3<f64> {
+    (ext * Point3::from(*p)).coords
 }
 
-impl CameraPose for Isometry3<f64> {
-    fn cam_from_world(&self, p: &Vector3<f64>) -> Vector3<f64> {
-        (self * Point3::from(*p)).coords
-    }
-
-    fn world_from_cam(&self, p: &Vector3<f64>) -> Vector3<f64> {
-        self.inverse_transform_point(&Point3::from(*p)).coords
-    }
-}
-
-/// The closed-form inverse upstream uses (no general matrix inverse, so a slightly
-/// non-orthonormal stored R behaves the same as upstream).
-impl CameraPose for Matrix3x4<f64> {
-    fn cam_from_world(&self, p: &Vector3<f64>) -> Vector3<f64> {
-        self.fixed_view::<3, 3>(0, 0) * p + self.column(3)
-    }
-
-    fn world_from_cam(&self, p: &Vector3<f64>) -> Vector3<f64> {
-        self.fixed_view::<3, 3>(0, 0).transpose() * (p - self.column(3))
-    }
-}
-
-/// `X_cam = R X_w + t`.
-pub fn cam_from_world(ext: &impl CameraPose, p: &Vector3<f64>) -> Vector3<f64> {
-    ext.cam_from_world(p)
-}
-
-/// `X_w = R^T (X_cam - t)`.
-pub fn world_from_cam(ext: &impl CameraPose, p: &Vector3<f64>) -> Vector3<f64> {
-    ext.world_from_cam(p)
+/// `X_w = R^T (X_cam - t)` of a camera-from-world pose.
+pub fn world_from_cam(ext: &Isometry3<f64>, p: &Vector3<f64>) -> Vector3<f64> {
+    ext.inverse_transform_point(&Point3::from(*p)).coords
 }
 
 /// `[R^T | -R^T t]`: world-from-camera of a camera-from-world extrinsic (and vice versa).
-pub fn invert_extrinsic(ext: &Matrix3x4<f64>) -> Matrix3x4<f64> {
-    let rt = ext.fixed_view::<3, 3>(0, 0).transpose();
-    let t = -(rt * ext.column(3));
-    let mut out = Matrix3x4::zeros();
-    out.fixed_view_mut::<3, 3>(0, 0).copy_from(&rt);
-    out.set_column(3, &t);
-    out
+pub fn invert_extrinsic(ext: &Isometry3<f64>) -> Isometry3<f64> {
+    ext.inverse()
 }
 
 /// Extrinsics re-expressed with frame 0's camera as the world: `E_i E_0^{-1}`, so the first
 /// becomes the identity. This is the frame every model output lives in.
-pub fn relative_to_first(exts: &[Matrix3x4<f64>]) -> Vec<Matrix3x4<f64>> {
+pub fn relative_to_first(exts: &[Isometry3<f64>]) -> Vec<Isometry3<f64>> {
     let Some(first) = exts.first() else {
         return Vec::new();
     };
-    let r0t = first.fixed_view::<3, 3>(0, 0).transpose();
-    let t0 = first.column(3).into_owned();
-    exts.iter()
-        .map(|e| {
-            let r = e.fixed_view::<3, 3>(0, 0) * r0t;
-            let t = e.column(3) - r * t0;
-            let mut out = Matrix3x4::zeros();
-            out.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
-            out.set_column(3, &t);
-            out
-        })
-        .collect()
+    let first_inv = first.inverse();
+    exts.iter().map(|e| e * first_inv).collect()
 }
 
 /// Pixel `(u, v)` and camera depth `z` of a world point; `None` behind the camera (`z <= 0`).
 /// No image-bounds check: callers decide what "in view" means.
 pub fn project(
     intr: &Matrix3<f64>,
-    ext: &impl CameraPose,
+    ext: &Isometry3<f64>,
     p: &Vector3<f64>,
 ) -> Option<(f64, f64, f64)> {
     let c = cam_from_world(ext, p);
@@ -108,7 +61,7 @@ pub fn unproject_depth(
     depth: &[f32],
     height: usize,
     width: usize,
-    ext: &impl CameraPose,
+    ext: &Isometry3<f64>,
     intr: &Matrix3<f64>,
 ) -> Result<Unprojected, GeometryError> {
     if depth.len() != height * width {
@@ -143,15 +96,12 @@ pub fn unproject_depth(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::{Rotation3, Unit};
+    use nalgebra::{Rotation3, Unit, UnitQuaternion};
 
-    fn pose(angle: f64, t: [f64; 3]) -> Matrix3x4<f64> {
+    fn pose(angle: f64, t: [f64; 3]) -> Isometry3<f64> {
         let rot =
             Rotation3::from_axis_angle(&Unit::new_normalize(Vector3::new(0.2, 1.0, -0.4)), angle);
-        let mut e = Matrix3x4::zeros();
-        e.fixed_view_mut::<3, 3>(0, 0).copy_from(rot.matrix());
-        e.set_column(3, &Vector3::from(t));
-        e
+        Isometry3::from_parts(Vector3::from(t).into(), UnitQuaternion::from_rotation_matrix(&rot))
     }
 
     #[test]
@@ -212,10 +162,8 @@ mod tests {
         let e0 = pose(0.5, [1.0, 2.0, 3.0]);
         let e1 = pose(-0.3, [0.0, 1.0, -1.0]);
         let rel = relative_to_first(&[e0, e1]);
-        let mut id = Matrix3x4::zeros();
-        id.fixed_view_mut::<3, 3>(0, 0)
-            .copy_from(&Matrix3::identity());
-        assert!((rel[0] - id).norm() < 1e-12);
+        let id = nalgebra::Matrix4::identity();
+        assert!((rel[0].to_homogeneous() - id).norm() < 1e-12);
         // A world point seen by camera 1 must land at the same camera-1 coordinates when first
         // moved into camera-0 coordinates and then through the relative pose.
         let p = Vector3::new(0.3, 0.1, 4.0);
@@ -224,17 +172,5 @@ mod tests {
         assert!((direct - via).norm() < 1e-12);
         let back = world_from_cam(&invert_extrinsic(&e1), &p);
         assert!((back - cam_from_world(&e1, &p)).norm() < 1e-12);
-    }
-
-    #[test]
-    fn isometry_and_matrix_poses_agree() {
-        let m = pose(0.8, [0.3, -0.2, 1.5]);
-        let iso = crate::geometry::isometry_from_matrix(&m);
-        let p = Vector3::new(0.4, -0.3, 2.0);
-        assert!((cam_from_world(&iso, &p) - cam_from_world(&m, &p)).norm() < 1e-12);
-        assert!((world_from_cam(&iso, &p) - world_from_cam(&m, &p)).norm() < 1e-12);
-        let k = Matrix3::new(100.0, 0.0, 32.0, 0.0, 90.0, 64.0, 0.0, 0.0, 1.0);
-        let (a, b) = (project(&k, &iso, &p).unwrap(), project(&k, &m, &p).unwrap());
-        assert!((a.0 - b.0).abs() < 1e-9 && (a.1 - b.1).abs() < 1e-9);
     }
 }

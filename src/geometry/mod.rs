@@ -15,7 +15,7 @@ pub mod rigid;
 pub use align::{median, median_scale, umeyama_sim3, Sim3};
 pub use camera::{
     cam_from_world, invert_extrinsic, project, relative_to_first, unproject_depth, world_from_cam,
-    CameraPose, Unprojected, DEPTH_EPS,
+    Unprojected, DEPTH_EPS,
 };
 pub use metrics::{
     global_median_scores, per_trajectory_scores, scores_with_scale, Scores, APD_THRESHOLDS,

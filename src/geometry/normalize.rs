@@ -6,13 +6,15 @@
 
 use super::camera::cam_from_world;
 use super::GeometryError;
-use nalgebra::{Matrix3, Matrix3x4, Vector3};
+use nalgebra::{Isometry3, Vector3};
 
 /// The similarity that maps world ground truth to the normalised frame: `x' = s (R0 x + t0)`.
+/// The scale stays a separate factor next to the rigid reference pose, since only the
+/// translations of the normalised extrinsics are scaled and those remain isometries.
 #[derive(Debug, Clone, PartialEq)]
 pub struct GtNormalization {
     /// Frame 0's camera-from-world extrinsic.
-    pub reference: Matrix3x4<f64>,
+    pub reference: Isometry3<f64>,
     /// The multiplier `s = 1 / mean ||R0 x + t0||` over the valid points.
     pub scale: f64,
 }
@@ -21,7 +23,7 @@ impl GtNormalization {
     /// Fits the normalisation on the valid world points of all frames (`points.len() ==
     /// valid.len()`). Points that are not finite are ignored as if invalid.
     pub fn fit(
-        reference: &Matrix3x4<f64>,
+        reference: &Isometry3<f64>,
         points: &[[f32; 3]],
         valid: &[bool],
     ) -> Result<Self, GeometryError> {
@@ -51,10 +53,6 @@ impl GtNormalization {
         })
     }
 
-    fn rotation(&self) -> Matrix3<f64> {
-        self.reference.fixed_view::<3, 3>(0, 0).into_owned()
-    }
-
     /// A world point in the normalised frame.
     pub fn point(&self, p: &[f32; 3]) -> [f32; 3] {
         let c = cam_from_world(&self.reference, &v3(p)) * self.scale;
@@ -64,7 +62,7 @@ impl GtNormalization {
     /// A world displacement (motion vector) in the normalised frame: rotated and scaled, not
     /// translated.
     pub fn vector(&self, m: &[f32; 3]) -> [f32; 3] {
-        let c = self.rotation() * v3(m) * self.scale;
+        let c = self.reference.rotation * v3(m) * self.scale;
         [c.x as f32, c.y as f32, c.z as f32]
     }
 
@@ -75,13 +73,9 @@ impl GtNormalization {
 
     /// A camera-from-world extrinsic re-expressed against the normalised frame:
     /// `[R_i R0^T | s (t_i - R_i R0^T t0)]`; frame 0 becomes the identity.
-    pub fn extrinsic(&self, ext: &Matrix3x4<f64>) -> Matrix3x4<f64> {
-        let r0t = self.rotation().transpose();
-        let r = ext.fixed_view::<3, 3>(0, 0) * r0t;
-        let t = (ext.column(3) - r * self.reference.column(3)) * self.scale;
-        let mut out = Matrix3x4::zeros();
-        out.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
-        out.set_column(3, &t);
+    pub fn extrinsic(&self, ext: &Isometry3<f64>) -> Isometry3<f64> {
+        let mut out = ext * self.reference.inverse();
+        out.translation.vector *= self.scale;
         out
     }
 }
@@ -94,15 +88,12 @@ fn v3(p: &[f32; 3]) -> Vector3<f64> {
 mod tests {
     use super::*;
     use crate::geometry::camera::unproject_depth;
-    use nalgebra::{Rotation3, Unit};
+    use nalgebra::{Matrix3, Rotation3, Unit, UnitQuaternion};
 
-    fn ext(angle: f64, t: [f64; 3]) -> Matrix3x4<f64> {
+    fn ext(angle: f64, t: [f64; 3]) -> Isometry3<f64> {
         let rot =
             Rotation3::from_axis_angle(&Unit::new_normalize(Vector3::new(1.0, 0.5, 0.2)), angle);
-        let mut e = Matrix3x4::zeros();
-        e.fixed_view_mut::<3, 3>(0, 0).copy_from(rot.matrix());
-        e.set_column(3, &Vector3::from(t));
-        e
+        Isometry3::from_parts(Vector3::from(t).into(), UnitQuaternion::from_rotation_matrix(&rot))
     }
 
     #[test]
@@ -139,8 +130,9 @@ mod tests {
         assert!((mean - 1.0).abs() < 1e-5);
         // Frame 0 becomes the identity.
         let e0n = n.extrinsic(&e0);
-        assert!((e0n.fixed_view::<3, 3>(0, 0) - Matrix3::identity()).norm() < 1e-12);
-        assert!(e0n.column(3).norm() < 1e-12);
+        let r0n = e0n.rotation.to_rotation_matrix().into_inner();
+        assert!((r0n - Matrix3::identity()).norm() < 1e-12);
+        assert!(e0n.translation.vector.norm() < 1e-12);
         // P + M stays the position at the other time.
         let (p, q) = ([1.0f32, 2.0, 3.0], [1.5f32, 1.0, 2.5]);
         let m = [q[0] - p[0], q[1] - p[1], q[2] - p[2]];

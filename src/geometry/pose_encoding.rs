@@ -7,7 +7,7 @@
 //! (quaternion -> matrix with `s = 2/|q|^2`, matrix -> quaternion by the best-conditioned
 //! candidate, standardised to `w >= 0`). This is the one implementation the whole crate uses.
 
-use nalgebra::{Matrix3, Matrix3x4, Vector3, Vector4};
+use nalgebra::{Isometry3, Matrix3, Rotation3, UnitQuaternion, Vector3, Vector4};
 
 /// A 9-d pose encoding `[t(3), q_xyzw(4), fov_h, fov_w]`.
 pub type PoseEncoding = [f64; 9];
@@ -66,19 +66,22 @@ pub fn rotation_to_quat(m: &Matrix3<f64>) -> Vector4<f64> {
     }
 }
 
-/// Extrinsics `[R | t]` (camera-from-world) and intrinsics of an encoding, for an image of
+/// Extrinsic (camera-from-world) and intrinsics of an encoding, for an image of
 /// `height` x `width` pixels: `fy = (H/2)/tan(fov_h/2)`, `fx = (W/2)/tan(fov_w/2)`,
 /// principal point `(W/2, H/2)`.
 pub fn pose_encoding_to_extri_intri(
     enc: &PoseEncoding,
     height: usize,
     width: usize,
-) -> (Matrix3x4<f64>, Matrix3<f64>) {
+) -> (Isometry3<f64>, Matrix3<f64>) {
+    // Upstream's matrix formula (`s = 2/|q|^2`) is an exact rotation for any non-zero q, so
+    // storing it as a unit quaternion loses nothing beyond rounding.
     let rot = quat_to_rotation(&Vector4::new(enc[3], enc[4], enc[5], enc[6]));
     let t = Vector3::new(enc[0], enc[1], enc[2]);
-    let mut ext = Matrix3x4::zeros();
-    ext.fixed_view_mut::<3, 3>(0, 0).copy_from(&rot);
-    ext.set_column(3, &t);
+    let ext = Isometry3::from_parts(
+        t.into(),
+        UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(rot)),
+    );
     let (h, w) = (height as f64, width as f64);
     let fy = (h / 2.0) / (enc[7] / 2.0).tan();
     let fx = (w / 2.0) / (enc[8] / 2.0).tan();
@@ -89,20 +92,21 @@ pub fn pose_encoding_to_extri_intri(
 /// The encoding of a camera: `fov_h = 2 atan((H/2)/fy)`, `fov_w = 2 atan((W/2)/fx)`.
 /// The principal point and skew are not encoded (VGGT assumes the image centre).
 pub fn extri_intri_to_pose_encoding(
-    ext: &Matrix3x4<f64>,
+    ext: &Isometry3<f64>,
     intr: &Matrix3<f64>,
     height: usize,
     width: usize,
 ) -> PoseEncoding {
-    let rot: Matrix3<f64> = ext.fixed_view::<3, 3>(0, 0).into_owned();
-    let q = rotation_to_quat(&rot);
+    // Through the matrix so the quaternion is upstream's candidate choice and sign.
+    let q = rotation_to_quat(ext.rotation.to_rotation_matrix().matrix());
+    let t = ext.translation.vector;
     let (h, w) = (height as f64, width as f64);
     let fov_h = 2.0 * ((h / 2.0) / intr[(1, 1)]).atan();
     let fov_w = 2.0 * ((w / 2.0) / intr[(0, 0)]).atan();
     [
-        ext[(0, 3)],
-        ext[(1, 3)],
-        ext[(2, 3)],
+        t.x,
+        t.y,
+        t.z,
         q[0],
         q[1],
         q[2],
@@ -156,13 +160,15 @@ mod tests {
         for axis in axes {
             for angle in [0.0, 0.1, 1.0, 2.5, std::f64::consts::PI, -2.0] {
                 let rot = Rotation3::from_axis_angle(&Unit::new_normalize(axis), angle);
-                let mut ext = Matrix3x4::zeros();
-                ext.fixed_view_mut::<3, 3>(0, 0).copy_from(rot.matrix());
-                ext.set_column(3, &Vector3::new(0.5, -1.5, 2.0));
+                let ext = Isometry3::from_parts(
+                    Vector3::new(0.5, -1.5, 2.0).into(),
+                    nalgebra::UnitQuaternion::from_rotation_matrix(&rot),
+                );
                 let intr = Matrix3::new(300.0, 0.0, 259.0, 0.0, 280.0, 182.0, 0.0, 0.0, 1.0);
                 let enc = extri_intri_to_pose_encoding(&ext, &intr, 364, 518);
                 let (ext2, intr2) = pose_encoding_to_extri_intri(&enc, 364, 518);
-                assert!((ext - ext2).norm() < 1e-9, "angle {angle} axis {axis:?}");
+                let diff = ext.to_homogeneous() - ext2.to_homogeneous();
+                assert!(diff.norm() < 1e-9, "angle {angle} axis {axis:?}");
                 assert!(close(intr2[(0, 0)], 300.0, 1e-9));
                 assert!(close(intr2[(1, 1)], 280.0, 1e-9));
                 assert!(close(intr2[(0, 2)], 259.0, 1e-12));

@@ -489,7 +489,8 @@ pub fn pose_tensors(pose_enc: &Tensor, h: usize, w: usize) -> anyhow::Result<(Te
     let mut intr = Vec::with_capacity(b * s * 9);
     for e in flat.chunks(9) {
         let enc: [f64; 9] = std::array::from_fn(|i| e[i] as f64);
-        let (x, k) = crate::geometry::pose_encoding_to_extri_intri(&enc, h, w);
+        let (pose, k) = crate::geometry::pose_encoding_to_extri_intri(&enc, h, w);
+        let x = crate::geometry::isometry_to_matrix(&pose);
         for r in 0..3 {
             for c in 0..4 {
                 ext.push(x[(r, c)] as f32);

@@ -107,6 +107,9 @@ pub fn write_sequence(seq: &Sequence, dir: &Path, opts: &WriteOptions) -> anyhow
         .with_context(|| format!("cannot write {}", gt_path.display()))?;
 
     let exts = seq.extrinsics();
+    // cameras.json stores each pose as its 3x4 `[R | t]` rows.
+    let ext_rows: Vec<nalgebra::Matrix3x4<f64>> =
+        exts.iter().map(crate::geometry::isometry_to_matrix).collect();
     let k = seq.scene.intrinsics;
     let mat = |m: &dyn Fn(usize, usize) -> f64, r: usize, c: usize| -> Vec<Vec<f64>> {
         (0..r).map(|i| (0..c).map(|j| m(i, j)).collect()).collect()
@@ -125,7 +128,7 @@ pub fn write_sequence(seq: &Sequence, dir: &Path, opts: &WriteOptions) -> anyhow
             "shape": o.shape, "rigid": o.is_rigid()
         })).collect::<Vec<_>>(),
         "intrinsics": (0..s).map(|_| mat(&|i, j| k[(i, j)], 3, 3)).collect::<Vec<_>>(),
-        "extrinsics": exts.iter().map(|e| mat(&|i, j| e[(i, j)], 3, 4)).collect::<Vec<_>>(),
+        "extrinsics": ext_rows.iter().map(|e| mat(&|i, j| e[(i, j)], 3, 4)).collect::<Vec<_>>(),
         "pose_encoding": exts.iter().map(|e| crate::geometry::extri_intri_to_pose_encoding(e, &k, h, w).to_vec()).collect::<Vec<_>>(),
     });
     let json_path = dir.join("cameras.json");
@@ -144,7 +147,7 @@ pub struct SequenceFiles {
     /// `[S]` RGB images.
     pub rgb: Vec<image::RgbImage>,
     pub intrinsics: Vec<nalgebra::Matrix3<f64>>,
-    pub extrinsics: Vec<nalgebra::Matrix3x4<f64>>,
+    pub extrinsics: Vec<nalgebra::Isometry3<f64>>,
     /// `[S*H*W]` each (docs/formats.md#synthetic-sequences gives the meaning of every tensor).
     pub depth: Vec<f32>,
     pub world_points: Vec<[f32; 3]>,
@@ -244,7 +247,10 @@ pub fn read_sequence(dir: &Path) -> anyhow::Result<SequenceFiles> {
         json_path.display()
     );
     let intrinsics = matrices::<3, 3>(&cams, "intrinsics", s, &json_path)?;
-    let extrinsics = matrices::<3, 4>(&cams, "extrinsics", s, &json_path)?;
+    let extrinsics = matrices::<3, 4>(&cams, "extrinsics", s, &json_path)?
+        .iter()
+        .map(crate::geometry::isometry_from_matrix)
+        .collect();
 
     let gt_path = dir.join("gt.safetensors");
     let bytes = std::fs::read(&gt_path)

@@ -2,7 +2,7 @@
 
 use super::generate::{build_scene, SynthConfig};
 use super::scene::{Scene, SurfaceRef};
-use nalgebra::{Matrix3, Matrix3x4, Vector3};
+use nalgebra::{Isometry3, Matrix3, Vector3};
 use rayon::prelude::*;
 
 /// One rendered frame, all buffers row-major over `H x W`.
@@ -156,7 +156,7 @@ impl Scene {
         (p, vis)
     }
 
-    pub fn extrinsics(&self) -> Vec<Matrix3x4<f64>> {
+    pub fn extrinsics(&self) -> Vec<Isometry3<f64>> {
         (0..self.frames())
             .map(|k| self.camera.extrinsic(k))
             .collect()
@@ -192,7 +192,7 @@ impl Sequence {
     }
 
     /// Camera-from-world extrinsics, OpenCV convention, one per frame.
-    pub fn extrinsics(&self) -> Vec<Matrix3x4<f64>> {
+    pub fn extrinsics(&self) -> Vec<Isometry3<f64>> {
         self.scene.extrinsics()
     }
 

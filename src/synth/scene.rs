@@ -9,7 +9,7 @@
 //! time is exact: that is where motion maps and 3D tracks come from.
 
 use super::texture::Texture;
-use nalgebra::{Matrix3, Matrix3x4, Rotation3, Unit, Vector3};
+use nalgebra::{Isometry3, Matrix3, Rotation3, Unit, UnitQuaternion, Vector3};
 
 /// Canonical shape of an object.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
@@ -199,14 +199,12 @@ pub struct CameraPath {
 }
 
 impl CameraPath {
-    /// Camera-from-world extrinsic `[R | t]` of frame `k` (OpenCV): `R = R_wc^T`, `t = -R C`.
-    pub fn extrinsic(&self, k: usize) -> Matrix3x4<f64> {
+    /// Camera-from-world extrinsic of frame `k` (OpenCV): `R = R_wc^T`, `t = -R C`. The path's
+    /// rotations are exact, so the isometry holds them without projection.
+    pub fn extrinsic(&self, k: usize) -> Isometry3<f64> {
         let r = self.rotations[k].inverse();
         let t = -(r * self.centers[k]);
-        let mut e = Matrix3x4::zeros();
-        e.fixed_view_mut::<3, 3>(0, 0).copy_from(r.matrix());
-        e.set_column(3, &t);
-        e
+        Isometry3::from_parts(t.into(), UnitQuaternion::from_rotation_matrix(&r))
     }
 }
 

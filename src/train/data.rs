@@ -402,7 +402,7 @@ mod tests {
         assert_eq!(c.out_w % 14, 0);
         assert_eq!(c.out_h % 14, 0);
         let ko = c.intrinsics(&k);
-        let ext = nalgebra::Matrix3x4::identity();
+        let ext = nalgebra::Isometry3::identity();
         let p = Vector3::new(0.3, -0.2, 2.0);
         let (u, v, _) = project(&k, &ext, &p).unwrap();
         let (uo, vo, _) = project(&ko, &ext, &p).unwrap();
