@@ -17,10 +17,9 @@ use super::data::{
     EvalSequence,
 };
 use super::spec::LoadOptions;
-use crate::geometry::pose_encoding::quat_to_rotation;
-use crate::geometry::{cam_from_world, isometry_from_matrix, world_from_cam};
+use crate::geometry::{cam_from_world, world_from_cam};
 use anyhow::Context;
-use nalgebra::{Isometry3, Matrix3, Matrix3x4, Vector3, Vector4};
+use nalgebra::{Isometry3, Matrix3, Quaternion, Translation3, UnitQuaternion, Vector3, Vector4};
 use std::path::{Path, PathBuf};
 
 /// Maximum timestamp difference for association, seconds.
@@ -121,14 +120,16 @@ pub fn load(dir: &Path, opts: &LoadOptions) -> anyhow::Result<EvalSequence> {
             gt_path.display(),
             gt[g].0
         );
-        let mut wc = Matrix3x4::zeros();
-        wc.fixed_view_mut::<3, 3>(0, 0)
-            .copy_from(&quat_to_rotation(&q));
-        wc.set_column(3, &Vector3::new(v[0], v[1], v[2]));
+        // TUM stores world-from-camera as `tx ty tz qx qy qz qw`; the quaternion need not be
+        // exactly unit.
+        let world_from_cam = Isometry3::from_parts(
+            Translation3::new(v[0], v[1], v[2]),
+            UnitQuaternion::new_normalize(Quaternion::new(q[3], q[0], q[1], q[2])),
+        );
         assoc.push((
             dir.join(&f[0]),
             dir.join(&depth[d].1[0]),
-            isometry_from_matrix(&wc).inverse(),
+            world_from_cam.inverse(),
         ));
     }
     anyhow::ensure!(
