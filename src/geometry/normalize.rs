@@ -93,7 +93,10 @@ mod tests {
     fn ext(angle: f64, t: [f64; 3]) -> Isometry3<f64> {
         let rot =
             Rotation3::from_axis_angle(&Unit::new_normalize(Vector3::new(1.0, 0.5, 0.2)), angle);
-        Isometry3::from_parts(Vector3::from(t).into(), UnitQuaternion::from_rotation_matrix(&rot))
+        Isometry3::from_parts(
+            Vector3::from(t).into(),
+            UnitQuaternion::from_rotation_matrix(&rot),
+        )
     }
 
     #[test]

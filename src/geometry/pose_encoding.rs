@@ -103,17 +103,7 @@ pub fn extri_intri_to_pose_encoding(
     let (h, w) = (height as f64, width as f64);
     let fov_h = 2.0 * ((h / 2.0) / intr[(1, 1)]).atan();
     let fov_w = 2.0 * ((w / 2.0) / intr[(0, 0)]).atan();
-    [
-        t.x,
-        t.y,
-        t.z,
-        q[0],
-        q[1],
-        q[2],
-        q[3],
-        fov_h,
-        fov_w,
-    ]
+    [t.x, t.y, t.z, q[0], q[1], q[2], q[3], fov_h, fov_w]
 }
 
 #[cfg(test)]

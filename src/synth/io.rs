@@ -108,8 +108,10 @@ pub fn write_sequence(seq: &Sequence, dir: &Path, opts: &WriteOptions) -> anyhow
 
     let exts = seq.extrinsics();
     // cameras.json stores each pose as its 3x4 `[R | t]` rows.
-    let ext_rows: Vec<nalgebra::Matrix3x4<f64>> =
-        exts.iter().map(crate::geometry::isometry_to_matrix).collect();
+    let ext_rows: Vec<nalgebra::Matrix3x4<f64>> = exts
+        .iter()
+        .map(crate::geometry::isometry_to_matrix)
+        .collect();
     let k = seq.scene.intrinsics;
     let mat = |m: &dyn Fn(usize, usize) -> f64, r: usize, c: usize| -> Vec<Vec<f64>> {
         (0..r).map(|i| (0..c).map(|j| m(i, j)).collect()).collect()
