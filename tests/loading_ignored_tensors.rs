@@ -16,12 +16,7 @@ fn fixtures() -> PathBuf {
 
 /// The tiny VGGT fixture's config with the three DePT3R additions.
 fn tiny_dept3r() -> ModelConfig {
-    ModelConfig {
-        motion_head: true,
-        intrinsic_embed: true,
-        query_embed: true,
-        ..ModelConfig::tiny()
-    }
+    ModelConfig::tiny().with_dept3r_additions()
 }
 
 /// The names of VGGT-1B's tracking-head tensors.

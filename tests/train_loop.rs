@@ -19,12 +19,7 @@ fn fixture() -> PathBuf {
 
 /// The fixture's size with the three DePT3R additions.
 fn tiny_dept3r() -> ModelConfig {
-    ModelConfig {
-        motion_head: true,
-        intrinsic_embed: true,
-        query_embed: true,
-        ..ModelConfig::tiny()
-    }
+    ModelConfig::tiny().with_dept3r_additions()
 }
 
 fn opts(steps: usize) -> TrainOptions {

@@ -6,7 +6,7 @@ use super::error::BagError;
 use super::reader::{BagReader, DEFAULT_RECORD_LENGTH_LIMIT};
 use super::writer::{BagWriter, Qos};
 use crate::msgs::dept3r::{TrackArray, WindowState};
-use crate::msgs::sensor::{CameraInfo, Image, PointCloud2};
+use crate::msgs::sensor::{CameraInfo, CompressedImage, Image, PointCloud2};
 use crate::msgs::tf2::TFMessage;
 use crate::msgs::visualization::MarkerArray;
 use crate::msgs::{from_cdr, RosMessage};
@@ -346,9 +346,6 @@ impl Run<'_, '_> {
     }
 }
 
-const IMAGE: &str = "sensor_msgs/msg/Image";
-const COMPRESSED: &str = "sensor_msgs/msg/CompressedImage";
-
 fn namespace_of(topic: &str) -> &str {
     let t = topic.trim_end_matches("/compressed");
     t.rsplit_once('/').map(|(ns, _)| ns).unwrap_or("")
@@ -446,7 +443,7 @@ pub fn replay(
         let ch = &msg.channel;
         let schema = ch.schema.as_ref().map(|s| s.name.as_str()).unwrap_or("");
         if topics_seen.insert((ch.topic.clone(), schema.to_string())) {
-            if image_topic.is_none() && (schema == IMAGE || schema == COMPRESSED) {
+            if image_topic.is_none() && ImageKind::from_type_name(schema).is_some() {
                 tracing::info!("using image topic {} ({schema})", ch.topic);
                 image_topic = Some(ch.topic.clone());
             }
@@ -518,7 +515,7 @@ pub fn replay(
                     topic: ch.topic.clone(),
                     found: schema.to_string(),
                     encoding: ch.message_encoding.clone(),
-                    expected: format!("{IMAGE} or {COMPRESSED}"),
+                    expected: format!("{} or {}", Image::type_name(), CompressedImage::type_name()),
                 })
             }
         };

@@ -118,11 +118,17 @@ impl ModelConfig {
 
     /// VGGT-1B plus the three DePT3R additions.
     pub fn dept3r_1b() -> Self {
+        Self::vggt_1b().with_dept3r_additions()
+    }
+
+    /// The same network with the three DePT3R additions on: the motion head and the intrinsic
+    /// and query embeddings.
+    pub fn with_dept3r_additions(self) -> Self {
         Self {
             motion_head: true,
             intrinsic_embed: true,
             query_embed: true,
-            ..Self::vggt_1b()
+            ..self
         }
     }
 

@@ -440,7 +440,7 @@ impl Run<'_> {
             .state
             .then(|| self.state(world_header, &pred, latency, query));
         let dense = DenseSource {
-            query_rgb: query.pre.rgb.clone(),
+            query_rgb: std::sync::Arc::clone(&query.pre.rgb),
             cam_from_world,
             height: query.pre.height,
             width: query.pre.width,

@@ -101,7 +101,7 @@ pub struct DenseSource {
     /// The model's prediction for the window.
     pub prediction: DensePrediction,
     /// `[H, W, 3]` RGB8 of the query frame at the model input size.
-    pub query_rgb: Vec<u8>,
+    pub query_rgb: std::sync::Arc<[u8]>,
     /// Window frame 0 ("world") to the query camera: published geometry is in the query camera.
     pub cam_from_world: Isometry3<f64>,
     pub height: usize,
@@ -378,7 +378,7 @@ mod tests {
         prediction.world_points[3 * 7] = f32::INFINITY; // a non-finite point of frame 0
         DenseSource {
             prediction,
-            query_rgb: (0..(h * w * 3) as u8).collect(),
+            query_rgb: (0..(h * w * 3) as u8).collect::<Vec<_>>().into(),
             // 90° about z plus a shift, so the in-place writers must transform like the cloud.
             cam_from_world: crate::geometry::isometry_from_rows(&[
                 0.0, -1.0, 0.0, 0.5, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.25,

@@ -17,8 +17,9 @@ pub const PATCH: usize = 14;
 pub struct Preprocessed {
     /// `[3, H, W]` RGB in [0, 1].
     pub chw: Vec<f32>,
-    /// `[H, W, 3]` RGB8 of the same pixels (colours of the output clouds).
-    pub rgb: Vec<u8>,
+    /// `[H, W, 3]` RGB8 of the same pixels (colours of the output clouds). Shared, so the
+    /// outputs of a run colour their clouds from the window's frame without a copy.
+    pub rgb: std::sync::Arc<[u8]>,
     pub width: usize,
     pub height: usize,
     /// Intrinsics in model-input pixels.
@@ -107,7 +108,7 @@ pub fn preprocess(
     };
     let top = (resized_h - crop_h) / 2;
     let row = model_width * 3;
-    let rgb = resized[top * row..(top + crop_h) * row].to_vec();
+    let rgb: std::sync::Arc<[u8]> = resized[top * row..(top + crop_h) * row].into();
     let plane = crop_h * model_width;
     let mut chw = vec![0f32; 3 * plane];
     for (i, px) in rgb.chunks_exact(3).enumerate() {
@@ -187,7 +188,7 @@ mod tests {
     fn identity_size_keeps_pixels_and_normalises() {
         let f = frame(28, 28);
         let p = preprocess(&f, &k(10.0, 13.5, 13.5), 28, 518).unwrap();
-        assert_eq!(p.rgb, f.data);
+        assert_eq!(&p.rgb[..], &f.data[..]);
         assert_eq!(p.chw.len(), 3 * 28 * 28);
         assert!((p.chw[5] - 5.0 / 255.0).abs() < 1e-7);
         assert!((p.chw[2 * 784] - 7.0 / 255.0).abs() < 1e-7);

@@ -123,11 +123,25 @@ pub fn assert_low_precision_close(p: MatmulPrecision, tol: f32) {
         assert!(e < tol, "[{p}] {name}: relative max error {e} > {tol}");
         worst = worst.max(e);
     }
-    // The host backend without AMX runs a bf16/f16 request in f32, its faster path.
     if model.products_precision() != MatmulPrecision::F32 {
         assert!(
             worst > 1e-6,
             "[{p}] outputs equal f32's: the precision was not applied"
         );
+    } else {
+        // The host backend without AMX runs a bf16/f16 request in f32, its faster path: then
+        // the outputs are exactly those of an f32 model.
+        let f32_out = run(&load_model());
+        for (name, a, b) in [
+            ("depth", &out.depth, &f32_out.depth),
+            ("world_points", &out.world_points, &f32_out.world_points),
+            ("pose_enc", &out.pose_enc, &f32_out.pose_enc),
+        ] {
+            let d = max_abs_diff(a, b);
+            assert_eq!(
+                d, 0.0,
+                "[{p}] {name} differs from f32 by {d} with f32 products"
+            );
+        }
     }
 }
