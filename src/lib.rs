@@ -11,6 +11,7 @@
 //!   node and the replay;
 //! - [`msgs`]: ROS message types (serde, CDR);
 //! - [`bag`]: MCAP reading, writing and replay;
+//! - [`ranges`]: the allowed range of every user-set count, size, time and threshold;
 //! - `ros` (feature `ros`): the ROS 2 node;
 //! - `ipc` (feature `ipc`): zero-copy outputs over iceoryx2;
 //! - `train` (feature `train`): losses and the trainer.
@@ -27,6 +28,7 @@ pub mod kernels;
 pub mod model;
 pub mod msgs;
 pub mod pipeline;
+pub mod ranges;
 #[cfg(feature = "ros")]
 pub mod ros;
 pub mod synth;

@@ -70,9 +70,9 @@ impl std::str::FromStr for DataSpec {
                 let count: usize = n
                     .parse()
                     .map_err(|e| format!("synth: bad sequence count {n:?}: {e}"))?;
-                if count == 0 {
-                    return Err("synth: the sequence count must be at least 1".into());
-                }
+                crate::ranges::SEQUENCES
+                    .check_usize(count)
+                    .map_err(|e| format!("synth: {e}"))?;
                 Ok(Self::Synth { count, seed })
             }
             "tapvid3d" => Ok(Self::TapVid3d(path()?)),

@@ -17,6 +17,7 @@ use serde::{Deserialize, Serialize};
 use std::path::Path;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct VitConfig {
     pub depth: usize,
     pub num_heads: usize,
@@ -24,6 +25,7 @@ pub struct VitConfig {
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct AggregatorConfig {
     pub depth: usize,
     pub num_heads: usize,
@@ -37,6 +39,7 @@ fn default_rope_freq() -> f64 {
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct CameraHeadConfig {
     pub trunk_depth: usize,
     pub num_heads: usize,
@@ -50,6 +53,7 @@ fn default_iterations() -> usize {
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct DptConfig {
     pub features: usize,
     pub out_channels: [usize; 4],
@@ -57,6 +61,7 @@ pub struct DptConfig {
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ModelConfig {
     pub img_size: usize,
     pub patch_size: usize,
@@ -261,6 +266,7 @@ impl ModelConfig {
 
     /// Checks the relations the network relies on, naming the offending value.
     pub fn validate(&self) -> anyhow::Result<()> {
+        self.validate_ranges()?;
         let e = self.embed_dim;
         let check_heads = |what: &str, dim: usize, heads: usize, div: usize| {
             if heads == 0 || !dim.is_multiple_of(heads) || !(dim / heads).is_multiple_of(div) {
@@ -313,6 +319,65 @@ impl ModelConfig {
         }
         Ok(())
     }
+
+    /// Each size, count and ratio on its own: positive, finite and small enough to build. The
+    /// bounds are far above VGGT-1B's; they keep a typo (a depth of 10^9, a rope_freq of 0,
+    /// which makes every rotation NaN) from building a network that never returns or computes
+    /// nonsense.
+    fn validate_ranges(&self) -> anyhow::Result<()> {
+        use crate::ranges::{Count, Real, CAMERA_ITERATIONS, INPUT_WIDTH};
+        let count = |field: &str, min: u64, max: u64, v: usize| -> anyhow::Result<()> {
+            let c = Count {
+                what: "value",
+                min,
+                max,
+                multiple_of: 1,
+                why: "what the network can be built with",
+            };
+            c.check_usize(v)
+                .map(|_| ())
+                .map_err(|e| anyhow::anyhow!("model config {field}: {e}"))
+        };
+        let real = |field: &str, v: f64, max: f64| -> anyhow::Result<()> {
+            // The smallest positive value, not 0: both are divisors or bases of a power.
+            let r = Real {
+                what: "value",
+                min: f64::MIN_POSITIVE,
+                max,
+                why: "a positive finite number",
+            };
+            r.check(v)
+                .map(|_| ())
+                .map_err(|e| anyhow::anyhow!("model config {field}: {e}"))
+        };
+        count("img_size", 1, INPUT_WIDTH.max, self.img_size)?;
+        count("patch_size", 1, 64, self.patch_size)?;
+        count("embed_dim", 1, 16384, self.embed_dim)?;
+        count("num_register_tokens", 0, 64, self.num_register_tokens)?;
+        count("patch_embed.depth", 1, 256, self.patch_embed.depth)?;
+        count("patch_embed.num_heads", 1, 1024, self.patch_embed.num_heads)?;
+        real("patch_embed.mlp_ratio", self.patch_embed.mlp_ratio, 64.0)?;
+        count("aggregator.depth", 1, 256, self.aggregator.depth)?;
+        count("aggregator.num_heads", 1, 1024, self.aggregator.num_heads)?;
+        real("aggregator.mlp_ratio", self.aggregator.mlp_ratio, 64.0)?;
+        real("aggregator.rope_freq", self.aggregator.rope_freq, 1e12)?;
+        count(
+            "camera_head.trunk_depth",
+            1,
+            256,
+            self.camera_head.trunk_depth,
+        )?;
+        count("camera_head.num_heads", 1, 1024, self.camera_head.num_heads)?;
+        real("camera_head.mlp_ratio", self.camera_head.mlp_ratio, 64.0)?;
+        CAMERA_ITERATIONS
+            .check_usize(self.camera_head.iterations)
+            .map_err(|e| anyhow::anyhow!("model config camera_head.iterations: {e}"))?;
+        count("dpt.features", 8, 4096, self.dpt.features)?;
+        for (i, &c) in self.dpt.out_channels.iter().enumerate() {
+            count(&format!("dpt.out_channels[{i}]"), 4, 16384, c)?;
+        }
+        Ok(())
+    }
 }
 
 #[cfg(test)]
@@ -341,6 +406,67 @@ mod tests {
         assert!(ModelConfig::dept3r_1b().motion_head);
         assert!(!ModelConfig::vggt_1b().motion_head);
         assert_eq!(ModelConfig::vggt_1b().needed_layers(), vec![4, 11, 17, 23]);
+    }
+
+    fn tiny_json_with(edit: impl FnOnce(&mut serde_json::Value)) -> String {
+        let mut v: serde_json::Value =
+            serde_json::from_str(&ModelConfig::tiny().to_json()).unwrap();
+        edit(&mut v);
+        v.to_string()
+    }
+
+    #[test]
+    fn unknown_fields_are_rejected_naming_them() {
+        let text = tiny_json_with(|v| v["embed_dims"] = 128.into());
+        let e = format!("{:#}", ModelConfig::from_json(&text).unwrap_err());
+        assert!(e.contains("unknown field `embed_dims`"), "{e}");
+        let text = tiny_json_with(|v| v["aggregator"]["rope_frequency"] = 100.0.into());
+        let e = format!("{:#}", ModelConfig::from_json(&text).unwrap_err());
+        assert!(e.contains("unknown field `rope_frequency`"), "{e}");
+    }
+
+    #[test]
+    fn rope_freq_must_be_positive_and_finite() {
+        for bad in [0.0, -1.0] {
+            let text = tiny_json_with(|v| v["aggregator"]["rope_freq"] = bad.into());
+            let e = format!("{:#}", ModelConfig::from_json(&text).unwrap_err());
+            assert!(
+                e.contains("aggregator.rope_freq") && e.contains("positive"),
+                "{bad}: {e}"
+            );
+        }
+        let mut c = ModelConfig::tiny();
+        c.aggregator.rope_freq = f64::NAN;
+        let e = c.validate().unwrap_err().to_string();
+        assert!(
+            e.contains("aggregator.rope_freq") && e.contains("NaN"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn sizes_and_counts_are_bounded_naming_the_field() {
+        let text = tiny_json_with(|v| v["camera_head"]["iterations"] = 1_000_000_000u64.into());
+        let e = format!("{:#}", ModelConfig::from_json(&text).unwrap_err());
+        assert!(
+            e.contains("camera_head.iterations") && e.contains("1..=64"),
+            "{e}"
+        );
+        let mut c = ModelConfig::tiny();
+        c.embed_dim = 0;
+        let e = c.validate().unwrap_err().to_string();
+        assert!(
+            e.contains("embed_dim 0") || e.contains("embed_dim: value 0"),
+            "{e}"
+        );
+        let mut c = ModelConfig::tiny();
+        c.patch_embed.mlp_ratio = f64::INFINITY;
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("patch_embed.mlp_ratio"), "{e}");
+        let mut c = ModelConfig::tiny();
+        c.aggregator.num_heads = 3;
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("aggregator") && e.contains("3 heads"), "{e}");
     }
 
     #[test]

@@ -8,6 +8,7 @@
 
 use super::args::RosArgs;
 use crate::pipeline::{EngineConfig, MotionSource, SyncConfig, TrackMode};
+use crate::ranges::{self, Count, Real};
 use anyhow::{anyhow, bail, Context};
 use ros2_client::ParameterValue;
 use serde_yaml::Value;
@@ -37,10 +38,18 @@ fn any(_: &ParameterValue) -> Result<(), String> {
     Ok(())
 }
 
-fn int_in(v: &ParameterValue, lo: i64, hi: i64) -> Result<(), String> {
+/// An integer parameter in one of the shared ranges (the `dept3r replay` flags use the same).
+fn count_in(v: &ParameterValue, range: &Count) -> Result<(), String> {
     match v {
-        ParameterValue::Integer(i) if (lo..=hi).contains(i) => Ok(()),
-        ParameterValue::Integer(i) => Err(format!("{i} is outside {lo}..={hi}")),
+        ParameterValue::Integer(i) => range.check_i64(*i).map(|_| ()).map_err(|e| e.0),
+        _ => Ok(()),
+    }
+}
+
+/// A double parameter in one of the shared ranges; NaN and the infinities never are.
+fn real_in(v: &ParameterValue, range: &Real) -> Result<(), String> {
+    match v {
+        ParameterValue::Double(d) => range.check(*d).map(|_| ()).map_err(|e| e.0),
         _ => Ok(()),
     }
 }
@@ -49,14 +58,6 @@ fn one_of(v: &ParameterValue, allowed: &[&str]) -> Result<(), String> {
     match v {
         ParameterValue::String(s) if allowed.contains(&s.as_str()) => Ok(()),
         ParameterValue::String(s) => Err(format!("{s:?} is not one of {allowed:?}")),
-        _ => Ok(()),
-    }
-}
-
-fn non_negative(v: &ParameterValue) -> Result<(), String> {
-    match v {
-        ParameterValue::Double(d) if d.is_finite() && *d >= 0.0 => Ok(()),
-        ParameterValue::Double(d) => Err(format!("{d} must be a finite number >= 0")),
         _ => Ok(()),
     }
 }
@@ -147,13 +148,10 @@ pub fn declarations() -> Vec<Decl> {
             name: "model.input_width",
             default: P::Integer(0),
             change: Change::Startup,
-            description: "model input width in pixels, a multiple of 14; 0: the model's own",
-            check: |v| {
-                int_in(v, 0, 4088)?;
-                match v {
-                    P::Integer(i) if i % 14 != 0 => Err(format!("{i} is not a multiple of 14")),
-                    _ => Ok(()),
-                }
+            description: "model input width in pixels, a multiple of 14 in 14..=1036; 0: the model's own",
+            check: |v| match v {
+                P::Integer(0) => Ok(()),
+                v => count_in(v, &ranges::INPUT_WIDTH),
             },
         },
         Decl {
@@ -182,15 +180,15 @@ pub fn declarations() -> Vec<Decl> {
             name: "window_size",
             default: int(d.window_size),
             change: Change::Live,
-            description: "frames per window (>= 2); a change applies from the next window",
-            check: |v| int_in(v, 2, 64),
+            description: "frames per window (2..=64); a change applies from the next window",
+            check: |v| count_in(v, &ranges::WINDOW),
         },
         Decl {
             name: "stride",
             default: int(d.stride),
             change: Change::Live,
-            description: "run the model every `stride` frames",
-            check: |v| int_in(v, 1, 64),
+            description: "run the model every `stride` frames (1..=64)",
+            check: |v| count_in(v, &ranges::STRIDE),
         },
         Decl {
             name: "track_mode",
@@ -203,8 +201,8 @@ pub fn declarations() -> Vec<Decl> {
             name: "track_step",
             default: int(d.track_step),
             change: Change::Live,
-            description: "spacing of the track grid in model-input pixels",
-            check: |v| int_in(v, 1, 512),
+            description: "spacing of the track grid in model-input pixels (1..=1036)",
+            check: |v| count_in(v, &ranges::TRACK_STEP),
         },
         Decl {
             name: "motion_source",
@@ -217,8 +215,8 @@ pub fn declarations() -> Vec<Decl> {
             name: "confidence_threshold",
             default: P::Double(d.confidence_threshold.into()),
             change: Change::Live,
-            description: "pixels under this confidence are NaN and start no track",
-            check: non_negative,
+            description: "pixels under this confidence are NaN and start no track (0..=1e6)",
+            check: |v| real_in(v, &ranges::CONFIDENCE),
         },
         Decl {
             name: "world_frame",
@@ -231,15 +229,15 @@ pub fn declarations() -> Vec<Decl> {
             name: "sync_slop",
             default: P::Double(d.sync_slop_ns as f64 / 1e9),
             change: Change::Startup,
-            description: "largest image/camera_info stamp difference for a nearest match, s",
-            check: non_negative,
+            description: "largest image/camera_info stamp difference for a nearest match, s (0..=10)",
+            check: |v| real_in(v, &ranges::SYNC_SLOP_S),
         },
         Decl {
             name: "queue_size",
             default: int(d.queue_size),
             change: Change::Startup,
-            description: "paired frames waiting for the worker; when full the oldest is dropped",
-            check: |v| int_in(v, 1, 1000),
+            description: "paired frames waiting for the worker (1..=1000); when full the oldest is dropped",
+            check: |v| count_in(v, &ranges::QUEUE),
         },
         Decl {
             name: "subscribe_compressed",
@@ -259,8 +257,8 @@ pub fn declarations() -> Vec<Decl> {
             name: "output_qos.depth",
             default: int(d.output_depth),
             change: Change::Startup,
-            description: "history depth of the large outputs",
-            check: |v| int_in(v, 1, 1000),
+            description: "history depth of the large outputs (1..=1000)",
+            check: |v| count_in(v, &ranges::QUEUE),
         },
         b("publish_tf", d.publish.tf, "publish world_frame -> camera on /tf"),
         b("publish_points", d.publish.points, "publish ~/points"),
@@ -611,6 +609,46 @@ impl Settings {
         }
     }
 
+    /// Checks every count, size and threshold against [`crate::ranges`] (the table the
+    /// `dept3r` flags use), naming the parameter. [`validate`] already holds each value set
+    /// through a declaration to this; settings built some other way are checked here.
+    pub fn validate(&self) -> Result<(), String> {
+        let count = |name: &str, range: &Count, v: usize| {
+            range
+                .check_usize(v)
+                .map(|_| ())
+                .map_err(|e| format!("parameter {name}: {e}"))
+        };
+        let real = |name: &str, range: &Real, v: f64| {
+            range
+                .check(v)
+                .map(|_| ())
+                .map_err(|e| format!("parameter {name}: {e}"))
+        };
+        if let Some(w) = self.model_input_width {
+            count("model.input_width", &ranges::INPUT_WIDTH, w)?;
+        }
+        count("window_size", &ranges::WINDOW, self.window_size)?;
+        count("stride", &ranges::STRIDE, self.stride)?;
+        count("track_step", &ranges::TRACK_STEP, self.track_step)?;
+        real(
+            "confidence_threshold",
+            &ranges::CONFIDENCE,
+            self.confidence_threshold.into(),
+        )?;
+        real(
+            "sync_slop",
+            &ranges::SYNC_SLOP_S,
+            self.sync_slop_ns as f64 / 1e9,
+        )?;
+        count("queue_size", &ranges::QUEUE, self.queue_size)?;
+        count("output_qos.depth", &ranges::QUEUE, self.output_depth)?;
+        if self.device.is_empty() {
+            return Err("parameter device: empty (cpu, cuda or cuda:N)".into());
+        }
+        Ok(())
+    }
+
     /// The engine settings these parameters select.
     pub fn engine(&self) -> crate::pipeline::EngineConfig {
         crate::pipeline::EngineConfig {
@@ -731,6 +769,74 @@ mod tests {
         };
         assert_eq!(settings(""), None);
         assert_eq!(settings("bf16"), Some(MatmulPrecision::Bf16));
+    }
+
+    #[test]
+    fn settings_validate_holds_each_field_to_the_shared_ranges() {
+        assert_eq!(Settings::default().validate(), Ok(()));
+        let bad = [
+            (
+                Settings {
+                    window_size: usize::MAX,
+                    ..Settings::default()
+                },
+                "window_size",
+            ),
+            (
+                Settings {
+                    stride: 0,
+                    ..Settings::default()
+                },
+                "stride",
+            ),
+            (
+                Settings {
+                    model_input_width: Some(14000),
+                    ..Settings::default()
+                },
+                "model.input_width",
+            ),
+            (
+                Settings {
+                    confidence_threshold: f32::NAN,
+                    ..Settings::default()
+                },
+                "confidence_threshold",
+            ),
+            (
+                Settings {
+                    sync_slop_ns: i64::MAX,
+                    ..Settings::default()
+                },
+                "sync_slop",
+            ),
+            (
+                Settings {
+                    queue_size: 0,
+                    ..Settings::default()
+                },
+                "queue_size",
+            ),
+        ];
+        for (s, name) in bad {
+            let e = s.validate().unwrap_err();
+            assert!(e.contains(name) && e.contains("..="), "{name}: {e}");
+        }
+    }
+
+    #[test]
+    fn parameters_and_flags_share_the_ranges() {
+        let e = validate("model.input_width", &P::Integer(14000)).unwrap_err();
+        assert!(e.contains("14000") && e.contains("14..=1036"), "{e}");
+        assert!(validate("model.input_width", &P::Integer(0)).is_ok());
+        assert!(validate("model.input_width", &P::Integer(1036)).is_ok());
+        let e = validate("window_size", &P::Integer(i64::MAX)).unwrap_err();
+        assert!(e.contains("2..=64"), "{e}");
+        let e = validate("window_size", &P::Integer(-5)).unwrap_err();
+        assert!(e.contains("-5"), "{e}");
+        let e = validate("sync_slop", &P::Double(f64::INFINITY)).unwrap_err();
+        assert!(e.contains("sync_slop") && e.contains("finite"), "{e}");
+        assert!(validate("sync_slop", &P::Double(0.5)).is_ok());
     }
 
     #[test]

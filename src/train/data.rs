@@ -20,6 +20,7 @@ pub const TRAIN_SEED_LIMIT: u64 = 1_000_000;
 
 /// How samples are drawn.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct SampleConfig {
     /// Rendered size (before the crop); the model input keeps this width.
     pub width: usize,
@@ -37,6 +38,58 @@ pub struct SampleConfig {
     pub jitter: f64,
     /// Fraction of "busy" scenes (the rest "default").
     pub busy_fraction: f64,
+}
+
+impl SampleConfig {
+    /// Checks the sizes, counts and probabilities; the message starts with the field's name.
+    pub fn validate(&self) -> Result<(), String> {
+        use crate::ranges as r;
+        let count = |field: &str, range: &r::Count, v: usize| {
+            range
+                .check_usize(v)
+                .map(|_| ())
+                .map_err(|e| format!("{field}: {e}"))
+        };
+        let real = |field: &str, range: &r::Real, v: f64| {
+            range
+                .check(v)
+                .map(|_| ())
+                .map_err(|e| format!("{field}: {e}"))
+        };
+        count("width", &r::RENDER_SIDE, self.width)?;
+        count("height", &r::RENDER_SIDE, self.height)?;
+        count("min_frames", &r::FORWARD_FRAMES, self.min_frames)?;
+        count("max_frames", &r::FORWARD_FRAMES, self.max_frames)?;
+        if self.min_frames > self.max_frames {
+            return Err(format!(
+                "min_frames {} is above max_frames {}",
+                self.min_frames, self.max_frames
+            ));
+        }
+        count("max_stride", &r::CLIP_STRIDE, self.max_stride)?;
+        let fov = r::Real {
+            what: "field of view (degrees)",
+            min: 1.0,
+            max: 179.0,
+            why: "a pinhole camera sees less than 180 degrees",
+        };
+        real("fov_deg.0", &fov, self.fov_deg.0)?;
+        real("fov_deg.1", &fov, self.fov_deg.1)?;
+        if self.fov_deg.0 > self.fov_deg.1 {
+            return Err(format!(
+                "fov_deg ({}, {}) is not an increasing range",
+                self.fov_deg.0, self.fov_deg.1
+            ));
+        }
+        real("crop_prob", &r::FRACTION, self.crop_prob)?;
+        let min_crop = r::Real {
+            min: 0.05,
+            ..r::FRACTION
+        };
+        real("min_crop", &min_crop, self.min_crop)?;
+        real("jitter", &r::FRACTION, self.jitter)?;
+        real("busy_fraction", &r::FRACTION, self.busy_fraction)
+    }
 }
 
 impl Default for SampleConfig {

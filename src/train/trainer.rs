@@ -31,6 +31,7 @@ use crate::model::{save_checkpoint, Dept3r, ForwardOptions, ModelConfig};
 
 /// Loss weights (lambda_c, lambda_d, lambda_p, lambda_m).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct LossWeights {
     pub camera: f64,
     pub depth: f64,
@@ -52,6 +53,7 @@ impl Default for LossWeights {
 
 /// Everything that defines a run (stored in its checkpoints).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct TrainOptions {
     pub phases: Phases,
     /// Total steps over all phases of the run.
@@ -110,6 +112,53 @@ impl Default for TrainOptions {
 }
 
 impl TrainOptions {
+    /// Checks every count and rate against [`crate::ranges`], naming the field: a run whose
+    /// options come from a checkpoint's metadata is held to the same bounds as the flags.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        use crate::ranges::{self as r, Count};
+        let count = |field: &str, range: &Count, v: usize| {
+            range
+                .check_usize(v)
+                .map(|_| ())
+                .map_err(|e| anyhow::anyhow!("training option {field}: {e}"))
+        };
+        let real = |field: &str, range: &r::Real, v: f64| {
+            range
+                .check(v)
+                .map(|_| ())
+                .map_err(|e| anyhow::anyhow!("training option {field}: {e}"))
+        };
+        // Zero means "only at the end" for these two, so their range starts at 0.
+        let every = Count {
+            min: 0,
+            ..r::TRAIN_STEPS
+        };
+        count("steps", &r::TRAIN_STEPS, self.steps)?;
+        count("warmup", &every, self.warmup)?;
+        count("eval_every", &every, self.eval_every)?;
+        count("checkpoint_every", &every, self.checkpoint_every)?;
+        count("eval_sequences", &r::EVAL_SEQUENCES, self.eval_sequences)?;
+        count("eval_frames", &r::FORWARD_FRAMES, self.eval_frames)?;
+        real("phase1_fraction", &r::FRACTION, self.phase1_fraction)?;
+        real("final_lr_fraction", &r::FRACTION, self.final_lr_fraction)?;
+        real("lr1", &r::LEARNING_RATE, self.lr1)?;
+        real("lr2", &r::LEARNING_RATE, self.lr2)?;
+        real("fast_factor", &r::FAST_FACTOR, self.fast_factor)?;
+        real("clip_norm", &r::LOSS_WEIGHT, self.clip_norm)?;
+        let w = &self.weights;
+        for (field, v) in [
+            ("weights.camera", w.camera),
+            ("weights.depth", w.depth),
+            ("weights.point", w.point),
+            ("weights.motion", w.motion),
+        ] {
+            real(field, &r::LOSS_WEIGHT, v)?;
+        }
+        self.sample
+            .validate()
+            .map_err(|e| anyhow::anyhow!("training option sample.{e}"))
+    }
+
     /// Steps of phase 1 in this run.
     pub fn phase1_steps(&self) -> usize {
         match self.phases {
@@ -618,6 +667,7 @@ impl Trainer {
                 net
             }
         };
+        opts.validate()?;
         let phase = opts.phase_of(history.step.min(opts.steps.saturating_sub(1)));
         let mut adam = Adam::new(net.groups(phase, opts.fast_factor), opts.clip_norm)?;
         if let Some(st) = adam_state {

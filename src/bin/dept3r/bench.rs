@@ -6,6 +6,13 @@ use std::time::Instant;
 use anyhow::Context;
 use candle_core::{DType, Device, Tensor};
 use dept3r::model::{device_from_name, Dept3r, LoadOptions, ModelConfig};
+use dept3r::ranges::{self, Count};
+
+/// Timed runs: at least one, so there is a median.
+const TIMED_RUNS: Count = Count {
+    min: 1,
+    ..ranges::BENCH_RUNS
+};
 
 /// Time the forward pass: the tiny fixture model on its input, or a config with random
 /// weights on S frames of HxW. Prints the median of the timed runs and the process's peak
@@ -23,17 +30,20 @@ pub struct Args {
     /// x --height x --width.
     #[arg(long)]
     input: Option<PathBuf>,
-    #[arg(long, default_value_t = 1)]
+    /// Frames of the random input, 1..=64.
+    #[arg(long, default_value_t = 1, value_parser = |s: &str| ranges::FORWARD_FRAMES.parse_usize(s))]
     frames: usize,
-    #[arg(long, default_value_t = 518)]
+    /// Height of the random input, a multiple of 14 in 14..=1036.
+    #[arg(long, default_value_t = 518, value_parser = |s: &str| ranges::INPUT_HEIGHT.parse_usize(s))]
     height: usize,
-    #[arg(long, default_value_t = 518)]
+    /// Width of the random input, a multiple of 14 in 14..=1036.
+    #[arg(long, default_value_t = 518, value_parser = |s: &str| ranges::INPUT_WIDTH.parse_usize(s))]
     width: usize,
-    /// Untimed warm-up runs.
-    #[arg(long, default_value_t = 1)]
+    /// Untimed warm-up runs, 0..=1000.
+    #[arg(long, default_value_t = 1, value_parser = |s: &str| ranges::BENCH_RUNS.parse_usize(s))]
     warmup: usize,
-    /// Timed runs (the median is reported).
-    #[arg(long, default_value_t = 3)]
+    /// Timed runs (the median is reported), 1..=1000.
+    #[arg(long, default_value_t = 3, value_parser = |s: &str| TIMED_RUNS.parse_usize(s))]
     runs: usize,
     #[arg(long, default_value = "cpu")]
     device: String,

@@ -3,10 +3,25 @@
 use dept3r::eval::{
     evaluate_sequence, DataSpec, EvalReport, LoadOptions, OraclePredictor, Predictor,
 };
+use dept3r::ranges::{self, Real};
 use dept3r::synth::{Preset, SynthConfig};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
+
+/// The oracle's knobs: a positive scale, a noise of at most a kilometre.
+const ORACLE_SCALE: Real = Real {
+    what: "oracle scale",
+    min: 1e-6,
+    max: 1e6,
+    why: "a positive global scale",
+};
+const ORACLE_NOISE: Real = Real {
+    what: "oracle noise (m)",
+    min: 0.0,
+    max: 1e3,
+    why: "metres per coordinate",
+};
 
 /// What produces the predictions.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -37,26 +52,28 @@ pub struct Args {
     pub data: DataSpec,
     #[arg(long, value_enum, default_value_t = PredictorKind::Model)]
     pub predictor: PredictorKind,
-    /// Frames per sequence (the model runs once per frame for tracking).
-    #[arg(long, default_value_t = 8)]
+    /// Frames per sequence, 1..=64 (one window of the model, which runs once per frame for
+    /// tracking).
+    #[arg(long, default_value_t = 8, value_parser = |s: &str| ranges::FORWARD_FRAMES.parse_usize(s))]
     pub frames: usize,
-    /// Take every n-th frame of real datasets.
-    #[arg(long, default_value_t = 1)]
+    /// Take every n-th frame of real datasets, 1..=64.
+    #[arg(long, default_value_t = 1, value_parser = |s: &str| ranges::STRIDE.parse_usize(s))]
     pub stride: usize,
-    /// Model-input width for real datasets (height: same aspect, multiple of 14).
-    #[arg(long, default_value_t = 224)]
+    /// Model-input width for real datasets, a multiple of 14 in 14..=1036 (height: same
+    /// aspect, multiple of 14).
+    #[arg(long, default_value_t = 224, value_parser = |s: &str| ranges::INPUT_WIDTH.parse_usize(s))]
     pub width: usize,
-    /// Size of synthetic sequences, WxH.
+    /// Size of synthetic sequences, WxH, each side 2..=2048 (multiples of 14).
     #[arg(long, default_value = "224x168", value_parser = crate::synth::parse_size)]
     pub size: (usize, usize),
     /// Scene family of synthetic sequences.
     #[arg(long, value_enum, default_value_t = Preset::Default)]
     pub preset: Preset,
     /// Global scale the oracle multiplies its output by (the metrics must not care).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 1.0, value_parser = |s: &str| ORACLE_SCALE.parse_f32(s))]
     pub oracle_scale: f32,
     /// Uniform noise (+- metres per coordinate) the oracle adds to its point maps.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, value_parser = |s: &str| ORACLE_NOISE.parse_f32(s))]
     pub oracle_noise: f32,
     /// Print the tables as JSON.
     #[arg(long)]

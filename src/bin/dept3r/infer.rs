@@ -147,6 +147,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         _ => bail!("`images` must be [S, 3, H, W], got {:?}", images.dims()),
     };
     let (s, _, h, w) = images.dims4()?;
+    // The input's own size decides the forward pass's cost, so it is held to the same bounds
+    // as the flags that set it elsewhere.
+    let what = || format!("input {}", args.input.display());
+    dept3r::ranges::FORWARD_FRAMES
+        .check_usize(s)
+        .with_context(what)?;
+    dept3r::ranges::INPUT_WIDTH
+        .check_usize(w)
+        .with_context(what)?;
+    dept3r::ranges::INPUT_HEIGHT
+        .check_usize(h)
+        .with_context(what)?;
     let intrinsics = match &args.intrinsics {
         None => None,
         Some(p) => {

@@ -20,14 +20,14 @@ pub struct Args {
     /// Publishing node's name (with a short --service).
     #[arg(long, default_value = "dept3r")]
     pub node: String,
-    /// Exit after this many samples.
-    #[arg(long)]
+    /// Exit after this many samples (at least 1).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     pub count: Option<u64>,
-    /// Report a silent publisher after this many milliseconds without a sample.
-    #[arg(long, default_value_t = 2000)]
+    /// Report a silent publisher after this many milliseconds without a sample, 1..=3600000.
+    #[arg(long, default_value_t = 2000, value_parser = |s: &str| dept3r::ranges::DEADLINE_MS.parse(s))]
     pub deadline_ms: u64,
-    /// Give up (exit status 2) after this many seconds without any sample.
-    #[arg(long)]
+    /// Give up (exit status 2) after this many seconds without any sample (finite, 0..=86400).
+    #[arg(long, value_parser = |s: &str| dept3r::ranges::LISTEN_TIMEOUT_S.parse(s))]
     pub timeout_s: Option<f64>,
 }
 

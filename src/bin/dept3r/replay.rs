@@ -13,6 +13,7 @@ use dept3r::pipeline::engine::DEFAULT_DEVICE;
 use dept3r::pipeline::model::NetworkModel;
 use dept3r::pipeline::topics::default_node_fqn;
 use dept3r::pipeline::{EngineConfig, MotionSource, SyncConfig, TrackMode, WindowModel};
+use dept3r::ranges;
 use std::path::{Path, PathBuf};
 
 #[derive(clap::Args, Debug)]
@@ -28,11 +29,13 @@ pub struct Args {
     /// CameraInfo topic; default: the one beside the image topic, else the first.
     #[arg(long)]
     pub info_topic: Option<String>,
-    /// Window size N (frames per forward pass).
-    #[arg(long, default_value_t = EngineConfig::default().window)]
+    /// Window size N (frames per forward pass), 2..=64.
+    #[arg(long, default_value_t = EngineConfig::default().window,
+          value_parser = |s: &str| ranges::WINDOW.parse_usize(s))]
     pub window_size: usize,
-    /// Run the model every K frames.
-    #[arg(long, default_value_t = EngineConfig::default().stride)]
+    /// Run the model every K frames, 1..=64.
+    #[arg(long, default_value_t = EngineConfig::default().stride,
+          value_parser = |s: &str| ranges::STRIDE.parse_usize(s))]
     pub stride: usize,
     /// Model weights (safetensors). `--weights`, as in `dept3r infer`, is accepted too.
     #[arg(long, alias = "weights")]
@@ -41,9 +44,9 @@ pub struct Args {
     /// checkpoints that carry their config. `--config` is accepted too.
     #[arg(long, alias = "config")]
     pub model_config: Option<String>,
-    /// Model input width in pixels (a multiple of 14); default: the config's img_size.
-    /// `--input-width` is accepted too.
-    #[arg(long, alias = "input-width")]
+    /// Model input width in pixels, a multiple of 14 in 14..=1036 (twice VGGT's training
+    /// size); default: the config's img_size. `--input-width` is accepted too.
+    #[arg(long, alias = "input-width", value_parser = |s: &str| ranges::INPUT_WIDTH.parse_usize(s))]
     pub model_input_width: Option<usize>,
     /// Where the network runs: cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
     #[arg(long, default_value = DEFAULT_DEVICE)]
@@ -55,17 +58,18 @@ pub struct Args {
     /// `--precision` is accepted too.
     #[arg(long, alias = "precision")]
     pub model_precision: Option<dept3r::model::MatmulPrecision>,
-    /// Start this many seconds after the bag's first message.
-    #[arg(long)]
+    /// Start this many seconds after the bag's first message (finite, 0..=1e9).
+    #[arg(long, value_parser = |s: &str| ranges::BAG_OFFSET_S.parse(s))]
     pub start: Option<f64>,
-    /// End this many seconds after the bag's first message.
-    #[arg(long)]
+    /// End this many seconds after the bag's first message (finite, 0..=1e9).
+    #[arg(long, value_parser = |s: &str| ranges::BAG_OFFSET_S.parse(s))]
     pub end: Option<f64>,
-    /// Process at most this many images.
-    #[arg(long)]
+    /// Process at most this many images (at least 1).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..).map(|v| v as usize))]
     pub max_frames: Option<usize>,
-    /// Confidence under which points are NaN and no track starts.
-    #[arg(long, default_value_t = EngineConfig::default().conf_threshold)]
+    /// Confidence under which points are NaN and no track starts (finite, 0..=1e6).
+    #[arg(long, default_value_t = EngineConfig::default().conf_threshold,
+          value_parser = |s: &str| ranges::CONFIDENCE.parse_f32(s))]
     pub confidence_threshold: f32,
     /// Source frame of the motion field.
     #[arg(long, value_enum, default_value_t = EngineConfig::default().motion_source)]
@@ -73,12 +77,14 @@ pub struct Args {
     /// `over_window` runs the model once per window time for full tracks (about N times slower).
     #[arg(long, value_enum, default_value_t = EngineConfig::default().track_mode)]
     pub track_mode: TrackMode,
-    /// Grid spacing of the tracks in model-input pixels.
-    #[arg(long, default_value_t = EngineConfig::default().track_step)]
+    /// Grid spacing of the tracks in model-input pixels, 1..=1036.
+    #[arg(long, default_value_t = EngineConfig::default().track_step,
+          value_parser = |s: &str| ranges::TRACK_STEP.parse_usize(s))]
     pub track_step: usize,
     /// Largest stamp difference, in seconds, for pairing an image with a CameraInfo of another
-    /// stamp.
-    #[arg(long, default_value_t = SyncConfig::default().slop_ns as f64 / 1e9)]
+    /// stamp (finite, 0..=10).
+    #[arg(long, default_value_t = SyncConfig::default().slop_ns as f64 / 1e9,
+          value_parser = |s: &str| ranges::SYNC_SLOP_S.parse(s))]
     pub sync_slop: f64,
     /// World frame name announced on /tf.
     #[arg(long, default_value_t = EngineConfig::default().world_frame)]
@@ -87,8 +93,9 @@ pub struct Args {
     /// (`<namespace>/points`, ...).
     #[arg(long, default_value_t = default_node_fqn())]
     pub namespace: String,
-    /// Largest input MCAP record in MiB (protects against corrupt length fields).
-    #[arg(long, default_value_t = DEFAULT_RECORD_LENGTH_LIMIT >> 20)]
+    /// Largest input MCAP record in MiB (protects against corrupt length fields), 1..=4096.
+    #[arg(long, default_value_t = DEFAULT_RECORD_LENGTH_LIMIT >> 20,
+          value_parser = |s: &str| ranges::RECORD_LIMIT_MIB.parse_usize(s))]
     pub record_limit_mib: usize,
     #[cfg(feature = "ipc")]
     /// Also publish the outputs zero-copy over iceoryx2 as `<ipc-prefix>/NODE/{points,motion,
@@ -101,8 +108,8 @@ pub struct Args {
     pub ipc_prefix: String,
     #[cfg(feature = "ipc")]
     /// Keep the iceoryx2 publisher up this many milliseconds after the last output, so running
-    /// consumers collect the last samples.
-    #[arg(long, default_value_t = 1000)]
+    /// consumers collect the last samples, 0..=60000.
+    #[arg(long, default_value_t = 1000, value_parser = |s: &str| ranges::LINGER_MS.parse(s))]
     pub ipc_linger_ms: u64,
 }
 
@@ -136,7 +143,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         start: args.start,
         end: args.end,
         max_frames: args.max_frames,
-        record_length_limit: args.record_limit_mib.max(1) << 20,
+        record_length_limit: args.record_limit_mib << 20,
         progress: true,
         namespace: args.namespace,
         engine: EngineConfig {
@@ -150,7 +157,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             ..EngineConfig::default()
         },
         sync: SyncConfig {
-            slop_ns: (args.sync_slop.max(0.0) * 1e9).round() as i64,
+            slop_ns: (args.sync_slop * 1e9).round() as i64,
             ..SyncConfig::default()
         },
         #[cfg(feature = "ipc")]

@@ -1,6 +1,7 @@
 //! `dept3r synth`: render a synthetic sequence with exact ground truth into a folder.
 
 use anyhow::Context;
+use dept3r::ranges;
 use dept3r::synth::{write_sequence, Preset, Sequence, SynthConfig, WriteOptions};
 use std::path::PathBuf;
 
@@ -20,6 +21,8 @@ pub fn parse_size(s: &str) -> Result<(usize, usize), String> {
     if w < 2 || h < 2 {
         return Err(format!("size {w}x{h} is too small"));
     }
+    ranges::RENDER_SIDE.check_usize(w).map_err(|e| e.0)?;
+    ranges::RENDER_SIDE.check_usize(h).map_err(|e| e.0)?;
     Ok((w, h))
 }
 
@@ -32,16 +35,16 @@ pub struct Args {
     /// /camera/camera_info, /ground_truth/depth and /ground_truth/tf.
     #[arg(long)]
     pub bag: Option<PathBuf>,
-    /// Frame rate of the bag's stamps.
-    #[arg(long, default_value_t = 10.0)]
+    /// Frame rate of the bag's stamps (finite, 0.001..=1000).
+    #[arg(long, default_value_t = 10.0, value_parser = |s: &str| ranges::FPS.parse(s))]
     pub fps: f64,
     /// Scene seed: the same seed gives bit-identical output.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Number of frames.
-    #[arg(long, default_value_t = 8)]
+    /// Number of frames, 1..=1000 (a sequence is rendered and held in memory whole).
+    #[arg(long, default_value_t = 8, value_parser = |s: &str| ranges::SYNTH_FRAMES.parse_usize(s))]
     pub frames: usize,
-    /// Image size WxH (the model wants multiples of 14).
+    /// Image size WxH, each side 2..=2048 (the model wants multiples of 14).
     #[arg(long, default_value = "224x168", value_parser = parse_size)]
     pub size: (usize, usize),
     /// Scene family.
@@ -50,8 +53,8 @@ pub struct Args {
     /// Query frame of the motion maps and visibility (default: the last frame).
     #[arg(long)]
     pub query: Option<usize>,
-    /// Spacing of the frame-0 pixel grid the sparse tracks start from.
-    #[arg(long, default_value_t = 8)]
+    /// Spacing of the frame-0 pixel grid the sparse tracks start from, 1..=1036.
+    #[arg(long, default_value_t = 8, value_parser = |s: &str| ranges::TRACK_STEP.parse_usize(s))]
     pub track_stride: usize,
 }
 

@@ -5,6 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use dept3r::model::ModelConfig;
+use dept3r::ranges;
 use dept3r::train::{
     plot::plot_losses, EvalRecord, LossRecord, LossWeights, Phases, Progress, SampleConfig, Start,
     TrainOptions, Trainer,
@@ -20,8 +21,9 @@ pub struct Args {
     /// 1, 2 or both.
     #[arg(long, default_value = "both")]
     pub phase: Phases,
-    /// Total training steps (one sequence per step), over all phases of the run.
-    #[arg(long)]
+    /// Total training steps (one sequence per step), over all phases of the run, 1..=1000000.
+    /// Every other count and rate is checked too (`TrainOptions::validate`).
+    #[arg(long, value_parser = |s: &str| ranges::TRAIN_STEPS.parse_usize(s))]
     pub steps: usize,
     /// Training data: synth[:seed] (procedural scenes; seeds below 1,000,000, the evaluation's
     /// held-out seeds start there).
@@ -55,8 +57,8 @@ pub struct Args {
     /// Frames per training clip: MIN-MAX (the paper: 2-10).
     #[arg(long, default_value = "2-10")]
     pub frames: String,
-    /// Largest frame stride (the paper: 1 to 4).
-    #[arg(long, default_value_t = 4)]
+    /// Largest frame stride (the paper: 1 to 4), 1..=64.
+    #[arg(long, default_value_t = 4, value_parser = |s: &str| ranges::CLIP_STRIDE.parse_usize(s))]
     pub max_stride: usize,
     /// Training render size WxH (before the augmentation's crop).
     #[arg(long, default_value = "224x168", value_parser = crate::synth::parse_size)]
@@ -64,10 +66,11 @@ pub struct Args {
     /// Evaluate on held-out synthetic sequences every N steps (0: at the end only).
     #[arg(long, default_value_t = 0)]
     pub eval_every: usize,
-    #[arg(long, default_value_t = 4)]
+    /// Held-out sequences per evaluation, 1..=1000.
+    #[arg(long, default_value_t = 4, value_parser = |s: &str| ranges::EVAL_SEQUENCES.parse_usize(s))]
     pub eval_sequences: usize,
-    /// Frames of the periodic evaluation's sequences (the final `dept3r eval` uses 8).
-    #[arg(long, default_value_t = 8)]
+    /// Frames of the periodic evaluation's sequences (the final `dept3r eval` uses 8), 1..=64.
+    #[arg(long, default_value_t = 8, value_parser = |s: &str| ranges::FORWARD_FRAMES.parse_usize(s))]
     pub eval_frames: usize,
     /// Write the resumable checkpoint every N steps (and at the end).
     #[arg(long, default_value_t = 100)]
