@@ -310,6 +310,15 @@ impl Checkpoint {
         }
     }
 
+    fn non_finite(&self, name: &str, index: usize, value: String) -> LoadError {
+        LoadError::NonFinite {
+            path: self.path.clone(),
+            name: name.to_string(),
+            index,
+            value,
+        }
+    }
+
     fn tensor_error(&self, name: &str, source: candle_core::Error) -> LoadError {
         LoadError::Tensor {
             path: self.path.clone(),
@@ -325,19 +334,78 @@ impl Checkpoint {
                 let (dtype, shape, (lo, hi)) =
                     st.infos.get(name).ok_or_else(|| self.missing(name))?;
                 let (start, end) = (st.data_start + lo, st.data_start + hi);
-                let t =
-                    Tensor::from_raw_buffer(&st.mmap.as_slice()[start..end], *dtype, shape, dev)
-                        .map_err(|e| self.tensor_error(name, e))?;
+                let raw = &st.mmap.as_slice()[start..end];
+                if let Some((index, value)) = first_non_finite(raw, *dtype) {
+                    return Err(self.non_finite(name, index, value));
+                }
+                let t = Tensor::from_raw_buffer(raw, *dtype, shape, dev)
+                    .map_err(|e| self.tensor_error(name, e))?;
                 if let Bytes::Mapped(m) = &st.mmap {
                     release_pages(m, start, end);
                 }
                 Ok(t)
             }
-            Source::Pth(p) => p
-                .get(name)
-                .map_err(|e| self.tensor_error(name, e))?
-                .ok_or_else(|| self.missing(name)),
+            Source::Pth(p) => {
+                let t = p
+                    .get(name)
+                    .map_err(|e| self.tensor_error(name, e))?
+                    .ok_or_else(|| self.missing(name))?;
+                if t.dtype().is_float() {
+                    // A pickle's tensors are already in memory; one f64 copy at a time is
+                    // the simplest exact scan.
+                    let v = t
+                        .flatten_all()
+                        .and_then(|f| f.to_dtype(DType::F64))
+                        .and_then(|f| f.to_vec1::<f64>())
+                        .map_err(|e| self.tensor_error(name, e))?;
+                    if let Some(index) = v.iter().position(|x| !x.is_finite()) {
+                        return Err(self.non_finite(name, index, v[index].to_string()));
+                    }
+                }
+                Ok(t)
+            }
         }
+    }
+}
+
+/// The index and value of the first NaN or infinity in little-endian `raw` data of `dtype`,
+/// read from the bits (an all-ones exponent) so no tensor is built for the check: it runs at
+/// memory speed, ~1 s for VGGT-1B's 5 GB, on pages the load reads anyway.
+pub fn first_non_finite(raw: &[u8], dtype: DType) -> Option<(usize, String)> {
+    fn scan<const N: usize>(raw: &[u8], bad: impl Fn([u8; N]) -> bool) -> Option<usize> {
+        raw.chunks_exact(N).position(|c| {
+            let mut a = [0u8; N];
+            a.copy_from_slice(c);
+            bad(a)
+        })
+    }
+    let describe = |bits_nan: bool| if bits_nan { "NaN" } else { "an infinity" }.to_string();
+    match dtype {
+        DType::F32 => {
+            let i = scan::<4>(raw, |b| u32::from_le_bytes(b) & 0x7f80_0000 == 0x7f80_0000)?;
+            let v =
+                u32::from_le_bytes([raw[4 * i], raw[4 * i + 1], raw[4 * i + 2], raw[4 * i + 3]]);
+            Some((i, describe(v & 0x007f_ffff != 0)))
+        }
+        DType::F16 => {
+            let i = scan::<2>(raw, |b| u16::from_le_bytes(b) & 0x7c00 == 0x7c00)?;
+            let v = u16::from_le_bytes([raw[2 * i], raw[2 * i + 1]]);
+            Some((i, describe(v & 0x03ff != 0)))
+        }
+        DType::BF16 => {
+            let i = scan::<2>(raw, |b| u16::from_le_bytes(b) & 0x7f80 == 0x7f80)?;
+            let v = u16::from_le_bytes([raw[2 * i], raw[2 * i + 1]]);
+            Some((i, describe(v & 0x007f != 0)))
+        }
+        DType::F64 => {
+            let i = scan::<8>(raw, |b| {
+                f64::from_le_bytes(b).is_infinite() || f64::from_le_bytes(b).is_nan()
+            })?;
+            let mut a = [0u8; 8];
+            a.copy_from_slice(&raw[8 * i..8 * i + 8]);
+            Some((i, describe(f64::from_le_bytes(a).is_nan())))
+        }
+        _ => None,
     }
 }
 

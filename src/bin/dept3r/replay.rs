@@ -65,7 +65,7 @@ pub struct Args {
     #[arg(long, value_parser = |s: &str| ranges::BAG_OFFSET_S.parse(s))]
     pub end: Option<f64>,
     /// Process at most this many images (at least 1).
-    #[arg(long, value_parser = clap::value_parser!(u64).range(1..).map(|v| v as usize))]
+    #[arg(long, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     pub max_frames: Option<usize>,
     /// Confidence under which points are NaN and no track starts (finite, 0..=1e6).
     #[arg(long, default_value_t = EngineConfig::default().conf_threshold,

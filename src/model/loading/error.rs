@@ -28,6 +28,19 @@ pub enum LoadError {
         #[source]
         source: Box<candle_core::Error>,
     },
+    /// A floating tensor holds NaN or an infinity: a diverged run or a corrupt file, whose
+    /// outputs would be NaN everywhere without any other error.
+    #[error(
+        "tensor {name} in {} holds a non-finite value ({value} at element {index}): \
+         a diverged or corrupt checkpoint",
+        .path.display()
+    )]
+    NonFinite {
+        path: PathBuf,
+        name: String,
+        index: usize,
+        value: String,
+    },
     #[error("PyTorch checkpoint {} holds no tensors", .path.display())]
     NoTensors { path: PathBuf },
     #[error("tensor {name} in {}: unsupported dtype {dtype}", .path.display())]
