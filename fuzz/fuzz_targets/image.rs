@@ -1,0 +1,7 @@
+#![no_main]
+//! `cargo fuzz run image`: see docs/fuzzing.md.
+
+#[path = "../../tests/support/fuzz_targets.rs"]
+mod targets;
+
+libfuzzer_sys::fuzz_target!(|data: &[u8]| targets::image(data));
