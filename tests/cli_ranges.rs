@@ -47,7 +47,7 @@ fn out_of_range_flags_are_rejected_naming_value_and_range() {
         ),
         (replay(&["--start", "NaN"]), ["NaN", "finite"]),
         (replay(&["--end", "inf"]), ["inf", "finite"]),
-        (replay(&["--sync-slop", "-1"]), ["-1", "0..=10"]),
+        (replay(&["--sync-slop=-1"]), ["-1", "0..=10"]),
         (
             replay(&["--confidence-threshold", "nan"]),
             ["NaN", "finite"],
