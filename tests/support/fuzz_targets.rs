@@ -11,8 +11,11 @@ use dept3r::msgs::from_cdr;
 use dept3r::msgs::sensor::{CameraInfo, CompressedImage, Image};
 use dept3r::pipeline::image::{decode_compressed, decode_image, RgbFrame};
 
+/// A fuzz target: arbitrary bytes in, nothing out.
+pub type Target = fn(&[u8]);
+
 /// The targets by name, as the harness and docs/fuzzing.md list them.
-pub const TARGETS: &[(&str, fn(&[u8]))] = &[
+pub const TARGETS: &[(&str, Target)] = &[
     ("bag", bag),
     ("cdr", cdr),
     ("image", image),
