@@ -38,6 +38,15 @@ pub enum BagError {
         topic: Option<String>,
         topics: String,
     },
+    /// The image topic gave no usable frame: none in range, or every one dropped. The summary
+    /// says why, by drop cause.
+    #[error(
+        "no image of {} in {} could be used: {}",
+        .0.image_topic.as_deref().unwrap_or("the image topic"),
+        .0.input.display(),
+        .0.drop_causes()
+    )]
+    NoFramesUsed(Box<super::replay::ReplaySummary>),
     /// A selected topic carries another type or encoding than the replay reads.
     #[error("{role} topic {topic} has type {found:?} encoded as {encoding:?}, expected {expected} as cdr")]
     TopicType {

@@ -12,6 +12,7 @@ use crate::msgs::visualization::MarkerArray;
 use crate::msgs::{from_cdr, RosMessage};
 use crate::pipeline::engine::{Engine, EngineConfig, OutputSet, Outputs, Step};
 use crate::pipeline::ingest::{Frame, ImageKind, Ingest, Ingested, NO_CAMERA_INFO};
+use crate::pipeline::limits::ImageLimits;
 use crate::pipeline::sync::SyncConfig;
 use crate::pipeline::topics::{default_node_fqn, OutputTopic};
 use crate::pipeline::WindowModel;
@@ -119,8 +120,14 @@ pub struct ReplaySummary {
     /// Dropped images by cause (a [`DecodeError::cause`](crate::pipeline::DecodeError::cause),
     /// [`NO_CAMERA_INFO`] or an engine rejection reason).
     pub dropped: BTreeMap<String, u64>,
-    /// The first drop of each cause, with the offending value.
+    /// The first drop of each cause, with the offending value and the image's index on the
+    /// image topic (from 0, counting every image read).
     pub first_drop: BTreeMap<String, String>,
+    /// Model runs whose outputs were dropped (a non-finite prediction), by cause. Their frames
+    /// count as used.
+    pub windows_dropped: BTreeMap<String, u64>,
+    /// The first dropped run of each cause, naming its query image's index and stamp.
+    pub first_window_drop: BTreeMap<String, String>,
     /// CameraInfo messages that could not be decoded.
     pub bad_camera_infos: u64,
     /// Model runs (one per output set).
@@ -157,6 +164,29 @@ impl ReplaySummary {
         self.first_drop
             .entry(cause.to_string())
             .or_insert_with(|| detail.to_string());
+    }
+
+    fn drop_window(&mut self, cause: &str, detail: &str) {
+        *self.windows_dropped.entry(cause.to_string()).or_insert(0) += 1;
+        self.first_window_drop
+            .entry(cause.to_string())
+            .or_insert_with(|| detail.to_string());
+    }
+
+    /// One line per drop cause with its count and first occurrence; "no image read" when
+    /// nothing was dropped either.
+    pub fn drop_causes(&self) -> String {
+        if self.dropped.is_empty() {
+            return format!("{} images read, none dropped", self.frames_read);
+        }
+        self.dropped
+            .iter()
+            .map(|(cause, n)| match self.first_drop.get(cause) {
+                Some(d) => format!("dropped {n}: {cause} (first: {d})"),
+                None => format!("dropped {n}: {cause}"),
+            })
+            .collect::<Vec<_>>()
+            .join("; ")
     }
 }
 
@@ -199,6 +229,12 @@ impl fmt::Display for ReplaySummary {
             "  windows: {} ({} resets), {} messages written",
             self.windows, self.resets, self.messages_written
         )?;
+        for (cause, n) in &self.windows_dropped {
+            match self.first_window_drop.get(cause) {
+                Some(d) => writeln!(f, "    windows dropped {n}: {cause} (first: {d})")?,
+                None => writeln!(f, "    windows dropped {n}: {cause}")?,
+            }
+        }
         if self.ipc_published > 0 {
             writeln!(
                 f,
@@ -302,17 +338,34 @@ struct Run<'a, 'm> {
     outputs: OutputSet,
 }
 
+/// What the replay carries with each image through the pairing: its log time and its index on
+/// the image topic, so a drop names the image a reader of the bag can find.
+#[derive(Debug, Clone, Copy)]
+struct Tag {
+    log_time: u64,
+    index: u64,
+}
+
 impl Run<'_, '_> {
-    /// Log time is the tag: outputs are written at the log time of the image that ran them.
-    fn handle(&mut self, p: Ingested<u64>) -> Result<(), BagError> {
+    /// Outputs are written at the log time of the image that ran them.
+    fn handle(&mut self, p: Ingested<Tag>) -> Result<(), BagError> {
         match p {
             Ingested::Unpaired { header, tag } => {
-                let detail = format!("image stamped {:?} at log time {tag}", header.stamp);
+                let detail = format!(
+                    "image #{} stamped {:?} at log time {}",
+                    tag.index, header.stamp, tag.log_time
+                );
                 self.summary.drop_frame(NO_CAMERA_INFO, &detail);
             }
             Ingested::Undecodable { header, error, tag } => {
-                let frame = header.map(|h| h.frame_id).unwrap_or_default();
-                let detail = format!("{error} (frame {frame:?}, log time {tag})");
+                let at = match header {
+                    Some(h) => format!("stamped {:?}, frame {:?}", h.stamp, h.frame_id),
+                    None => "header unreadable".into(),
+                };
+                let detail = format!(
+                    "{error} (image #{}, {at}, log time {})",
+                    tag.index, tag.log_time
+                );
                 tracing::debug!("image dropped: {detail}");
                 self.summary.drop_frame(error.cause(), &detail);
             }
@@ -320,27 +373,40 @@ impl Run<'_, '_> {
                 header,
                 rgb,
                 info,
-                tag: log_time,
+                tag,
                 ..
-            }) => match self.engine.push(header, &rgb, &info)? {
-                Step::Rejected(r) => {
-                    tracing::debug!("frame dropped: {}: {}", r.reason, r.detail);
-                    self.summary.drop_frame(r.reason, &r.detail);
-                }
-                Step::Buffered => self.summary.frames_used += 1,
-                Step::Ran(o) => {
-                    self.summary.frames_used += 1;
-                    self.summary.windows += 1;
-                    self.summary.latencies.push(o.latency);
-                    self.topics
-                        .write(self.writer, &o, self.outputs, log_time)
-                        .map_err(BagError::Write)?;
-                    if let Some(p) = &mut self.ipc {
-                        p.publish(&o).map_err(|e| BagError::Ipc(e.into()))?;
-                        self.summary.ipc_published += 1;
+            }) => {
+                let at = format!(
+                    "image #{} stamped {:?}, log time {}",
+                    tag.index, header.stamp, tag.log_time
+                );
+                match self.engine.push(header, &rgb, &info)? {
+                    Step::Rejected(r) => {
+                        let detail = format!("{} ({at})", r.detail);
+                        tracing::debug!("frame dropped: {}: {detail}", r.reason);
+                        self.summary.drop_frame(r.reason, &detail);
+                    }
+                    Step::Buffered => self.summary.frames_used += 1,
+                    Step::RunDropped(r) => {
+                        self.summary.frames_used += 1;
+                        let detail = format!("{} (query {at})", r.detail);
+                        tracing::warn!("window dropped: {}: {detail}", r.reason);
+                        self.summary.drop_window(r.reason, &detail);
+                    }
+                    Step::Ran(o) => {
+                        self.summary.frames_used += 1;
+                        self.summary.windows += 1;
+                        self.summary.latencies.push(o.latency);
+                        self.topics
+                            .write(self.writer, &o, self.outputs, tag.log_time)
+                            .map_err(BagError::Write)?;
+                        if let Some(p) = &mut self.ipc {
+                            p.publish(&o).map_err(|e| BagError::Ipc(e.into()))?;
+                            self.summary.ipc_published += 1;
+                        }
                     }
                 }
-            },
+            }
         }
         Ok(())
     }
@@ -354,7 +420,9 @@ fn namespace_of(topic: &str) -> &str {
 /// Replays `input` (an `.mcap` or a rosbag2 directory) into a new bag at `output`.
 ///
 /// Errors ([`BagError`]): the input is not MCAP or is corrupt, it has no messages, or no usable
-/// image topic, or the model fails. A truncated input is not an error: it is processed up to the cut and
+/// image topic, or no image of it could be used (every one dropped: the error lists the drop
+/// causes), or the model fails. A run whose prediction has a non-finite value is dropped and
+/// counted ([`ReplaySummary::windows_dropped`]), not an error. A truncated input is not an error: it is processed up to the cut and
 /// [`ReplaySummary::truncated`] says so. The output appears only when complete.
 pub fn replay(
     input: &Path,
@@ -407,6 +475,7 @@ pub fn replay(
         indicatif::ProgressBar::hidden()
     };
 
+    let limits = ImageLimits::for_model(model.input_width(), opts.engine.max_height);
     let mut engine = Engine::new(model, opts.engine.clone())?;
     // The iceoryx2 tracks service sends the TrackArray, so it is built whenever iceoryx2 is on.
     engine.set_outputs(OutputSet {
@@ -426,7 +495,7 @@ pub fn replay(
             None => None,
         },
     };
-    let mut ingest: Ingest<u64> = Ingest::new(opts.sync);
+    let mut ingest: Ingest<Tag> = Ingest::new(opts.sync).with_limits(limits);
     let mut topics_seen: BTreeSet<(String, String)> = BTreeSet::new();
     let mut first_log: Option<u64> = None;
     let (start_ns, end_ns) = (
@@ -531,8 +600,12 @@ pub fn replay(
         {
             break;
         }
+        let tag = Tag {
+            log_time: msg.log_time,
+            index: run.summary.frames_read,
+        };
         run.summary.frames_read += 1;
-        for p in ingest.push_cdr(kind, &msg.data, msg.log_time) {
+        for p in ingest.push_cdr(kind, &msg.data, tag) {
             run.handle(p)?;
         }
     }
@@ -572,6 +645,9 @@ pub fn replay(
             topic,
             topics: seen(),
         });
+    }
+    if summary.frames_used == 0 {
+        return Err(BagError::NoFramesUsed(Box::new(summary)));
     }
     summary.messages_written = writer.messages();
     writer

@@ -174,7 +174,16 @@ pub enum Step {
     Buffered,
     /// Entered the window and the model ran.
     Ran(Box<Outputs>),
+    /// Entered the window, the model ran, and its prediction had a non-finite value: the
+    /// window's outputs are dropped (the `detail` names the window frame by stamp), the run
+    /// goes on.
+    RunDropped(Rejected),
 }
+
+/// Drop reason of a run whose prediction holds a non-finite value.
+pub const NON_FINITE_PREDICTION: &str = "non-finite model output";
+/// Drop reason of a frame whose intrinsics are not finite once scaled to the model input.
+pub const NON_FINITE_INTRINSICS: &str = "non-finite intrinsics after scaling";
 
 struct Frame {
     seq: u64,
@@ -259,8 +268,10 @@ impl<'m> Engine<'m> {
         self.window.len()
     }
 
-    /// Adds one decoded image with its CameraInfo. Bad CameraInfo rejects the frame; model
-    /// failures and predictions that do not fit the input are errors.
+    /// Adds one decoded image with its CameraInfo. Bad CameraInfo (also one whose intrinsics
+    /// overflow once scaled) rejects the frame; a prediction with a non-finite value drops the
+    /// run ([`Step::RunDropped`]); model failures and predictions that do not fit the input are
+    /// errors.
     pub fn push(
         &mut self,
         header: Header,
@@ -285,6 +296,35 @@ impl<'m> Engine<'m> {
                 ),
             }));
         }
+        let k = [
+            [info.k[0], info.k[1], info.k[2]],
+            [info.k[3], info.k[4], info.k[5]],
+            [info.k[6], info.k[7], info.k[8]],
+        ];
+        // Before the camera key: a frame that is dropped must not reset the window.
+        let pre = match preprocess(image, &k, self.model.input_width(), self.cfg.max_height) {
+            Ok(p) => p,
+            Err(e) => {
+                return Ok(Step::Rejected(Rejected {
+                    reason: "preprocess failed",
+                    detail: format!("{e:#}"),
+                }))
+            }
+        };
+        // A finite but huge focal length (1e308) overflows when scaled up; the model would
+        // turn it into NaN outputs.
+        if pre.k.iter().flatten().any(|v| !v.is_finite())
+            || pre.k[0][0] <= 0.0
+            || pre.k[1][1] <= 0.0
+        {
+            return Ok(Step::Rejected(Rejected {
+                reason: NON_FINITE_INTRINSICS,
+                detail: format!(
+                    "K = {:?} scaled to the {}x{} model input is {:?}",
+                    info.k, pre.width, pre.height, pre.k
+                ),
+            }));
+        }
         let key = CameraKey {
             width: image.width,
             height: image.height,
@@ -304,20 +344,6 @@ impl<'m> Engine<'m> {
             self.reset_pending = true;
             self.camera = Some(key);
         }
-        let k = [
-            [info.k[0], info.k[1], info.k[2]],
-            [info.k[3], info.k[4], info.k[5]],
-            [info.k[6], info.k[7], info.k[8]],
-        ];
-        let pre = match preprocess(image, &k, self.model.input_width(), self.cfg.max_height) {
-            Ok(p) => p,
-            Err(e) => {
-                return Ok(Step::Rejected(Rejected {
-                    reason: "preprocess failed",
-                    detail: format!("{e:#}"),
-                }))
-            }
-        };
         let frame = Frame {
             seq: self.seq,
             header,
@@ -327,10 +353,10 @@ impl<'m> Engine<'m> {
         if !self.window.push(frame) {
             return Ok(Step::Buffered);
         }
-        self.run().map(|o| Step::Ran(Box::new(o)))
+        self.run()
     }
 
-    fn run(&mut self) -> Result<Outputs, PipelineError> {
+    fn run(&mut self) -> Result<Step, PipelineError> {
         let frames = self.window.frames();
         let s = frames.len();
         let (h, w) = (frames[0].pre.height, frames[0].pre.width);
@@ -354,13 +380,17 @@ impl<'m> Engine<'m> {
             for t in 0..q {
                 input.query = t;
                 let p = self.model.predict(&input).map_err(PipelineError::Model)?;
-                p.validate((s, h, w))?;
+                if let Some(d) = checked(&p, (s, h, w), frames)? {
+                    return Ok(Step::RunDropped(d));
+                }
                 per_query.push(p);
             }
             input.query = q;
         }
         let pred = self.model.predict(&input).map_err(PipelineError::Model)?;
-        pred.validate((s, h, w))?;
+        if let Some(d) = checked(&pred, (s, h, w), frames)? {
+            return Ok(Step::RunDropped(d));
+        }
         let latency = start.elapsed();
         let reset = std::mem::replace(&mut self.reset_pending, false);
         let run = Run {
@@ -372,8 +402,91 @@ impl<'m> Engine<'m> {
         };
         let out = run.assemble(pred, &per_query, latency);
         self.runs += 1;
-        Ok(out)
+        Ok(Step::Ran(Box::new(out)))
     }
+}
+
+/// Validates a prediction: a prediction that does not fit the input is an error (the model is
+/// wrong for this pipeline); one with a non-finite value is a dropped run, described by the
+/// offending buffer, value and window frame (by stamp: the window index means nothing to a
+/// reader of the bag).
+fn checked(
+    p: &DensePrediction,
+    shape: (usize, usize, usize),
+    frames: &std::collections::VecDeque<Frame>,
+) -> Result<Option<Rejected>, PipelineError> {
+    let stamp = |f: usize| {
+        frames
+            .get(f)
+            .map(|fr| format!("{:?}", fr.header.stamp))
+            .unwrap_or_else(|| "?".into())
+    };
+    let query = frames.back().map(|f| f.header.stamp);
+    let dropped = |what: String| {
+        Some(Rejected {
+            reason: NON_FINITE_PREDICTION,
+            detail: format!("{what}; window of {} frames up to stamp {query:?}", shape.0),
+        })
+    };
+    match p.validate(shape) {
+        Ok(()) => {}
+        Err(super::InvalidPrediction::NonFinitePose { frame, pose }) => {
+            return Ok(dropped(format!(
+                "extrinsics of the frame stamped {} are not finite: {pose}",
+                stamp(frame)
+            )))
+        }
+        Err(e) => return Err(e.into()),
+    }
+    let (s, hw) = (shape.0, shape.1 * shape.2);
+    let per_pixel: [(&str, &[f32], usize); 4] = [
+        ("depth", &p.depth, 1),
+        ("depth_conf", &p.depth_conf, 1),
+        ("world_points", &p.world_points, 3),
+        ("world_points_conf", &p.world_points_conf, 1),
+    ];
+    let motion = [("motion", &p.motion, 3), ("motion_conf", &p.motion_conf, 1)];
+    let buffers = per_pixel.into_iter().chain(
+        motion
+            .into_iter()
+            .filter_map(|(n, b, c)| b.as_deref().map(|b| (n, b, c))),
+    );
+    for (name, buf, channels) in buffers {
+        // Chunks keep the common all-finite case a vectorised pass.
+        let Some(chunk) = buf
+            .chunks(4096)
+            .position(|c| !c.iter().all(|v| v.is_finite()))
+        else {
+            continue;
+        };
+        let i = chunk * 4096
+            + buf[chunk * 4096..]
+                .iter()
+                .position(|v| !v.is_finite())
+                .unwrap_or(0);
+        let px = i / channels;
+        let (f, rem) = (px / hw.max(1), px % hw.max(1));
+        return Ok(dropped(format!(
+            "{name} is {} at pixel ({}, {}) of the frame stamped {}",
+            buf[i],
+            rem % shape.2.max(1),
+            rem / shape.2.max(1),
+            stamp(f.min(s.saturating_sub(1)))
+        )));
+    }
+    if let Some((f, k)) = p
+        .intrinsics
+        .iter()
+        .enumerate()
+        .find(|(_, k)| k.iter().any(|v| !v.is_finite()))
+    {
+        return Ok(dropped(format!(
+            "intrinsics of the frame stamped {} are not finite: {:?}",
+            stamp(f),
+            k.as_slice()
+        )));
+    }
+    Ok(None)
 }
 
 fn vec3(buf: &[f32], i: usize) -> [f32; 3] {
@@ -610,7 +723,7 @@ mod tests {
             {
                 Step::Ran(o) => ran.push(*o),
                 Step::Buffered => {}
-                Step::Rejected(r) => panic!("{r:?}"),
+                Step::Rejected(r) | Step::RunDropped(r) => panic!("{r:?}"),
             }
         }
         assert_eq!(
@@ -756,6 +869,72 @@ mod tests {
         assert!(o.tracks.is_none());
         assert_eq!(o.header, header(2));
         assert_eq!(o.window_index, 1);
+    }
+
+    #[test]
+    fn overflowing_intrinsics_drop_the_frame_without_a_reset() {
+        let mut m = PlaneModel::new(28);
+        let cfg = EngineConfig {
+            window: 2,
+            ..Default::default()
+        };
+        let mut e = Engine::new(&mut m, cfg).unwrap();
+        assert!(matches!(
+            e.push(header(0), &frame(14, 14), &info(14, 14, 20.0))
+                .unwrap(),
+            Step::Buffered
+        ));
+        // Finite in the CameraInfo, inf once scaled 2x up to the model width.
+        for f in [1e308, f64::MAX] {
+            let r = e.push(header(1), &frame(14, 14), &info(14, 14, f)).unwrap();
+            let Step::Rejected(r) = r else {
+                panic!("{r:?}");
+            };
+            assert_eq!(r.reason, NON_FINITE_INTRINSICS);
+            assert!(r.detail.contains("inf"), "{}", r.detail);
+        }
+        assert_eq!((e.resets(), e.window_len()), (0, 1));
+        assert!(matches!(
+            e.push(header(2), &frame(14, 14), &info(14, 14, 20.0))
+                .unwrap(),
+            Step::Ran(_)
+        ));
+    }
+
+    #[test]
+    fn a_non_finite_prediction_drops_the_run_and_the_next_one_runs() {
+        let mut m = PlaneModel::new(28);
+        m.nan_calls = vec![2];
+        let cfg = EngineConfig {
+            window: 2,
+            ..Default::default()
+        };
+        let mut e = Engine::new(&mut m, cfg).unwrap();
+        let mut steps = Vec::new();
+        for t in 0..4 {
+            steps.push(
+                e.push(header(t), &frame(28, 28), &info(28, 28, 20.0))
+                    .unwrap(),
+            );
+        }
+        assert!(matches!(steps[0], Step::Buffered));
+        assert!(matches!(steps[1], Step::Ran(_)));
+        let Step::RunDropped(r) = &steps[2] else {
+            panic!("{:?}", steps[2]);
+        };
+        assert_eq!(r.reason, NON_FINITE_PREDICTION);
+        // Pixel (1, 1) of window frame 0, which is the frame stamped 1 s.
+        assert!(
+            r.detail
+                .contains("depth is NaN at pixel (1, 1) of the frame stamped Time { sec: 1"),
+            "{}",
+            r.detail
+        );
+        let Step::Ran(o) = &steps[3] else {
+            panic!("{:?}", steps[3]);
+        };
+        // Dropped runs do not count as runs.
+        assert_eq!((o.window_index, e.runs()), (1, 2));
     }
 
     /// The plane model, failing or returning a prediction of the wrong size on request.

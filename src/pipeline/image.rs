@@ -1,10 +1,13 @@
 //! Decoding `sensor_msgs/Image` and `CompressedImage` into packed RGB8.
 //!
 //! The model wants RGB, so everything is converted once here; bad input (unknown encoding, a
-//! buffer shorter than `step × height`) is an error naming the value, which the replay counts as a
-//! dropped frame instead of aborting.
+//! buffer shorter than `step × height`, a size outside the model's [`ImageLimits`]) is an error
+//! naming the value, which the replay and the node count as a dropped frame instead of aborting.
+//! The limits are checked on the header fields before any pixel buffer is allocated.
 
+use super::limits::ImageLimits;
 use crate::msgs::sensor::{CompressedImage, Image};
+use std::io::Cursor;
 
 /// A packed RGB8 image (row-major, 3 bytes per pixel, no row padding).
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -54,6 +57,34 @@ pub enum DecodeError {
         format: String,
         source: ::image::ImageError,
     },
+    /// Over a size limit of [`ImageLimits`]; `what` names the dimension.
+    #[error("image {width}x{height} is too large: {what} {value} exceeds the limit {limit}")]
+    TooLarge {
+        width: u32,
+        height: u32,
+        what: &'static str,
+        value: u64,
+        limit: u64,
+    },
+    #[error("image message data of {len} bytes exceeds the limit of {limit} bytes")]
+    MessageTooLarge { len: usize, limit: u64 },
+    #[error(
+        "image {width}x{height} is too small: it needs {upscale:.1}x upscaling to the model \
+         width {model_width} (limit {limit}x)"
+    )]
+    TooSmall {
+        width: u32,
+        height: u32,
+        upscale: f64,
+        model_width: u32,
+        limit: u64,
+    },
+    #[error("image {width}x{height} aspect ratio out of range: {detail}")]
+    AspectRatio {
+        width: u32,
+        height: u32,
+        detail: String,
+    },
 }
 
 impl DecodeError {
@@ -68,12 +99,15 @@ impl DecodeError {
             DecodeError::StepTooShort { .. } => "image step too short",
             DecodeError::DataTooShort { .. } => "image data too short",
             DecodeError::Compressed { .. } => "undecodable compressed image",
+            DecodeError::TooLarge { .. } | DecodeError::MessageTooLarge { .. } => "image too large",
+            DecodeError::TooSmall { .. } => "image too small",
+            DecodeError::AspectRatio { .. } => "image aspect ratio out of range",
         }
     }
 }
 
-/// Decodes a raw image. `is_bigendian` is irrelevant for these 8-bit encodings.
-pub fn decode_image(msg: &Image) -> Result<RgbFrame, DecodeError> {
+/// Decodes a raw image within `limits`. `is_bigendian` is irrelevant for these 8-bit encodings.
+pub fn decode_image(msg: &Image, limits: &ImageLimits) -> Result<RgbFrame, DecodeError> {
     let (channels, order): (usize, [usize; 3]) = match msg.encoding.as_str() {
         "rgb8" => (3, [0, 1, 2]),
         "bgr8" => (3, [2, 1, 0]),
@@ -82,15 +116,11 @@ pub fn decode_image(msg: &Image) -> Result<RgbFrame, DecodeError> {
         "mono8" | "8UC1" => (1, [0, 0, 0]),
         other => return Err(DecodeError::UnsupportedEncoding(other.to_string())),
     };
+    limits.check(msg.width, msg.height)?;
+    limits.check_bytes(msg.data.len())?;
     let (w, h) = (msg.width as usize, msg.height as usize);
-    if w == 0 || h == 0 {
-        return Err(DecodeError::Empty {
-            width: msg.width,
-            height: msg.height,
-        });
-    }
     let step = msg.step as usize;
-    if step < w * channels {
+    if (step as u64) < msg.width as u64 * channels as u64 {
         return Err(DecodeError::StepTooShort {
             step: msg.step,
             width: msg.width,
@@ -98,13 +128,14 @@ pub fn decode_image(msg: &Image) -> Result<RgbFrame, DecodeError> {
         });
     }
     // The last row only needs its pixels, not the full step (some drivers trim the padding).
-    let need = step * (h - 1) + w * channels;
-    if msg.data.len() < need {
+    // In u64: step and height are u32, so this cannot overflow, whatever the header claims.
+    let need = msg.step as u64 * (msg.height as u64 - 1) + msg.width as u64 * channels as u64;
+    if (msg.data.len() as u64) < need {
         return Err(DecodeError::DataTooShort {
             len: msg.data.len(),
             height: msg.height,
             step: msg.step,
-            need,
+            need: usize::try_from(need).unwrap_or(usize::MAX),
         });
     }
     let mut data = Vec::with_capacity(w * h * 3);
@@ -123,9 +154,13 @@ pub fn decode_image(msg: &Image) -> Result<RgbFrame, DecodeError> {
 
 /// Decodes a JPEG or PNG `CompressedImage`. The `format` field is free text (`jpeg`,
 /// `rgb8; jpeg compressed bgr8`, `png`), so it is searched for the codec name; when it names
-/// neither, the magic bytes decide. The colour order written after "compressed" describes the
+/// neither, the magic bytes decide. The size is read from the codec header and checked against
+/// `limits` before decoding. The colour order written after "compressed" describes the
 /// original raw image; the codec itself always decodes to RGB.
-pub fn decode_compressed(msg: &CompressedImage) -> Result<RgbFrame, DecodeError> {
+pub fn decode_compressed(
+    msg: &CompressedImage,
+    limits: &ImageLimits,
+) -> Result<RgbFrame, DecodeError> {
     let f = msg.format.to_ascii_lowercase();
     let format = if f.contains("jpeg") || f.contains("jpg") {
         ::image::ImageFormat::Jpeg
@@ -140,12 +175,24 @@ pub fn decode_compressed(msg: &CompressedImage) -> Result<RgbFrame, DecodeError>
     } else {
         return Err(DecodeError::UnsupportedFormat(msg.format.clone()));
     };
-    let img = ::image::load_from_memory_with_format(&msg.data, format).map_err(|source| {
-        DecodeError::Compressed {
-            format: msg.format.clone(),
-            source,
-        }
-    })?;
+    let bad = |source| DecodeError::Compressed {
+        format: msg.format.clone(),
+        source,
+    };
+    limits.check_bytes(msg.data.len())?;
+    let (w, h) = ::image::ImageReader::with_format(Cursor::new(&msg.data), format)
+        .into_dimensions()
+        .map_err(bad)?;
+    limits.check(w, h)?;
+    // Second guard: the decoder itself refuses to allocate past the limits, should its header
+    // parsing and its decoding ever disagree.
+    let mut reader = ::image::ImageReader::with_format(Cursor::new(&msg.data), format);
+    let mut decode_limits = ::image::Limits::default();
+    decode_limits.max_image_width = Some(limits.max_width);
+    decode_limits.max_image_height = Some(limits.max_height);
+    decode_limits.max_alloc = Some(limits.max_decode_alloc());
+    reader.limits(decode_limits);
+    let img = reader.decode().map_err(bad)?;
     let rgb = img.to_rgb8();
     if rgb.width() == 0 || rgb.height() == 0 {
         return Err(DecodeError::Empty {
@@ -163,6 +210,17 @@ pub fn decode_compressed(msg: &CompressedImage) -> Result<RgbFrame, DecodeError>
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Limits that let the tests' few-pixel images through.
+    const ANY: ImageLimits = ImageLimits {
+        model_width: 1000,
+        crop_height: 100_000,
+        min_width: 1,
+        max_width: u32::MAX,
+        max_height: u32::MAX,
+        max_pixels: u64::MAX,
+        max_bytes: u64::MAX,
+    };
 
     fn img(encoding: &str, w: u32, h: u32, step: u32, data: Vec<u8>) -> Image {
         Image {
@@ -186,27 +244,27 @@ mod tests {
             img("bgra8", 2, 1, 8, vec![0, 0, 255, 9, 255, 0, 0, 9]),
         ];
         for c in &cases {
-            assert_eq!(decode_image(c).unwrap().data, want, "{}", c.encoding);
+            assert_eq!(decode_image(c, &ANY).unwrap().data, want, "{}", c.encoding);
         }
-        let m = decode_image(&img("mono8", 2, 1, 2, vec![7, 200])).unwrap();
+        let m = decode_image(&img("mono8", 2, 1, 2, vec![7, 200]), &ANY).unwrap();
         assert_eq!(m.data, vec![7, 7, 7, 200, 200, 200]);
     }
 
     #[test]
     fn row_padding_is_skipped() {
-        let m = decode_image(&img("mono8", 1, 2, 4, vec![1, 0, 0, 0, 2])).unwrap();
+        let m = decode_image(&img("mono8", 1, 2, 4, vec![1, 0, 0, 0, 2]), &ANY).unwrap();
         assert_eq!(m.data, vec![1, 1, 1, 2, 2, 2]);
     }
 
     #[test]
     fn bad_images_are_errors_with_the_value() {
-        let e = decode_image(&img("16UC1", 1, 1, 2, vec![0, 0])).unwrap_err();
+        let e = decode_image(&img("16UC1", 1, 1, 2, vec![0, 0]), &ANY).unwrap_err();
         assert!(matches!(e, DecodeError::UnsupportedEncoding(ref s) if s == "16UC1"));
-        let e = decode_image(&img("rgb8", 2, 2, 6, vec![0; 11])).unwrap_err();
+        let e = decode_image(&img("rgb8", 2, 2, 6, vec![0; 11]), &ANY).unwrap_err();
         assert!(e.to_string().contains("11 bytes"), "{e}");
-        let e = decode_image(&img("rgb8", 2, 2, 5, vec![0; 12])).unwrap_err();
+        let e = decode_image(&img("rgb8", 2, 2, 5, vec![0; 12]), &ANY).unwrap_err();
         assert!(e.to_string().contains("step 5"), "{e}");
-        assert!(decode_image(&img("rgb8", 0, 2, 0, vec![])).is_err());
+        assert!(decode_image(&img("rgb8", 0, 2, 0, vec![]), &ANY).is_err());
     }
 
     #[test]
@@ -226,14 +284,17 @@ mod tests {
             data: png.clone(),
             ..Default::default()
         };
-        assert_eq!(decode_compressed(&m).unwrap().data, src.as_raw().clone());
+        assert_eq!(
+            decode_compressed(&m, &ANY).unwrap().data,
+            src.as_raw().clone()
+        );
         // Format text without a codec name falls back to the magic bytes.
         let m = CompressedImage {
             format: String::new(),
             data: png,
             ..Default::default()
         };
-        assert_eq!(decode_compressed(&m).unwrap().width, 4);
+        assert_eq!(decode_compressed(&m, &ANY).unwrap().width, 4);
         let mut jpg = Vec::new();
         src.write_to(
             &mut std::io::Cursor::new(&mut jpg),
@@ -245,7 +306,7 @@ mod tests {
             data: jpg,
             ..Default::default()
         };
-        let d = decode_compressed(&m).unwrap();
+        let d = decode_compressed(&m, &ANY).unwrap();
         assert_eq!((d.width, d.height), (4, 2));
         assert!((d.pixel(0, 0)[1] as i32 - 100).abs() < 12);
         let bad = CompressedImage {
@@ -253,14 +314,14 @@ mod tests {
             data: vec![1, 2, 3],
             ..Default::default()
         };
-        assert!(decode_compressed(&bad).is_err());
+        assert!(decode_compressed(&bad, &ANY).is_err());
         let tiff = CompressedImage {
             format: "tiff".into(),
             data: vec![1],
             ..Default::default()
         };
         assert!(matches!(
-            decode_compressed(&tiff),
+            decode_compressed(&tiff, &ANY),
             Err(DecodeError::UnsupportedFormat(_))
         ));
     }

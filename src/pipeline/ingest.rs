@@ -7,6 +7,7 @@
 //! [`cause`](Ingested::cause) is the same key on both paths.
 
 use super::image::{decode_compressed, decode_image, DecodeError, RgbFrame};
+use super::limits::ImageLimits;
 use super::sync::{CameraInfoSync, Match, Paired, SyncConfig};
 use crate::msgs::sensor::{CameraInfo, CompressedImage, Image};
 use crate::msgs::{from_cdr, Header, RosMessage};
@@ -61,11 +62,11 @@ impl ImageMessage {
         }
     }
 
-    /// Decodes the pixels to packed RGB8.
-    pub fn decode(&self) -> Result<RgbFrame, DecodeError> {
+    /// Decodes the pixels to packed RGB8, refusing an image outside `limits` before allocating.
+    pub fn decode(&self, limits: &ImageLimits) -> Result<RgbFrame, DecodeError> {
         match self {
-            ImageMessage::Raw(m) => decode_image(m),
-            ImageMessage::Compressed(m) => decode_compressed(m),
+            ImageMessage::Raw(m) => decode_image(m, limits),
+            ImageMessage::Compressed(m) => decode_compressed(m, limits),
         }
     }
 }
@@ -141,13 +142,27 @@ fn resolve<T>(p: Paired<Pending<T>>) -> Ingested<T> {
 /// Decoding and CameraInfo pairing of one camera stream; `T` is carried with each image.
 pub struct Ingest<T> {
     sync: CameraInfoSync<Pending<T>>,
+    limits: ImageLimits,
 }
 
 impl<T> Ingest<T> {
+    /// Pairing with `cfg`, images limited to VGGT's input ([`ImageLimits::default`]); a caller
+    /// that knows its model gives its limits with [`with_limits`](Self::with_limits).
     pub fn new(cfg: SyncConfig) -> Self {
         Ingest {
             sync: CameraInfoSync::new(cfg),
+            limits: ImageLimits::default(),
         }
+    }
+
+    /// Refuses images outside `limits` (an [`Ingested::Undecodable`] with the limit's cause).
+    pub fn with_limits(mut self, limits: ImageLimits) -> Self {
+        self.limits = limits;
+        self
+    }
+
+    pub fn limits(&self) -> &ImageLimits {
+        &self.limits
     }
 
     /// Adds a CameraInfo; returns the waiting image if this is its exact match.
@@ -188,7 +203,7 @@ impl<T> Ingest<T> {
             }
         };
         let header = msg.header().clone();
-        let rgb = match msg.decode() {
+        let rgb = match msg.decode(&self.limits) {
             Ok(rgb) => rgb,
             Err(error) => {
                 return vec![Ingested::Undecodable {
@@ -230,24 +245,25 @@ mod tests {
                 frame_id: "cam".into(),
             },
             encoding: encoding.into(),
-            width: 2,
-            height: 1,
-            step: 6,
-            data: vec![0; 6],
+            width: 28,
+            height: 14,
+            step: 84,
+            data: vec![0; 84 * 14],
             ..Default::default()
         }
     }
 
     fn info(sec: i32) -> CameraInfo {
-        let mut i = CameraInfo::centred(Default::default(), 2, 1, 1.0);
+        let mut i = CameraInfo::centred(Default::default(), 28, 14, 1.0);
         i.header.stamp = Time { sec, nanosec: 0 };
         i
     }
 
     #[test]
     fn typed_and_cdr_images_pair_alike() {
-        let mut a = Ingest::new(SyncConfig::default());
-        let mut b = Ingest::new(SyncConfig::default());
+        let small = ImageLimits::for_model(28, 518);
+        let mut a = Ingest::new(SyncConfig::default()).with_limits(small);
+        let mut b = Ingest::new(SyncConfig::default()).with_limits(small);
         a.push_info(info(1));
         b.push_info(info(1));
         let msg = image("rgb8", 1);
@@ -256,7 +272,7 @@ mod tests {
         for out in [ta, tb] {
             match out.as_slice() {
                 [Ingested::Frame(f)] => {
-                    assert_eq!((f.how, f.tag, f.rgb.width), (Match::Exact, 7, 2));
+                    assert_eq!((f.how, f.tag, f.rgb.width), (Match::Exact, 7, 28));
                     assert_eq!(f.header, msg.header);
                 }
                 other => panic!("{other:?}"),
@@ -284,6 +300,31 @@ mod tests {
             .is_empty());
         assert_eq!(s.flush().unwrap().cause(), Some(NO_CAMERA_INFO));
         assert!(s.flush().is_none());
+    }
+
+    #[test]
+    fn images_outside_the_limits_are_dropped_before_their_pixels_are_read() {
+        // 28 pixels wide is under VGGT's 65-pixel minimum (over 8x upscaling), fine for a
+        // 28-wide model.
+        let msg = ImageMessage::Raw(image("rgb8", 1));
+        let mut vggt = Ingest::new(SyncConfig::default());
+        assert_eq!(vggt.limits(), &ImageLimits::default());
+        vggt.push_info(info(1));
+        let out = vggt.push_image(&msg, ());
+        assert_eq!(out[0].cause(), Some("image too small"), "{out:?}");
+        // A header claiming 1 x 100000 with 6 bytes of data: refused by its header fields.
+        let mut tall = image("mono8", 2);
+        (tall.width, tall.height, tall.step, tall.data) = (1, 100_000, 1, vec![0; 6]);
+        let mut small =
+            Ingest::new(SyncConfig::default()).with_limits(ImageLimits::for_model(28, 518));
+        small.push_info(info(2));
+        let out = small.push_cdr(ImageKind::Raw, &to_cdr(&tall).unwrap(), ());
+        assert_eq!(out[0].cause(), Some("image too large"), "{out:?}");
+        let Ingested::Undecodable { error, header, .. } = &out[0] else {
+            panic!("{out:?}");
+        };
+        assert_eq!(header.as_ref().unwrap().stamp.sec, 2);
+        assert!(error.to_string().contains("height 100000"), "{error}");
     }
 
     #[test]

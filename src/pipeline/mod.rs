@@ -15,6 +15,7 @@ pub mod engine;
 pub mod error;
 pub mod image;
 pub mod ingest;
+pub mod limits;
 pub mod model;
 pub mod output;
 pub mod preprocess;
@@ -27,6 +28,7 @@ pub use engine::{Engine, EngineConfig, MotionSource, OutputSet, Outputs, TrackMo
 pub use error::PipelineError;
 pub use image::{decode_compressed, decode_image, DecodeError, RgbFrame};
 pub use ingest::{Frame, ImageKind, ImageMessage, Ingest, Ingested};
+pub use limits::ImageLimits;
 pub use preprocess::{preprocess, Preprocessed};
 pub use sync::{CameraInfoSync, SyncConfig};
 pub use window::SlidingWindow;

@@ -63,23 +63,44 @@ pub fn input_size(
     Ok((resized_h, crop_h))
 }
 
-/// Antialiased bilinear (triangle-filter) resize of packed RGB8. fast_image_resize's SIMD
-/// convolution: the image crate's generic Triangle filter took 8 ms for 640x480 to 70 wide,
-/// most of the node's per-window overhead.
-fn resize_rgb8(src: &[u8], from: (u32, u32), to: (u32, u32)) -> anyhow::Result<Vec<u8>> {
+/// Antialiased bilinear (triangle-filter) resize of the rows `top .. top + rows` (fractional,
+/// in source pixels) of packed RGB8 to `to`. fast_image_resize's SIMD convolution: the image
+/// crate's generic Triangle filter took 8 ms for 640x480 to 70 wide, most of the node's
+/// per-window overhead. Resizing the crop box directly allocates only the output, however tall
+/// the source: the rows outside the box are never scaled.
+fn resize_rows_rgb8(
+    src: &[u8],
+    from: (u32, u32),
+    (top, rows): (f64, f64),
+    to: (u32, u32),
+) -> anyhow::Result<Vec<u8>> {
     use fast_image_resize as fr;
     let src = fr::images::ImageRef::new(from.0, from.1, src, fr::PixelType::U8x3)
         .with_context(|| format!("{}x{} RGB8 source image", from.0, from.1))?;
     let mut dst = fr::images::Image::new(to.0, to.1, fr::PixelType::U8x3);
-    let options =
-        fr::ResizeOptions::new().resize_alg(fr::ResizeAlg::Convolution(fr::FilterType::Bilinear));
+    let options = fr::ResizeOptions::new()
+        .resize_alg(fr::ResizeAlg::Convolution(fr::FilterType::Bilinear))
+        .crop(0.0, top, from.0 as f64, rows);
     fr::Resizer::new()
         .resize(&src, &mut dst, &options)
-        .with_context(|| format!("resizing {}x{} to {}x{}", from.0, from.1, to.0, to.1))?;
+        .with_context(|| {
+            format!(
+                "resizing rows {top}..{} of {}x{} to {}x{}",
+                top + rows,
+                from.0,
+                from.1,
+                to.0,
+                to.1
+            )
+        })?;
     Ok(dst.into_vec())
 }
 
 /// Resizes (antialiased bilinear) and centre-crops `frame`, adjusting the intrinsics `k`.
+///
+/// The crop is taken first, as the box of source rows that the centre crop of the resized
+/// image covers, and only that box is resized: the result is the resize-then-crop of the VGGT
+/// rule (same sampling positions, same filter scale) without the full-height intermediate.
 pub fn preprocess(
     frame: &RgbFrame,
     k: &[[f64; 3]; 3],
@@ -97,18 +118,24 @@ pub fn preprocess(
         );
     }
     let src = &frame.data[..needed];
-    let resized = if frame.width as usize == model_width && frame.height as usize == resized_h {
-        std::borrow::Cow::Borrowed(src)
-    } else {
-        std::borrow::Cow::Owned(resize_rgb8(
-            src,
-            (frame.width, frame.height),
-            (model_width as u32, resized_h as u32),
-        )?)
-    };
     let top = (resized_h - crop_h) / 2;
     let row = model_width * 3;
-    let rgb: std::sync::Arc<[u8]> = resized[top * row..(top + crop_h) * row].into();
+    let sy = resized_h as f64 / frame.height as f64;
+    let rgb: std::sync::Arc<[u8]> =
+        if frame.width as usize == model_width && frame.height as usize == resized_h {
+            src[top * row..(top + crop_h) * row].into()
+        } else {
+            // Clamped: rounding must not put the box's bottom past the last row.
+            let box_top = top as f64 / sy;
+            let box_rows = (crop_h as f64 / sy).min(frame.height as f64 - box_top);
+            resize_rows_rgb8(
+                src,
+                (frame.width, frame.height),
+                (box_top, box_rows),
+                (model_width as u32, crop_h as u32),
+            )?
+            .into()
+        };
     let plane = crop_h * model_width;
     let mut chw = vec![0f32; 3 * plane];
     for (i, px) in rgb.chunks_exact(3).enumerate() {
@@ -117,7 +144,6 @@ pub fn preprocess(
         }
     }
     let sx = model_width as f64 / frame.width as f64;
-    let sy = resized_h as f64 / frame.height as f64;
     let mut k2 = *k;
     k2[0][0] = k[0][0] * sx;
     k2[0][1] = k[0][1] * sx;
@@ -226,6 +252,66 @@ mod tests {
                 );
                 assert_eq!(&px[1..], &[200, 7], "{x},{y}");
             }
+        }
+    }
+
+    /// The previous preprocessing: the whole image resized to the model width, then cropped.
+    fn resize_then_crop(f: &RgbFrame, model_width: usize, max_height: usize) -> Vec<u8> {
+        use fast_image_resize as fr;
+        let (resized_h, crop_h) = input_size(f.width, f.height, model_width, max_height).unwrap();
+        let src =
+            fr::images::ImageRef::new(f.width, f.height, &f.data, fr::PixelType::U8x3).unwrap();
+        let mut dst =
+            fr::images::Image::new(model_width as u32, resized_h as u32, fr::PixelType::U8x3);
+        let options = fr::ResizeOptions::new()
+            .resize_alg(fr::ResizeAlg::Convolution(fr::FilterType::Bilinear));
+        fr::Resizer::new().resize(&src, &mut dst, &options).unwrap();
+        let top = (resized_h - crop_h) / 2;
+        let row = model_width * 3;
+        dst.into_vec()[top * row..(top + crop_h) * row].to_vec()
+    }
+
+    /// A textured image: every pixel differs from its neighbours, so a shifted or rescaled
+    /// crop would differ by far more than one grey level.
+    fn textured(w: u32, h: u32) -> RgbFrame {
+        let mut data = Vec::with_capacity((w * h * 3) as usize);
+        for y in 0..h {
+            for x in 0..w {
+                data.extend_from_slice(&[
+                    ((x * 7 + y * 3) % 256) as u8,
+                    ((x * x + y * 13) % 251) as u8,
+                    ((y * y / 3 + x) % 256) as u8,
+                ]);
+            }
+        }
+        RgbFrame {
+            width: w,
+            height: h,
+            data,
+        }
+    }
+
+    #[test]
+    fn crop_then_resize_equals_resize_then_crop() {
+        for (w, h, mw, mh) in [
+            (640u32, 480u32, 518usize, 518usize),
+            (640, 480, 224, 518),
+            (480, 640, 518, 518),
+            (480, 640, 70, 42),
+            (100, 3000, 224, 518),
+        ] {
+            let f = textured(w, h);
+            let p = preprocess(&f, &k(500.0, 319.5, 239.5), mw, mh).unwrap();
+            let want = resize_then_crop(&f, mw, mh);
+            assert_eq!(p.rgb.len(), want.len(), "{w}x{h} -> {mw}");
+            let worst = p
+                .rgb
+                .iter()
+                .zip(&want)
+                .map(|(a, b)| (*a as i32 - *b as i32).abs())
+                .max()
+                .unwrap();
+            assert!(worst <= 1, "{w}x{h} -> {mw}x{}: off by {worst}", p.height);
         }
     }
 

@@ -17,6 +17,9 @@ pub struct PlaneModel {
     pub conf: f32,
     /// Number of `predict` calls so far.
     pub calls: usize,
+    /// The calls (counted from 1) whose prediction has a NaN depth at pixel (1, 1) of frame 0,
+    /// as a diverging network would give.
+    pub nan_calls: Vec<usize>,
 }
 
 impl PlaneModel {
@@ -29,6 +32,7 @@ impl PlaneModel {
             motion: Some([0.01, 0.0, 0.0]),
             conf: 3.0,
             calls: 0,
+            nan_calls: Vec::new(),
         }
     }
 }
@@ -69,6 +73,9 @@ impl WindowModel for PlaneModel {
                     }
                 }
             }
+        }
+        if self.nan_calls.contains(&self.calls) && h > 1 && w > 1 {
+            depth[w + 1] = f32::NAN;
         }
         Ok(DensePrediction {
             frames: s,

@@ -124,7 +124,12 @@ pub(super) struct Reader {
 }
 
 impl Reader {
-    pub(super) fn new(node: &mut Node, t: &Topics, s: &Settings) -> anyhow::Result<Self> {
+    pub(super) fn new(
+        node: &mut Node,
+        t: &Topics,
+        s: &Settings,
+        limits: crate::pipeline::ImageLimits,
+    ) -> anyhow::Result<Self> {
         let image_sub = subscription::<Image>(node, &t.image)?;
         let info_sub = subscription::<CameraInfo>(node, &t.camera_info)?;
         let compressed_sub = if s.subscribe_compressed {
@@ -135,7 +140,8 @@ impl Reader {
         let ingest = Ingest::new(SyncConfig {
             slop_ns: s.sync_slop_ns,
             ..Default::default()
-        });
+        })
+        .with_limits(limits);
         Ok(Reader {
             image_sub,
             info_sub,

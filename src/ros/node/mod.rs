@@ -123,7 +123,9 @@ pub fn run(
 
     let outputs = io::Outputs::new(&mut node, t, &s)?;
     let diagnostics = io::diagnostics_publisher(&mut node, t)?;
-    let mut reader = io::Reader::new(&mut node, t, &s)?;
+    let limits =
+        crate::pipeline::ImageLimits::for_model(model.input_width(), s.engine().max_height);
+    let mut reader = io::Reader::new(&mut node, t, &s, limits)?;
 
     let spinner = node
         .spinner()

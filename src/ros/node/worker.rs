@@ -179,7 +179,9 @@ fn worker(
             let fill = engine.window_len();
             let resets = engine.resets() - resets_before;
             match step {
-                Ok(Step::Rejected(r)) => lock(&stats).bad(r.reason, &r.detail),
+                Ok(Step::Rejected(r) | Step::RunDropped(r)) => {
+                    lock(&stats).bad(r.reason, &r.detail)
+                }
                 Ok(Step::Buffered) => {
                     let pre = t0.elapsed();
                     carried += w.decode + pre;
