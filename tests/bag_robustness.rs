@@ -477,7 +477,11 @@ fn node_and_replay_paths_give_the_same_drop_cause() {
             }
         }
         w.finish().unwrap();
-        let s = run(&p, &d.path().join(format!("out{n}.mcap")), &opts()).unwrap();
+        // Its only image dropped, the replay used no frame: an error carrying the summary.
+        let err = run(&p, &d.path().join(format!("out{n}.mcap")), &opts()).unwrap_err();
+        let BagError::NoFramesUsed(s) = err else {
+            panic!("{err:?}");
+        };
         assert_eq!(s.dropped.keys().collect::<Vec<_>>(), [node_cause], "{s}");
     }
 }

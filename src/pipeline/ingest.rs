@@ -282,7 +282,7 @@ mod tests {
 
     #[test]
     fn drop_causes() {
-        let mut s = Ingest::new(SyncConfig::default());
+        let mut s = Ingest::new(SyncConfig::default()).with_limits(ImageLimits::for_model(28, 518));
         let out = s.push_cdr(ImageKind::Compressed, &[0, 1, 0, 0, 9], ());
         assert_eq!(out[0].cause(), Some("undecodable image message"));
         let Ingested::Undecodable { error, header, .. } = &out[0] else {

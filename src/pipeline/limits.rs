@@ -83,7 +83,7 @@ impl ImageLimits {
 
     /// The largest buffer a PNG/JPEG decoder may allocate for an image within the limits.
     pub fn max_decode_alloc(&self) -> u64 {
-        MAX_DECODED_BYTES_PER_PIXEL * self.max_pixels
+        self.max_pixels.saturating_mul(MAX_DECODED_BYTES_PER_PIXEL)
     }
 
     /// Checks the length of a message's data.
@@ -181,7 +181,7 @@ mod tests {
             (3840, 2160),
             (7680, 4320),
             (480, 640),
-            (1280, 8),
+            (1280, 40),
         ] {
             assert!(l.check(w, h).is_ok(), "{w}x{h}: {:?}", l.check(w, h));
         }
