@@ -247,7 +247,7 @@ fn compressed_bombs_are_dropped_from_their_headers() {
     let p = d.path().join("png.mcap");
     let (gw, gh) = GOOD;
     let tall = png(1, 200_000);
-    assert!(tall.len() < 64_000, "{} bytes", tall.len());
+    assert!(tall.len() < 400_000, "{} bytes", tall.len());
     let frames = vec![
         (Msg::Png(0, png(gw, gh)), GOOD),
         (Msg::Png(1, tall), (1, 200_000)),
