@@ -11,6 +11,7 @@
 //!   node and the replay;
 //! - [`msgs`]: ROS message types (serde, CDR);
 //! - [`bag`]: MCAP reading, writing and replay;
+//! - [`output_file`]: output files that refuse non-regular targets and appear only complete;
 //! - `ros` (feature `ros`): the ROS 2 node;
 //! - `ipc` (feature `ipc`): zero-copy outputs over iceoryx2;
 //! - `train` (feature `train`): losses and the trainer.
@@ -26,6 +27,7 @@ pub mod ipc;
 pub mod kernels;
 pub mod model;
 pub mod msgs;
+pub mod output_file;
 pub mod pipeline;
 #[cfg(feature = "ros")]
 pub mod ros;

@@ -537,3 +537,168 @@ fn disabled_outputs_get_no_messages() {
     assert_eq!(some.get("/dept3r/depth"), Some(&2), "{some:?}");
     assert_eq!(some.get("/dept3r/window_state"), Some(&2), "{some:?}");
 }
+
+/// A bag of `frames` 28x28 frames in chunks of about one frame each.
+fn small_chunk_bag(p: &Path, frames: i64) {
+    let mut w = BagWriter::create_with_chunk_size(p, Some(2048)).unwrap();
+    let ci = w
+        .add_topic::<Image>("/cam/image_raw", &Qos::default())
+        .unwrap();
+    let cc = w
+        .add_topic::<CameraInfo>("/cam/camera_info", &Qos::default())
+        .unwrap();
+    for i in 0..frames {
+        let t = header(i).stamp.to_nanos() as u64;
+        w.write(cc, &info(i, 28, 28), t).unwrap();
+        let img = Image {
+            header: header(i),
+            width: 28,
+            height: 28,
+            encoding: "rgb8".into(),
+            step: 3 * 28,
+            // Varied pixels, so zstd cannot shrink a chunk to a few bytes.
+            data: (0..3 * 28 * 28)
+                .map(|k| (k as i64 * 31 + i * 17) as u8)
+                .collect(),
+            ..Default::default()
+        };
+        w.write(ci, &img, t + 1).unwrap();
+    }
+    w.finish().unwrap();
+}
+
+/// Offsets of the chunk records of a well-formed MCAP file.
+fn chunk_offsets(b: &[u8]) -> Vec<usize> {
+    let mut at = 8;
+    let mut chunks = Vec::new();
+    while at + 9 <= b.len() {
+        let len = u64::from_le_bytes(b[at + 1..at + 9].try_into().unwrap()) as usize;
+        match b[at] {
+            0x06 => chunks.push(at),
+            0x0f => break,
+            _ => {}
+        }
+        at += 9 + len;
+    }
+    chunks
+}
+
+/// Damages chunk 2 of a 10-frame bag with `damage`, then checks the replay skips exactly that
+/// chunk, reads the others, and fails under --strict naming the offset.
+fn replay_with_damaged_chunk(damage: impl Fn(&mut Vec<u8>, usize)) {
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path().join("in.mcap");
+    small_chunk_bag(&p, 10);
+    let bytes = std::fs::read(&p).unwrap();
+    let chunks = chunk_offsets(&bytes);
+    assert!(chunks.len() >= 8, "{} chunks", chunks.len());
+    let clean = run(&p, &d.path().join("clean.mcap"), &opts()).unwrap();
+    assert!(clean.skipped_chunks.is_empty(), "{clean}");
+    assert_eq!(clean.data_crc, dept3r::bag::DataCrc::Ok, "{clean}");
+    let mut b = bytes.clone();
+    let at = chunks[2];
+    damage(&mut b, at);
+    let bad = d.path().join("bad.mcap");
+    std::fs::write(&bad, &b).unwrap();
+    let out = d.path().join("out.mcap");
+    let s = run(&bad, &out, &opts()).unwrap();
+    assert_eq!(s.skipped_chunks.len(), 1, "{s}");
+    assert_eq!(s.skipped_chunks[0].offset, at as u64, "{s}");
+    assert!(
+        matches!(s.data_crc, dept3r::bag::DataCrc::Bad { .. }),
+        "{s}"
+    );
+    let text = s.to_string();
+    assert!(
+        text.contains("1 damaged input chunk(s) skipped")
+            && text.contains(&format!("skipped chunk at byte {at}")),
+        "{text}"
+    );
+    // One chunk holds at most the messages of about one frame: the rest were read.
+    assert!(
+        s.messages_read < clean.messages_read && s.messages_read + 3 >= clean.messages_read,
+        "{} of {}",
+        s.messages_read,
+        clean.messages_read
+    );
+    assert!(s.frames_read >= 8, "{s}");
+    assert!(mcap::Summary::read(&std::fs::read(&out).unwrap())
+        .unwrap()
+        .is_some());
+    // Under --strict the same input is an error naming the chunk, with no output.
+    let out2 = d.path().join("strict.mcap");
+    let strict = ReplayOptions {
+        strict: true,
+        ..opts()
+    };
+    let e = run(&bad, &out2, &strict).unwrap_err();
+    assert!(matches!(e, BagError::Integrity(_)), "{e:?}");
+    assert!(e.to_string().contains(&format!("byte {at}")), "{e}");
+    assert!(!out2.exists());
+    // And strict passes a clean input.
+    run(&p, &out2, &strict).unwrap();
+}
+
+#[test]
+fn a_chunk_with_a_bad_crc_is_skipped() {
+    // The uncompressed CRC field: 9 bytes of record header, then 24 bytes of times and size.
+    replay_with_damaged_chunk(|b, at| b[at + 9 + 24] ^= 0x01);
+}
+
+#[test]
+fn a_chunk_with_flipped_compressed_bytes_is_skipped() {
+    replay_with_damaged_chunk(|b, at| {
+        let len = u64::from_le_bytes(b[at + 1..at + 9].try_into().unwrap()) as usize;
+        for k in (at + 9 + 48..at + 9 + len).step_by(97) {
+            b[k] ^= 0x5a;
+        }
+    });
+}
+
+#[test]
+fn a_chunk_with_a_broken_length_is_skipped_by_resynchronising() {
+    // Far beyond the file.
+    replay_with_damaged_chunk(|b, at| b[at + 6] ^= 0x40);
+    // Within the file: the chunk's own sizes no longer add up to its length.
+    replay_with_damaged_chunk(|b, at| b[at + 1] ^= 0x10);
+}
+
+/// A resynchronisation over a large damaged stretch reads it about once, not once per
+/// candidate offset.
+#[test]
+fn resynchronising_is_bounded_on_a_large_file() {
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path().join("big.mcap");
+    small_chunk_bag(&p, 4);
+    let mut b = std::fs::read(&p).unwrap();
+    let at = chunk_offsets(&b)[0];
+    b[at + 8] ^= 0x01; // The length is now above 2^56.
+    // 32 MiB of chunk opcodes among pseudo-random bytes inside the broken chunk.
+    let mut x = 12345u64;
+    let junk: Vec<u8> = (0..32usize << 20)
+        .map(|k| {
+            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            if k % 5 == 0 {
+                0x06
+            } else {
+                (x >> 56) as u8
+            }
+        })
+        .collect();
+    b.splice(at + 9..at + 9, junk);
+    std::fs::write(&p, &b).unwrap();
+    let t = std::time::Instant::now();
+    let mut r = dept3r::bag::BagReader::open(&p, 256 << 20).unwrap();
+    let mut n = 0;
+    while r.next_message().unwrap().is_some() {
+        n += 1;
+    }
+    assert!(
+        t.elapsed() < std::time::Duration::from_secs(30),
+        "{:?}",
+        t.elapsed()
+    );
+    assert_eq!(r.stats().skipped.len(), 1, "{:?}", r.stats());
+    assert_eq!(r.stats().skipped[0].offset, at as u64);
+    assert!(n >= 4, "{n}");
+}

@@ -13,6 +13,10 @@ pub enum BagError {
     /// cause chain.
     #[error("{0:#}")]
     Read(anyhow::Error),
+    /// The input failed an integrity check (skipped chunk, bad CRC, truncation) under
+    /// [`ReplayOptions::strict`](super::ReplayOptions::strict).
+    #[error("input failed an integrity check (strict mode): {0}")]
+    Integrity(String),
     /// Nothing could be read from the input.
     #[error("{}", match truncated {
         Some(t) => format!("no messages could be read before the cut: {t}"),

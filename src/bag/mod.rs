@@ -1,19 +1,23 @@
 //! ROS 2 MCAP bags: a defensive reader, a writer producing rosbag2-compatible files, and the
 //! replay (bag in → pipeline → bag out) behind `dept3r replay`.
 //!
-//! Reading uses `mcap::io::MessageReader` with a record-length limit: without it a single
-//! flipped bit in a record or chunk length makes the crate attempt a multi-exabyte allocation,
-//! which aborts the process (not a catchable panic). With the limit, corruption is an error.
-//! A file cut short yields every complete record before the cut, then an end-of-file error,
-//! which [`reader::BagReader`] reports as truncation rather than failure.
+//! [`reader::BagReader`] walks the records itself with every length bounded by a record-length
+//! limit (an unchecked flipped bit in a length would otherwise ask for a multi-exabyte
+//! allocation, which aborts the process). Chunk and data-section CRCs are checked; a damaged
+//! chunk is skipped with a warning naming its offset, a broken record length is skipped by
+//! resynchronising on the next valid chunk, and a file cut short yields every complete chunk
+//! before the cut and reports truncation rather than failure. [`recover::recover`] turns what
+//! is readable of a damaged or partial file into a complete bag.
 
 pub mod error;
 pub mod reader;
+pub mod recover;
 pub mod replay;
 pub mod synth_bag;
 pub mod writer;
 
 pub use error::BagError;
-pub use reader::{BagReader, DEFAULT_RECORD_LENGTH_LIMIT};
+pub use reader::{BagReader, DataCrc, ReadStats, SkippedChunk, DEFAULT_RECORD_LENGTH_LIMIT};
+pub use recover::{recover, RecoverSummary};
 pub use replay::{replay, ReplayOptions, ReplaySummary};
 pub use writer::{BagWriter, Qos};

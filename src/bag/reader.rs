@@ -1,12 +1,13 @@
 //! Reading ROS 2 MCAP files (or rosbag2 directories holding one) safely.
 
 use anyhow::{bail, Context};
-use mcap::sans_io::LinearReaderOptions;
-use mcap::{McapError, Message};
+use mcap::records::{self, op, Record};
+use mcap::{Channel, Message, Schema};
+use std::collections::{HashMap, VecDeque};
+use std::fmt;
 use std::fs::File;
-use std::io::{BufReader, Read};
+use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
 /// Largest record or chunk accepted by default: above any legitimate image or cloud message
@@ -76,28 +77,100 @@ fn read_full(f: &mut File, buf: &mut [u8]) -> anyhow::Result<usize> {
     Ok(n)
 }
 
-/// Counts the bytes read, for the progress bar.
-struct Counting<R> {
-    inner: R,
-    count: Arc<AtomicU64>,
+/// A chunk (or a loose record) of the input that was skipped, and why.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SkippedChunk {
+    /// Byte offset of the record in the file.
+    pub offset: u64,
+    pub reason: String,
 }
 
-impl<R: Read> Read for Counting<R> {
-    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
-        let n = self.inner.read(buf)?;
-        self.count.fetch_add(n as u64, Ordering::Relaxed);
-        Ok(n)
+impl fmt::Display for SkippedChunk {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "byte {}: {}", self.offset, self.reason)
     }
 }
 
-/// A linear message reader over one MCAP file.
+/// The data-section CRC of the DataEnd record, checked against the bytes read.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum DataCrc {
+    Ok,
+    /// `computed` is `None` when bytes were skipped, so the sum over the file is not known (the
+    /// data section is known to be damaged then).
+    Bad { stored: u32, computed: Option<u32> },
+    /// No DataEnd record was reached (truncated file) or it holds 0 (writer without CRCs).
+    #[default]
+    Absent,
+}
+
+impl fmt::Display for DataCrc {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            DataCrc::Ok => write!(f, "ok"),
+            DataCrc::Bad {
+                stored,
+                computed: Some(c),
+            } => write!(f, "BAD (stored {stored:08x}, computed {c:08x})"),
+            DataCrc::Bad {
+                stored,
+                computed: None,
+            } => write!(f, "BAD (stored {stored:08x}, data skipped)"),
+            DataCrc::Absent => write!(f, "absent"),
+        }
+    }
+}
+
+/// What the integrity checks found in one file.
+#[derive(Debug, Clone, Default)]
+pub struct ReadStats {
+    /// Chunks (and loose records) skipped, in file order.
+    pub skipped: Vec<SkippedChunk>,
+    pub data_crc: DataCrc,
+    /// Messages whose channel is defined nowhere readable (its chunk was skipped and the file
+    /// has no readable summary).
+    pub orphan_messages: u64,
+}
+
+/// Largest compression name in a chunk header this reader knows (`zstd`, `lz4` or none).
+const MAX_COMPRESSION_NAME: usize = 16;
+/// Chunk body bytes before the compressed records: start, end, size (u64 each), CRC (u32),
+/// compression name length (u32), compressed size (u64), plus the name.
+const CHUNK_FIXED: u64 = 8 + 8 + 8 + 4 + 4 + 8;
+/// Bytes the resynchronisation needs past a candidate opcode to check its header.
+const CANDIDATE_HEAD: usize = 9 + CHUNK_FIXED as usize + MAX_COMPRESSION_NAME;
+/// Footer record (opcode, length, two offsets and a CRC) and the closing magic.
+const FOOTER_LEN: u64 = 1 + 8 + 8 + 8 + 4 + 8;
+
+/// A linear message reader over one MCAP file that survives damage.
+///
+/// It walks the records itself, with every length checked against the record-length limit and
+/// the bytes left before anything is allocated. Each chunk is decompressed and its CRC checked
+/// as a whole before any of its messages is yielded; a chunk that fails (bad CRC, bad
+/// compression, bad inner records) is skipped with a warning naming its offset. A record whose
+/// length field is impossible is skipped by scanning forward for the next chunk whose header
+/// is consistent and whose CRC checks. A file that ends early (a cut, or the partial file of a
+/// writer that was killed) yields every complete record before the end and reports truncation.
+/// The data-section CRC is checked at the DataEnd record. Channels and schemas come from the
+/// data section, and from the summary section when the one defining them was skipped.
 pub struct BagReader {
-    inner: mcap::io::MessageReader<Counting<BufReader<File>>>,
+    src: BufReader<File>,
+    pos: u64,
     path: PathBuf,
     profile: String,
     size: u64,
-    read: Arc<AtomicU64>,
+    limit: usize,
+    /// Running CRC of the data section; `None` once bytes were skipped.
+    data_crc: Option<crc32fast::Hasher>,
+    in_data: bool,
+    done: bool,
+    schemas: HashMap<u16, Arc<Schema<'static>>>,
+    raw_channels: HashMap<u16, records::Channel>,
+    summary_schemas: HashMap<u16, Arc<Schema<'static>>>,
+    summary_channels: HashMap<u16, records::Channel>,
+    channels: HashMap<u16, Arc<Channel<'static>>>,
+    pending: VecDeque<Message<'static>>,
     truncated: Option<String>,
+    stats: ReadStats,
 }
 
 impl BagReader {
@@ -105,22 +178,37 @@ impl BagReader {
     pub fn open(path: &Path, record_length_limit: usize) -> anyhow::Result<Self> {
         let file_path = resolve_mcap(path)?;
         let profile = read_profile(&file_path)?;
-        let file = File::open(&file_path)
+        let mut file = File::open(&file_path)
             .with_context(|| format!("cannot open {}", file_path.display()))?;
         let size = file.metadata().map(|m| m.len()).unwrap_or(0);
-        let read = Arc::new(AtomicU64::new(0));
-        let counting = Counting {
-            inner: BufReader::with_capacity(1 << 20, file),
-            count: read.clone(),
-        };
-        let opts = LinearReaderOptions::default().with_record_length_limit(record_length_limit);
+        let (summary_schemas, summary_channels) =
+            read_summary_definitions(&mut file, size, record_length_limit).unwrap_or_default();
+        file.seek(SeekFrom::Start(0))
+            .with_context(|| format!("cannot read {}", file_path.display()))?;
+        let mut src = BufReader::with_capacity(1 << 20, file);
+        let mut magic = [0u8; 8];
+        src.read_exact(&mut magic)
+            .with_context(|| format!("cannot read {}", file_path.display()))?;
+        let mut crc = crc32fast::Hasher::new();
+        crc.update(&magic);
         Ok(BagReader {
-            inner: mcap::io::MessageReader::new_with_options(counting, opts),
+            src,
+            pos: 8,
             path: file_path,
             profile,
             size,
-            read,
+            limit: record_length_limit,
+            data_crc: Some(crc),
+            in_data: true,
+            done: false,
+            schemas: HashMap::new(),
+            raw_channels: HashMap::new(),
+            summary_schemas,
+            summary_channels,
+            channels: HashMap::new(),
+            pending: VecDeque::new(),
             truncated: None,
+            stats: ReadStats::default(),
         })
     }
 
@@ -141,7 +229,7 @@ impl BagReader {
 
     /// Bytes consumed so far.
     pub fn bytes_read(&self) -> u64 {
-        self.read.load(Ordering::Relaxed)
+        self.pos
     }
 
     /// Set once the reader hit the end of a file that was cut short.
@@ -149,37 +237,516 @@ impl BagReader {
         self.truncated.as_deref()
     }
 
-    /// The next message; `Ok(None)` at the end (complete or truncated, see [`Self::truncated`]).
-    /// Corrupt data is an error naming the file and the byte offset reached.
-    pub fn next_message(&mut self) -> anyhow::Result<Option<Message<'static>>> {
-        match self.inner.next() {
-            None => Ok(None),
-            Some(Ok(m)) => Ok(Some(m)),
-            Some(Err(e)) if is_truncation(&e) => {
-                self.truncated = Some(format!(
-                    "{} ends in the middle of a record after {} of {} bytes ({e})",
-                    self.path.display(),
-                    self.bytes_read(),
-                    self.size
-                ));
-                Ok(None)
-            }
-            Some(Err(e)) => Err(anyhow::anyhow!(
-                "{} is corrupt near byte {} of {}: {e}",
+    /// Skipped chunks and the data CRC so far (complete once [`Self::next_message`] returned
+    /// `None`).
+    pub fn stats(&self) -> &ReadStats {
+        &self.stats
+    }
+
+    /// The first integrity failure found so far, for strict readers: a skipped chunk, a bad
+    /// data CRC, a message without channel, or truncation.
+    pub fn integrity_problem(&self) -> Option<String> {
+        let s = &self.stats;
+        if let Some(first) = s.skipped.first() {
+            return Some(format!(
+                "{}: {} chunk(s) skipped, first at {first}",
                 self.path.display(),
-                self.bytes_read(),
-                self.size
-            )),
+                s.skipped.len()
+            ));
         }
+        if matches!(s.data_crc, DataCrc::Bad { .. }) {
+            return Some(format!(
+                "{}: data section CRC {}",
+                self.path.display(),
+                s.data_crc
+            ));
+        }
+        if s.orphan_messages > 0 {
+            return Some(format!(
+                "{}: {} message(s) on channels defined nowhere readable",
+                self.path.display(),
+                s.orphan_messages
+            ));
+        }
+        self.truncated.clone()
+    }
+
+    /// The next message; `Ok(None)` at the end (complete or truncated, see [`Self::truncated`]).
+    /// Damage is skipped (see [`Self::stats`]); only I/O failures are errors.
+    pub fn next_message(&mut self) -> anyhow::Result<Option<Message<'static>>> {
+        loop {
+            if let Some(m) = self.pending.pop_front() {
+                return Ok(Some(m));
+            }
+            if self.done {
+                return Ok(None);
+            }
+            self.step().with_context(|| {
+                format!(
+                    "cannot read {} near byte {} of {}",
+                    self.path.display(),
+                    self.pos,
+                    self.size
+                )
+            })?;
+        }
+    }
+
+    /// Reads `buf.len()` bytes; `false` when the file ends first.
+    fn read_into(&mut self, buf: &mut [u8]) -> std::io::Result<bool> {
+        let mut n = 0;
+        while n < buf.len() {
+            match self.src.read(&mut buf[n..]) {
+                Ok(0) => {
+                    self.pos += n as u64;
+                    return Ok(false);
+                }
+                Ok(k) => n += k,
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                Err(e) => return Err(e),
+            }
+        }
+        self.pos += n as u64;
+        Ok(true)
+    }
+
+    fn hash(&mut self, b: &[u8]) {
+        if let Some(c) = &mut self.data_crc {
+            c.update(b);
+        }
+    }
+
+    fn truncate(&mut self, why: String) {
+        tracing::warn!("{why}");
+        self.truncated = Some(why);
+        self.done = true;
+    }
+
+    fn skip_chunk(&mut self, offset: u64, reason: String) {
+        tracing::warn!(
+            "{}: skipping damaged chunk at byte {offset}: {reason}",
+            self.path.display()
+        );
+        self.stats.skipped.push(SkippedChunk { offset, reason });
+        self.data_crc = None;
+    }
+
+    /// Reads one record.
+    fn step(&mut self) -> std::io::Result<()> {
+        let start = self.pos;
+        let mut head = [0u8; 9];
+        if !self.read_into(&mut head)? {
+            let why = if self.pos == start {
+                format!(
+                    "{} ends after {start} bytes without {}",
+                    self.path.display(),
+                    if self.in_data {
+                        "a data-end record"
+                    } else {
+                        "a footer"
+                    }
+                )
+            } else {
+                format!(
+                    "{} ends in the middle of a record header at byte {start}",
+                    self.path.display()
+                )
+            };
+            self.truncate(why);
+            return Ok(());
+        }
+        let opcode = head[0];
+        let len = u64::from_le_bytes(head[1..9].try_into().expect("8 bytes"));
+        let avail = self.size.saturating_sub(self.pos);
+        if len > self.limit as u64 || len > avail {
+            let why = format!(
+                "record length {len} (opcode 0x{opcode:02x}) is impossible ({avail} bytes left, \
+                 limit {})",
+                self.limit
+            );
+            // The length fits the limit, only the file is too short: the usual cut, unless a
+            // valid chunk follows.
+            let cut = len <= self.limit as u64;
+            return self.resync_after(start, why, cut);
+        }
+        // Reserved opcodes do not occur in valid files: the length before was wrong.
+        if self.in_data && (opcode == 0 || (0x10..0x80).contains(&opcode)) {
+            let why = format!("reserved opcode 0x{opcode:02x}");
+            return self.resync_after(start, why, false);
+        }
+        if !self.in_data {
+            // Summary section: the messages are all read; walk to the footer to see the file is
+            // complete.
+            if opcode == op::FOOTER {
+                let mut rest = vec![0u8; len as usize + 8];
+                if !self.read_into(&mut rest)? {
+                    let why = format!("{} ends inside its footer", self.path.display());
+                    self.truncate(why);
+                    return Ok(());
+                }
+                if &rest[len as usize..] != MAGIC {
+                    tracing::warn!("{}: no closing MCAP magic", self.path.display());
+                }
+                self.done = true;
+                return Ok(());
+            }
+            self.src.seek_relative(len as i64)?;
+            self.pos += len;
+            return Ok(());
+        }
+        let mut body = vec![0u8; len as usize];
+        if !self.read_into(&mut body)? {
+            let why = format!(
+                "{} ends in the middle of a record after {} of {} bytes",
+                self.path.display(),
+                self.pos,
+                self.size
+            );
+            self.truncate(why);
+            return Ok(());
+        }
+        if opcode == op::DATA_END {
+            self.data_end(&body);
+            return Ok(());
+        }
+        self.hash(&head);
+        self.hash(&body);
+        match opcode {
+            op::CHUNK if plausible_chunk(&chunk_head(&head, &body), start, self.size, self.limit)
+                .is_none() =>
+            {
+                let why = format!(
+                    "chunk header disagrees with the record length {len} or holds impossible sizes"
+                );
+                // The end of this record is not to be trusted either.
+                self.resync_after(start, why, false)?;
+            }
+            op::CHUNK => match decode_chunk(&body, self.limit) {
+                Ok(records) => records.into_iter().for_each(|r| self.apply(r)),
+                Err(reason) => self.skip_chunk(start, reason),
+            },
+            op::SCHEMA | op::CHANNEL | op::MESSAGE => match mcap::parse_record(opcode, &body) {
+                Ok(r) => self.apply(r.into_owned()),
+                Err(e) => self.skip_chunk(start, format!("bad record (opcode 0x{opcode:02x}): {e}")),
+            },
+            op::FOOTER => {
+                tracing::warn!("{} has a footer but no data-end record", self.path.display());
+                self.done = true;
+            }
+            _ => {}
+        }
+        Ok(())
+    }
+
+    fn data_end(&mut self, body: &[u8]) {
+        self.in_data = false;
+        let stored = body
+            .get(..4)
+            .map(|b| u32::from_le_bytes(b.try_into().expect("4 bytes")))
+            .unwrap_or(0);
+        let computed = self.data_crc.take().map(|c| c.finalize());
+        self.stats.data_crc = match computed {
+            _ if stored == 0 => DataCrc::Absent,
+            Some(c) if c == stored => DataCrc::Ok,
+            computed => DataCrc::Bad { stored, computed },
+        };
+        if let DataCrc::Bad { .. } = self.stats.data_crc {
+            tracing::warn!(
+                "{}: data section CRC {}",
+                self.path.display(),
+                self.stats.data_crc
+            );
+        }
+    }
+
+    /// Skips the record at `start`, whose length cannot be trusted, by resuming at the next
+    /// valid chunk. When there is none, the file ends there: as a cut when `cut`, else as a
+    /// skipped chunk.
+    fn resync_after(&mut self, start: u64, why: String, cut: bool) -> std::io::Result<()> {
+        let next = if self.in_data {
+            self.resync(start + 1)?
+        } else {
+            None
+        };
+        match next {
+            Some(next) => {
+                self.skip_chunk(
+                    start,
+                    format!("{why}; resumed at the next valid chunk, byte {next}"),
+                );
+                self.src.seek(SeekFrom::Start(next))?;
+                self.pos = next;
+            }
+            None if cut => {
+                let why = format!(
+                    "{} ends in the middle of a record after {} bytes (record at byte {start}: \
+                     {why})",
+                    self.path.display(),
+                    self.size
+                );
+                self.truncate(why);
+            }
+            None => {
+                self.skip_chunk(start, format!("{why}; no valid chunk follows"));
+                self.done = true;
+            }
+        }
+        Ok(())
+    }
+
+    /// The offset of the first chunk at or after `from` whose header is consistent and whose
+    /// content decodes with a matching CRC. Only offsets holding the chunk opcode, a length
+    /// within the limit and the file, and a compressed size that adds up to that length are
+    /// decoded, so the scan reads the rest of the file about once.
+    fn resync(&mut self, from: u64) -> std::io::Result<Option<u64>> {
+        let mut buf = vec![0u8; 1 << 20];
+        let mut block = from;
+        while block < self.size {
+            let file = self.src.get_mut();
+            file.seek(SeekFrom::Start(block))?;
+            let n = read_full_io(file, &mut buf)?;
+            if n == 0 {
+                break;
+            }
+            let last = block + n as u64 >= self.size;
+            let scan = if last {
+                n
+            } else {
+                n.saturating_sub(CANDIDATE_HEAD).max(1)
+            };
+            for i in 0..scan {
+                if buf[i] != op::CHUNK {
+                    continue;
+                }
+                let at = block + i as u64;
+                let Some(len) = plausible_chunk(&buf[i..n], at, self.size, self.limit) else {
+                    continue;
+                };
+                let mut body = vec![0u8; len as usize];
+                let file = self.src.get_mut();
+                file.seek(SeekFrom::Start(at + 9))?;
+                if read_full_io(file, &mut body)? == body.len()
+                    && chunk_crc(&body) != Some(0)
+                    && decode_chunk(&body, self.limit).is_ok()
+                {
+                    return Ok(Some(at));
+                }
+            }
+            if last {
+                break;
+            }
+            block += scan as u64;
+        }
+        Ok(None)
+    }
+
+    fn apply(&mut self, r: Record<'static>) {
+        match r {
+            Record::Schema { header, data } => {
+                self.schemas.insert(
+                    header.id,
+                    Arc::new(Schema {
+                        id: header.id,
+                        name: header.name,
+                        encoding: header.encoding,
+                        data,
+                    }),
+                );
+            }
+            Record::Channel(c) => {
+                self.channels.remove(&c.id);
+                self.raw_channels.insert(c.id, c);
+            }
+            Record::Message { header, data } => match self.channel(header.channel_id) {
+                Some(channel) => self.pending.push_back(Message {
+                    channel,
+                    sequence: header.sequence,
+                    log_time: header.log_time,
+                    publish_time: header.publish_time,
+                    data,
+                }),
+                None => {
+                    if self.stats.orphan_messages == 0 {
+                        tracing::warn!(
+                            "{}: messages on channel {}, which is defined nowhere readable, are \
+                             skipped",
+                            self.path.display(),
+                            header.channel_id
+                        );
+                    }
+                    self.stats.orphan_messages += 1;
+                }
+            },
+            _ => {}
+        }
+    }
+
+    fn channel(&mut self, id: u16) -> Option<Arc<Channel<'static>>> {
+        if let Some(c) = self.channels.get(&id) {
+            return Some(c.clone());
+        }
+        let raw = self
+            .raw_channels
+            .get(&id)
+            .or_else(|| self.summary_channels.get(&id))?;
+        let schema = match raw.schema_id {
+            0 => None,
+            s => self
+                .schemas
+                .get(&s)
+                .or_else(|| self.summary_schemas.get(&s))
+                .cloned(),
+        };
+        let c = Arc::new(Channel {
+            id,
+            topic: raw.topic.clone(),
+            schema,
+            message_encoding: raw.message_encoding.clone(),
+            metadata: raw.metadata.clone(),
+        });
+        self.channels.insert(id, c.clone());
+        Some(c)
     }
 }
 
-fn is_truncation(e: &McapError) -> bool {
-    match e {
-        McapError::UnexpectedEof => true,
-        McapError::Io(io) => io.kind() == std::io::ErrorKind::UnexpectedEof,
-        _ => false,
+fn read_full_io(f: &mut File, buf: &mut [u8]) -> std::io::Result<usize> {
+    let mut n = 0;
+    while n < buf.len() {
+        match f.read(&mut buf[n..]) {
+            Ok(0) => break,
+            Ok(k) => n += k,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e),
+        }
     }
+    Ok(n)
+}
+
+fn le_u64(b: &[u8]) -> u64 {
+    u64::from_le_bytes(b[..8].try_into().expect("8 bytes"))
+}
+
+fn le_u32(b: &[u8]) -> u32 {
+    u32::from_le_bytes(b[..4].try_into().expect("4 bytes"))
+}
+
+/// The record header and the first bytes of a chunk body, for [`plausible_chunk`].
+fn chunk_head(head: &[u8; 9], body: &[u8]) -> Vec<u8> {
+    let mut b = head.to_vec();
+    b.extend_from_slice(&body[..body.len().min(CANDIDATE_HEAD)]);
+    b
+}
+
+/// The stored uncompressed CRC of a chunk body, if it is long enough to hold one.
+fn chunk_crc(body: &[u8]) -> Option<u32> {
+    body.get(24..28).map(le_u32)
+}
+
+/// The record length of a chunk record starting at `b[0]` (file offset `at`) when its header
+/// is self-consistent: length within the limit and the file, a known compression, and a
+/// compressed size that adds up to the length exactly.
+fn plausible_chunk(b: &[u8], at: u64, size: u64, limit: usize) -> Option<u64> {
+    let len = le_u64(b.get(1..9)?);
+    if len < CHUNK_FIXED || len > limit as u64 || len > size.saturating_sub(at + 9) {
+        return None;
+    }
+    let body = b.get(9..)?;
+    if le_u64(body.get(16..24)?) > limit as u64 {
+        return None;
+    }
+    let name_len = le_u32(body.get(28..32)?) as usize;
+    if name_len > MAX_COMPRESSION_NAME {
+        return None;
+    }
+    let name = body.get(32..32 + name_len)?;
+    if !matches!(name, b"" | b"zstd" | b"lz4") {
+        return None;
+    }
+    let compressed = le_u64(body.get(32 + name_len..40 + name_len)?);
+    (CHUNK_FIXED.checked_add(name_len as u64)?.checked_add(compressed)? == len).then_some(len)
+}
+
+/// Decompresses a chunk and checks its CRC; its records, or why it cannot be used.
+fn decode_chunk(body: &[u8], limit: usize) -> Result<Vec<Record<'static>>, String> {
+    let (header, data) = match mcap::parse_record(op::CHUNK, body) {
+        Ok(Record::Chunk { header, data }) => (header, data),
+        Ok(_) => return Err("not a chunk".into()),
+        Err(e) => return Err(format!("bad chunk header: {e}")),
+    };
+    if header.uncompressed_size > limit as u64 {
+        return Err(format!(
+            "uncompressed size {} exceeds the record-length limit {limit}",
+            header.uncompressed_size
+        ));
+    }
+    let compression = header.compression.clone();
+    let reader = mcap::read::ChunkReader::new(header, &data)
+        .map_err(|e| format!("cannot decode ({compression:?}): {e}"))?;
+    let mut records = Vec::new();
+    for r in reader {
+        match r {
+            Ok(r) => records.push(r.into_owned()),
+            Err(e) => return Err(format!("{e}")),
+        }
+    }
+    Ok(records)
+}
+
+type Definitions = (
+    HashMap<u16, Arc<Schema<'static>>>,
+    HashMap<u16, records::Channel>,
+);
+
+/// The schemas and channels of the summary section, for messages whose definitions were in a
+/// skipped chunk. `None` when the file has no readable footer or summary.
+fn read_summary_definitions(file: &mut File, size: u64, limit: usize) -> Option<Definitions> {
+    if size < 8 + FOOTER_LEN {
+        return None;
+    }
+    let footer_at = size - FOOTER_LEN;
+    file.seek(SeekFrom::Start(footer_at)).ok()?;
+    let mut footer = [0u8; FOOTER_LEN as usize];
+    file.read_exact(&mut footer).ok()?;
+    if footer[0] != op::FOOTER || le_u64(&footer[1..9]) != 20 || &footer[29..] != MAGIC {
+        return None;
+    }
+    let summary_start = le_u64(&footer[9..17]);
+    if summary_start < 8 || summary_start >= footer_at || footer_at - summary_start > limit as u64
+    {
+        return None;
+    }
+    file.seek(SeekFrom::Start(summary_start)).ok()?;
+    let mut buf = vec![0u8; (footer_at - summary_start) as usize];
+    file.read_exact(&mut buf).ok()?;
+    let (mut schemas, mut channels) = (HashMap::new(), HashMap::new());
+    let mut i = 0usize;
+    while i + 9 <= buf.len() {
+        let opcode = buf[i];
+        let len = le_u64(&buf[i + 1..i + 9]);
+        if len > (buf.len() - i - 9) as u64 {
+            break;
+        }
+        let body = &buf[i + 9..i + 9 + len as usize];
+        match mcap::parse_record(opcode, body).map(Record::into_owned) {
+            Ok(Record::Schema { header, data }) => {
+                schemas.insert(
+                    header.id,
+                    Arc::new(Schema {
+                        id: header.id,
+                        name: header.name,
+                        encoding: header.encoding,
+                        data,
+                    }),
+                );
+            }
+            Ok(Record::Channel(c)) => {
+                channels.insert(c.id, c);
+            }
+            _ => {}
+        }
+        i += 9 + len as usize;
+    }
+    Some((schemas, channels))
 }
 
 #[cfg(test)]

@@ -3,7 +3,7 @@
 //! so tests can drive it with the deterministic test model.
 
 use super::error::BagError;
-use super::reader::{BagReader, DEFAULT_RECORD_LENGTH_LIMIT};
+use super::reader::{BagReader, DataCrc, SkippedChunk, DEFAULT_RECORD_LENGTH_LIMIT};
 use super::writer::{BagWriter, Qos};
 use crate::msgs::dept3r::{TrackArray, WindowState};
 use crate::msgs::sensor::{CameraInfo, CompressedImage, Image, PointCloud2};
@@ -20,6 +20,8 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::fmt;
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 
 #[cfg(feature = "ipc")]
@@ -71,6 +73,12 @@ pub struct ReplayOptions {
     pub sync: SyncConfig,
     /// Also publish every output over iceoryx2 shared memory (`crate::ipc`), written in place.
     pub ipc: Option<IpcTarget>,
+    /// Any integrity failure of the input (skipped chunk, bad data CRC, truncation) is an
+    /// error ([`BagError::Integrity`]) instead of a warning in the summary.
+    pub strict: bool,
+    /// Set (by a signal handler, say) to stop after the current message: the output is
+    /// completed with what was written and the summary says `interrupted`.
+    pub interrupt: Option<Arc<AtomicBool>>,
 }
 
 /// Where a replay publishes its zero-copy outputs: services `<prefix>/<node>/<output>`.
@@ -99,6 +107,8 @@ impl Default for ReplayOptions {
             outputs: OutputSet::ALL,
             sync: SyncConfig::default(),
             ipc: None,
+            strict: false,
+            interrupt: None,
         }
     }
 }
@@ -132,6 +142,12 @@ pub struct ReplaySummary {
     pub ipc_published: u64,
     /// Set when the input was cut short; the outputs cover the part before the cut.
     pub truncated: Option<String>,
+    /// Damaged input chunks that were skipped (offset and reason).
+    pub skipped_chunks: Vec<SkippedChunk>,
+    pub data_crc: DataCrc,
+    /// The replay was stopped by [`ReplayOptions::interrupt`]; the outputs cover the part
+    /// before.
+    pub interrupted: bool,
 }
 
 impl ReplaySummary {
@@ -219,6 +235,25 @@ impl fmt::Display for ReplaySummary {
             writeln!(
                 f,
                 "  WARNING: input truncated, processed up to the cut: {t}"
+            )?;
+        }
+        if !self.skipped_chunks.is_empty() {
+            writeln!(
+                f,
+                "  WARNING: {} damaged input chunk(s) skipped:",
+                self.skipped_chunks.len()
+            )?;
+            for c in &self.skipped_chunks {
+                writeln!(f, "    skipped chunk at {c}")?;
+            }
+        }
+        if let DataCrc::Bad { .. } = self.data_crc {
+            writeln!(f, "  WARNING: input data section CRC {}", self.data_crc)?;
+        }
+        if self.interrupted {
+            writeln!(
+                f,
+                "  interrupted: stopped early, output complete up to there"
             )?;
         }
         Ok(())
@@ -335,6 +370,8 @@ impl Run<'_, '_> {
                     self.topics
                         .write(self.writer, &o, self.outputs, log_time)
                         .map_err(BagError::Write)?;
+                    // A complete chunk per window: a kill loses at most the current window.
+                    self.writer.flush().map_err(BagError::Write)?;
                     if let Some(p) = &mut self.ipc {
                         p.publish(&o).map_err(|e| BagError::Ipc(e.into()))?;
                         self.summary.ipc_published += 1;
@@ -438,7 +475,22 @@ pub fn replay(
     let mut fallback_info: Option<String> = None;
     let mut last_bar = 0u64;
 
+    let interrupted = || {
+        opts.interrupt
+            .as_ref()
+            .is_some_and(|f| f.load(Ordering::Relaxed))
+    };
     while let Some(msg) = reader.next_message().map_err(BagError::Read)? {
+        if opts.strict {
+            if let Some(p) = reader.integrity_problem() {
+                return Err(BagError::Integrity(p));
+            }
+        }
+        if interrupted() {
+            tracing::warn!("interrupted: completing the output with what was written");
+            run.summary.interrupted = true;
+            break;
+        }
         run.summary.messages_read += 1;
         let ch = &msg.channel;
         let schema = ch.schema.as_ref().map(|s| s.name.as_str()).unwrap_or("");
@@ -536,8 +588,15 @@ pub fn replay(
             run.handle(p)?;
         }
     }
-    if let Some(p) = ingest.flush() {
-        run.handle(p)?;
+    if opts.strict {
+        if let Some(p) = reader.integrity_problem() {
+            return Err(BagError::Integrity(p));
+        }
+    }
+    if !run.summary.interrupted {
+        if let Some(p) = ingest.flush() {
+            run.handle(p)?;
+        }
     }
     run.summary.resets = run.engine.resets();
     if let (Some(_), Some(t)) = (&run.ipc, &opts.ipc) {
@@ -546,6 +605,8 @@ pub fn replay(
     drop(run);
     bar.finish_and_clear();
     summary.truncated = reader.truncated().map(str::to_string);
+    summary.skipped_chunks = reader.stats().skipped.clone();
+    summary.data_crc = reader.stats().data_crc;
     summary.image_topic = image_topic;
     summary.info_topic = info_topic;
     let seen = || {

@@ -1,10 +1,14 @@
 //! Writing ROS 2 MCAP files the way rosbag2 does: profile `ros2`, one `ros2msg` schema per type
 //! with the full definition, `cdr` channels with `offered_qos_profiles` metadata, zstd chunks.
 //!
-//! The file is written under a temporary name in the destination directory and renamed when
-//! complete, so a crash or an error never leaves a half-written bag under the requested name.
+//! The file is written under a temporary name in the destination directory
+//! (`.NAME.partial-PID`, see [`crate::output_file`]) and renamed when complete, so a crash or an
+//! error never leaves a half-written bag under the requested name. [`BagWriter::flush`] ends the
+//! current chunk, so the partial file of a writer that was killed holds every chunk flushed
+//! before, which `dept3r bag recover` turns into a complete bag.
 
 use crate::msgs::{to_cdr, RosMessage};
+use crate::output_file;
 use anyhow::Context;
 use mcap::records::MessageHeader;
 use std::collections::BTreeMap;
@@ -55,22 +59,30 @@ pub struct BagWriter {
 }
 
 impl BagWriter {
-    /// Starts writing `dst` (through a temporary file beside it).
+    /// Starts writing `dst` (through a temporary file beside it) with the mcap crate's default
+    /// chunk size.
     pub fn create(dst: &Path) -> anyhow::Result<Self> {
-        let name = dst
-            .file_name()
-            .with_context(|| format!("output path {} has no file name", dst.display()))?;
-        let tmp = dst.with_file_name(format!(
-            ".{}.partial-{}",
-            name.to_string_lossy(),
-            std::process::id()
-        ));
+        Self::create_with_chunk_size(dst, None)
+    }
+
+    /// Starts writing `dst`, ending a chunk whenever it holds more than `chunk_size` bytes
+    /// uncompressed (`None`: the mcap crate's default). A `dst` that exists and is not a regular
+    /// file is refused before anything is created; partial files of `dst` left by dead
+    /// writers are removed.
+    pub fn create_with_chunk_size(dst: &Path, chunk_size: Option<u64>) -> anyhow::Result<Self> {
+        output_file::check_target(dst)?;
+        let tmp = output_file::partial_path(dst, std::process::id())?;
+        output_file::remove_stale_partials(dst);
         let file =
             File::create(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
-        let writer = mcap::WriteOptions::new()
+        let mut opts = mcap::WriteOptions::new()
             .profile("ros2")
             .library(concat!("dept3r ", env!("CARGO_PKG_VERSION")))
-            .compression(Some(mcap::Compression::Zstd))
+            .compression(Some(mcap::Compression::Zstd));
+        if let Some(c) = chunk_size {
+            opts = opts.chunk_size(Some(c));
+        }
+        let writer = opts
             .create(BufWriter::new(file))
             .with_context(|| format!("cannot start MCAP output {}", tmp.display()))?;
         Ok(BagWriter {
@@ -122,6 +134,30 @@ impl BagWriter {
         self.sequence = self.sequence.wrapping_add(1);
         self.messages += 1;
         Ok(())
+    }
+
+    /// Writes a message read from another bag, on its own channel and schema (added on first
+    /// use), keeping its times and sequence number.
+    pub fn write_message(&mut self, msg: &mcap::Message) -> anyhow::Result<()> {
+        self.w()?
+            .write(msg)
+            .with_context(|| format!("cannot write a message on {}", msg.channel.topic))?;
+        self.messages += 1;
+        Ok(())
+    }
+
+    /// Ends the current chunk and hands it to the OS, so a writer killed later leaves it
+    /// readable in the partial file.
+    pub fn flush(&mut self) -> anyhow::Result<()> {
+        let tmp = self.tmp.display().to_string();
+        self.w()?
+            .flush()
+            .with_context(|| format!("cannot flush {tmp}"))
+    }
+
+    /// The temporary file being written.
+    pub fn partial_path(&self) -> &Path {
+        &self.tmp
     }
 
     /// Messages written so far.

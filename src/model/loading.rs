@@ -725,12 +725,10 @@ pub fn save_checkpoint(
         .iter()
         .map(|(n, t)| Ok((n.clone(), t.contiguous()?.to_device(&Device::Cpu)?)))
         .collect::<anyhow::Result<_>>()?;
-    let tmp = path.with_extension("safetensors.partial");
-    safetensors::serialize_to_file(data, Some(metadata), &tmp)
-        .with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path)
-        .with_context(|| format!("cannot move {} to {}", tmp.display(), path.display()))?;
-    Ok(())
+    crate::output_file::write_atomically(path, |tmp| {
+        safetensors::serialize_to_file(data, Some(metadata), tmp)
+            .with_context(|| format!("cannot write {}", tmp.display()))
+    })
 }
 
 #[cfg(test)]

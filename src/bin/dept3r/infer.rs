@@ -115,6 +115,8 @@ fn load_input(path: &Path, dev: &Device) -> anyhow::Result<(Tensor, Option<Vec<I
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
+    // Before the model loads: a FIFO or directory as output is refused before any work.
+    dept3r::output_file::check_target(&args.output)?;
     let device = device_from_name(&args.device)?;
     let config = args
         .config
@@ -184,11 +186,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .into_iter()
         .map(|(k, v)| Ok((k, v.to_device(&Device::Cpu)?.contiguous()?)))
         .collect::<anyhow::Result<_>>()?;
-    let tmp = args.output.with_extension("partial");
-    candle_core::safetensors::save(&tensors, &tmp)
-        .with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, &args.output)
-        .with_context(|| format!("cannot write {}", args.output.display()))?;
+    dept3r::output_file::write_atomically(&args.output, |tmp| {
+        candle_core::safetensors::save(&tensors, tmp)
+            .with_context(|| format!("cannot write {}", tmp.display()))
+    })?;
     println!(
         "wrote {} ({} tensors)",
         args.output.display(),

@@ -1,6 +1,7 @@
 //! `dept3r`: the command-line front end. Each subcommand lives in its own file and only parses
 //! arguments and calls the library.
 
+mod bag;
 mod bench;
 mod eval;
 mod infer;
@@ -32,6 +33,8 @@ enum Command {
     Bench(bench::Args),
     /// Run the pipeline over a ROS 2 MCAP bag and write the outputs to a new bag.
     Replay(replay::Args),
+    /// Bag tools: `bag recover` salvages the partial file of a killed replay.
+    Bag(bag::Args),
     /// Render a synthetic dynamic sequence with exact ground truth.
     Synth(synth::Args),
     /// Evaluate a model: 3D tracking and reconstruction tables (APD, EPE) with baselines.
@@ -59,6 +62,7 @@ fn main() -> anyhow::Result<()> {
         Command::Infer(a) => infer::run(a),
         Command::Bench(a) => bench::run(a),
         Command::Replay(args) => replay::run(args),
+        Command::Bag(a) => bag::run(a),
         Command::Synth(a) => synth::run(a),
         Command::Eval(a) => eval::run(a),
         #[cfg(feature = "ipc")]

@@ -14,6 +14,8 @@ use dept3r::pipeline::model::NetworkModel;
 use dept3r::pipeline::topics::default_node_fqn;
 use dept3r::pipeline::{EngineConfig, MotionSource, SyncConfig, TrackMode, WindowModel};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -90,6 +92,11 @@ pub struct Args {
     /// Largest input MCAP record in MiB (protects against corrupt length fields).
     #[arg(long, default_value_t = DEFAULT_RECORD_LENGTH_LIMIT >> 20)]
     pub record_limit_mib: usize,
+    /// Fail (exit non-zero, no output) on any integrity problem of the input: a chunk whose
+    /// CRC or compression is bad, a broken record length, a bad data-section CRC, or a file cut
+    /// short. Without it such chunks are skipped with a warning and listed in the summary.
+    #[arg(long)]
+    pub strict: bool,
     #[cfg(feature = "ipc")]
     /// Also publish the outputs zero-copy over iceoryx2 as `<ipc-prefix>/NODE/{points,motion,
     /// depth,tracks}` (see `dept3r listen`).
@@ -161,10 +168,62 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }),
         ..ReplayOptions::default()
     };
+    // Installed after the model loads: a signal before that simply ends the process, as
+    // nothing is written yet.
+    let signals = Signals::install()?;
+    let opts = ReplayOptions {
+        strict: args.strict,
+        interrupt: Some(signals.any.clone()),
+        ..opts
+    };
     let summary = replay(&args.input, &args.out, model.as_mut(), &opts)
         .with_context(|| format!("replay of {} failed", args.input.display()))?;
     eprint!("{summary}");
+    if summary.interrupted {
+        let (name, code) = signals.received();
+        eprintln!(
+            "replay interrupted by {name}; {} is complete up to there",
+            summary.output.display()
+        );
+        std::process::exit(code);
+    }
     Ok(())
+}
+
+/// SIGINT and SIGTERM stop the replay after the current message; the output bag is completed
+/// and the process exits with 128 + the signal number (130, 143), as a shell reports a
+/// process ended by it. A second signal ends the process at once (exit 1, output left as a
+/// partial file for `dept3r bag recover`).
+struct Signals {
+    any: Arc<AtomicBool>,
+    term: Arc<AtomicBool>,
+}
+
+impl Signals {
+    fn install() -> anyhow::Result<Self> {
+        use signal_hook::consts::{SIGINT, SIGTERM};
+        let any = Arc::new(AtomicBool::new(false));
+        let term = Arc::new(AtomicBool::new(false));
+        for sig in [SIGINT, SIGTERM] {
+            // Registered first, so it sees the flag before this signal sets it.
+            signal_hook::flag::register_conditional_shutdown(sig, 1, any.clone())
+                .context("cannot install signal handlers")?;
+            signal_hook::flag::register(sig, any.clone())
+                .context("cannot install signal handlers")?;
+        }
+        signal_hook::flag::register(SIGTERM, term.clone())
+            .context("cannot install signal handlers")?;
+        Ok(Signals { any, term })
+    }
+
+    /// The signal that stopped the replay, and the exit code for it.
+    fn received(&self) -> (&'static str, i32) {
+        if self.term.load(Ordering::Relaxed) {
+            ("SIGTERM", 128 + signal_hook::consts::SIGTERM)
+        } else {
+            ("SIGINT", 128 + signal_hook::consts::SIGINT)
+        }
+    }
 }
 
 /// The flags checked against the node's parameter declarations, so a build without the node
