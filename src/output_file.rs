@@ -146,7 +146,10 @@ mod tests {
     use super::*;
 
     fn mkfifo(p: &Path) {
-        let st = std::process::Command::new("mkfifo").arg(p).status().unwrap();
+        let st = std::process::Command::new("mkfifo")
+            .arg(p)
+            .status()
+            .unwrap();
         assert!(st.success());
     }
 

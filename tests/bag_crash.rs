@@ -2,15 +2,18 @@
 //! recover` turns into a complete bag; SIGINT and SIGTERM complete the output and say so; stale
 //! partial files of dead replays are removed, live ones kept; non-regular outputs are refused.
 
+#[path = "python/pyrun.rs"]
+mod pyrun;
+
 use dept3r::bag::{replay, BagError, BagReader, BagWriter, Qos, ReplayOptions};
 use dept3r::msgs::sensor::{CameraInfo, Image};
 use dept3r::msgs::{Header, Time};
 use dept3r::pipeline::test_model::PlaneModel;
 use dept3r::pipeline::{DensePrediction, EngineConfig, WindowInput, WindowModel};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 fn header(i: i64) -> Header {
@@ -45,7 +48,9 @@ fn long_bag(p: &Path, frames: i64) {
             height: 42,
             encoding: "rgb8".into(),
             step: 3 * 56,
-            data: (0..3 * 56 * 42).map(|k| (k + i as usize * 7) as u8).collect(),
+            data: (0..3 * 56 * 42)
+                .map(|k| (k + i as usize * 7) as u8)
+                .collect(),
             ..Default::default()
         };
         w.write(ci, &img, t + 1).unwrap();
@@ -138,7 +143,11 @@ fn topic_counts(p: &Path) -> std::collections::BTreeMap<String, u64> {
         *n.entry(m.channel.topic.clone()).or_insert(0) += 1;
     }
     assert!(r.truncated().is_none(), "{:?}", r.truncated());
-    assert!(r.integrity_problem().is_none(), "{:?}", r.integrity_problem());
+    assert!(
+        r.integrity_problem().is_none(),
+        "{:?}",
+        r.integrity_problem()
+    );
     n
 }
 
@@ -163,7 +172,11 @@ fn a_killed_replay_is_recovered_from_its_partial_file() {
     while r.next_message().unwrap().is_some() {
         read += 1;
     }
-    assert!(read > 0 && r.truncated().is_some(), "{read} {:?}", r.truncated());
+    assert!(
+        read > 0 && r.truncated().is_some(),
+        "{read} {:?}",
+        r.truncated()
+    );
     let rec = d.path().join("recovered.mcap");
     let o = Command::new(env!("CARGO_BIN_EXE_dept3r"))
         .args(["bag".as_ref(), "recover".as_ref(), partial.as_os_str()])
@@ -182,8 +195,19 @@ fn a_killed_replay_is_recovered_from_its_partial_file() {
     );
     assert_eq!(n.values().sum::<u64>(), read as u64);
     // At least one whole window: its state and its cloud.
-    assert!(n.get("/dept3r/window_state").is_some_and(|&k| k >= 1), "{n:?}");
+    assert!(
+        n.get("/dept3r/window_state").is_some_and(|&k| k >= 1),
+        "{n:?}"
+    );
     assert!(n.get("/dept3r/points").is_some_and(|&k| k >= 1), "{n:?}");
+    // Both reference readers take the recovered bag, with the same counts.
+    let js = pyrun::run_python("count_messages.py", &[rec.as_os_str()]);
+    let v: serde_json::Value = serde_json::from_str(js.trim()).unwrap();
+    assert_eq!(v["mcap_summary"], n.values().sum::<u64>(), "{v}");
+    for (topic, k) in &n {
+        assert_eq!(v["mcap"][topic], *k, "{topic}: {v}");
+        assert_eq!(v["rosbags"][topic], *k, "{topic}: {v}");
+    }
     // The partial file is left as it was.
     assert_eq!(std::fs::metadata(&partial).unwrap().len(), size);
 }
@@ -208,8 +232,14 @@ fn sigint_and_sigterm_complete_the_output_and_say_interrupted() {
         let bytes = std::fs::read(&out).unwrap();
         let summary = mcap::Summary::read(&bytes).unwrap().expect("no summary");
         let n = topic_counts(&out);
-        assert_eq!(summary.stats.unwrap().message_count, n.values().sum::<u64>());
-        assert!(n.get("/dept3r/window_state").is_some_and(|&k| k >= 1), "{n:?}");
+        assert_eq!(
+            summary.stats.unwrap().message_count,
+            n.values().sum::<u64>()
+        );
+        assert!(
+            n.get("/dept3r/window_state").is_some_and(|&k| k >= 1),
+            "{n:?}"
+        );
         // Stopped early: far fewer windows than frames.
         assert!(n["/dept3r/window_state"] < 1400, "{n:?}");
     }
@@ -306,7 +336,10 @@ fn stale_partials_of_dead_replays_are_removed_live_ones_kept() {
     if !dept3r::output_file::pid_alive(dead) {
         assert!(!dead_file.exists(), "stale partial kept");
     }
-    assert!(live_file.exists(), "a live writer's partial file was removed");
+    assert!(
+        live_file.exists(),
+        "a live writer's partial file was removed"
+    );
     assert!(!own.exists());
     assert!(out.exists());
     let _ = sleeper.0.kill();
@@ -318,7 +351,11 @@ fn non_regular_outputs_are_refused_before_anything_is_written() {
     let input = d.path().join("in.mcap");
     long_bag(&input, 4);
     let fifo = d.path().join("fifo.mcap");
-    assert!(Command::new("mkfifo").arg(&fifo).status().unwrap().success());
+    assert!(Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .unwrap()
+        .success());
     let dir = d.path().join("dir.mcap");
     std::fs::create_dir(&dir).unwrap();
     let link = d.path().join("link.mcap");
@@ -339,10 +376,20 @@ fn non_regular_outputs_are_refused_before_anything_is_written() {
     // The CLI refuses the same for `infer --output` and `bag recover --out`, before loading
     // anything.
     for args in [
-        vec!["infer", "--weights", "/nonexistent", "--input", "/nonexistent"],
+        vec![
+            "infer",
+            "--weights",
+            "/nonexistent",
+            "--input",
+            "/nonexistent",
+        ],
         vec!["bag", "recover", input.to_str().unwrap()],
     ] {
-        let flag = if args[0] == "infer" { "--output" } else { "--out" };
+        let flag = if args[0] == "infer" {
+            "--output"
+        } else {
+            "--out"
+        };
         let o = Command::new(env!("CARGO_BIN_EXE_dept3r"))
             .args(&args)
             .args([flag.as_ref(), fifo.as_os_str()])
@@ -350,6 +397,9 @@ fn non_regular_outputs_are_refused_before_anything_is_written() {
             .unwrap();
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(!o.status.success(), "{args:?}");
-        assert!(err.contains("refusing") && err.contains("a FIFO"), "{args:?}: {err}");
+        assert!(
+            err.contains("refusing") && err.contains("a FIFO"),
+            "{args:?}: {err}"
+        );
     }
 }

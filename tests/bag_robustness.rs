@@ -69,7 +69,7 @@ fn truncated_bag_is_processed_up_to_the_cut() {
 }
 
 #[test]
-fn corrupt_length_is_an_error_not_an_abort() {
+fn corrupt_length_is_skipped_not_an_abort() {
     let d = tempfile::tempdir().unwrap();
     let p = chunked_bag(d.path(), 4);
     let mut bytes = std::fs::read(&p).unwrap();
@@ -81,10 +81,24 @@ fn corrupt_length_is_an_error_not_an_abort() {
     let bad = d.path().join("bad.mcap");
     std::fs::write(&bad, &bytes).unwrap();
     let out = d.path().join("out.mcap");
-    let e = run(&bad, &out, &opts()).unwrap_err();
+    let s = run(&bad, &out, &opts()).unwrap();
+    assert_eq!(s.skipped_chunks.len(), 1, "{s}");
+    assert_eq!(s.skipped_chunks[0].offset, rec as u64, "{s}");
+    assert!(
+        s.skipped_chunks[0].reason.contains("1152921504606846976"),
+        "{s}"
+    );
+    assert!(s.frames_read >= 2, "{s}");
+    // Under --strict it is an error, and nothing is left behind.
+    std::fs::remove_file(&out).unwrap();
+    let strict = ReplayOptions {
+        strict: true,
+        ..opts()
+    };
+    let e = run(&bad, &out, &strict).unwrap_err();
     let msg = format!("{e:#}");
-    assert!(msg.contains("corrupt"), "{msg}");
-    assert!(matches!(e, BagError::Read(_)), "{e:?}");
+    assert!(msg.contains(&format!("byte {rec}")), "{msg}");
+    assert!(matches!(e, BagError::Integrity(_)), "{e:?}");
     assert!(!out.exists(), "a failed replay left an output");
     assert_eq!(
         std::fs::read_dir(d.path()).unwrap().count(),
@@ -673,11 +687,13 @@ fn resynchronising_is_bounded_on_a_large_file() {
     let mut b = std::fs::read(&p).unwrap();
     let at = chunk_offsets(&b)[0];
     b[at + 8] ^= 0x01; // The length is now above 2^56.
-    // 32 MiB of chunk opcodes among pseudo-random bytes inside the broken chunk.
+                       // 32 MiB of chunk opcodes among pseudo-random bytes inside the broken chunk.
     let mut x = 12345u64;
     let junk: Vec<u8> = (0..32usize << 20)
         .map(|k| {
-            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             if k % 5 == 0 {
                 0x06
             } else {

@@ -97,7 +97,10 @@ pub enum DataCrc {
     Ok,
     /// `computed` is `None` when bytes were skipped, so the sum over the file is not known (the
     /// data section is known to be damaged then).
-    Bad { stored: u32, computed: Option<u32> },
+    Bad {
+        stored: u32,
+        computed: Option<u32>,
+    },
     /// No DataEnd record was reached (truncated file) or it holds 0 (writer without CRCs).
     #[default]
     Absent,
@@ -412,8 +415,9 @@ impl BagReader {
         self.hash(&head);
         self.hash(&body);
         match opcode {
-            op::CHUNK if plausible_chunk(&chunk_head(&head, &body), start, self.size, self.limit)
-                .is_none() =>
+            op::CHUNK
+                if plausible_chunk(&chunk_head(&head, &body), start, self.size, self.limit)
+                    .is_none() =>
             {
                 let why = format!(
                     "chunk header disagrees with the record length {len} or holds impossible sizes"
@@ -427,10 +431,15 @@ impl BagReader {
             },
             op::SCHEMA | op::CHANNEL | op::MESSAGE => match mcap::parse_record(opcode, &body) {
                 Ok(r) => self.apply(r.into_owned()),
-                Err(e) => self.skip_chunk(start, format!("bad record (opcode 0x{opcode:02x}): {e}")),
+                Err(e) => {
+                    self.skip_chunk(start, format!("bad record (opcode 0x{opcode:02x}): {e}"))
+                }
             },
             op::FOOTER => {
-                tracing::warn!("{} has a footer but no data-end record", self.path.display());
+                tracing::warn!(
+                    "{} has a footer but no data-end record",
+                    self.path.display()
+                );
                 self.done = true;
             }
             _ => {}
@@ -515,7 +524,7 @@ impl BagReader {
                 n.saturating_sub(CANDIDATE_HEAD).max(1)
             };
             for i in 0..scan {
-                if buf[i] != op::CHUNK {
+                if buf.get(i) != Some(&op::CHUNK) {
                     continue;
                 }
                 let at = block + i as u64;
@@ -663,10 +672,18 @@ fn plausible_chunk(b: &[u8], at: u64, size: u64, limit: usize) -> Option<u64> {
         return None;
     }
     let compressed = le_u64(body.get(32 + name_len..40 + name_len)?);
-    (CHUNK_FIXED.checked_add(name_len as u64)?.checked_add(compressed)? == len).then_some(len)
+    (CHUNK_FIXED
+        .checked_add(name_len as u64)?
+        .checked_add(compressed)?
+        == len)
+        .then_some(len)
 }
 
 /// Decompresses a chunk and checks its CRC; its records, or why it cannot be used.
+///
+/// Done here rather than with `mcap::read::ChunkReader`, which trusts the lengths of the inner
+/// records (a flipped bit there made it reserve 2^57 bytes and abort): every size is bounded by
+/// the chunk's own before anything is allocated.
 fn decode_chunk(body: &[u8], limit: usize) -> Result<Vec<Record<'static>>, String> {
     let (header, data) = match mcap::parse_record(op::CHUNK, body) {
         Ok(Record::Chunk { header, data }) => (header, data),
@@ -679,17 +696,60 @@ fn decode_chunk(body: &[u8], limit: usize) -> Result<Vec<Record<'static>>, Strin
             header.uncompressed_size
         ));
     }
-    let compression = header.compression.clone();
-    let reader = mcap::read::ChunkReader::new(header, &data)
-        .map_err(|e| format!("cannot decode ({compression:?}): {e}"))?;
-    let mut records = Vec::new();
-    for r in reader {
-        match r {
-            Ok(r) => records.push(r.into_owned()),
-            Err(e) => return Err(format!("{e}")),
+    let size = header.uncompressed_size as usize;
+    let records: std::borrow::Cow<[u8]> = match header.compression.as_str() {
+        "" => data,
+        "zstd" => zstd::bulk::decompress(&data, size)
+            .map_err(|e| format!("zstd data does not decompress to {size} bytes: {e}"))?
+            .into(),
+        "lz4" => {
+            let mut out = Vec::new();
+            lz4::Decoder::new(&data[..])
+                .and_then(|d| d.take(size as u64 + 1).read_to_end(&mut out))
+                .map_err(|e| format!("lz4 data does not decompress: {e}"))?;
+            out.into()
+        }
+        other => return Err(format!("unsupported compression {other:?}")),
+    };
+    if records.len() != size {
+        return Err(format!(
+            "decompresses to {} bytes, the header says {size}",
+            records.len()
+        ));
+    }
+    if header.uncompressed_crc != 0 {
+        let computed = crc32fast::hash(&records);
+        if computed != header.uncompressed_crc {
+            return Err(format!(
+                "CRC mismatch (stored {:08x}, computed {computed:08x})",
+                header.uncompressed_crc
+            ));
         }
     }
-    Ok(records)
+    let mut out = Vec::new();
+    let mut i = 0usize;
+    while i < records.len() {
+        let left = records.len() - i;
+        if left < 9 {
+            return Err(format!("inner record header cut at {i} of {size}"));
+        }
+        let opcode = records[i];
+        let len = le_u64(&records[i + 1..i + 9]);
+        if len > (left - 9) as u64 {
+            return Err(format!(
+                "inner record at {i} announces {len} bytes, {} left",
+                left - 9
+            ));
+        }
+        let b = &records[i + 9..i + 9 + len as usize];
+        if matches!(opcode, op::SCHEMA | op::CHANNEL | op::MESSAGE) {
+            let r = mcap::parse_record(opcode, b)
+                .map_err(|e| format!("bad inner record (opcode 0x{opcode:02x}) at {i}: {e}"))?;
+            out.push(r.into_owned());
+        }
+        i += 9 + len as usize;
+    }
+    Ok(out)
 }
 
 type Definitions = (
@@ -711,8 +771,7 @@ fn read_summary_definitions(file: &mut File, size: u64, limit: usize) -> Option<
         return None;
     }
     let summary_start = le_u64(&footer[9..17]);
-    if summary_start < 8 || summary_start >= footer_at || footer_at - summary_start > limit as u64
-    {
+    if summary_start < 8 || summary_start >= footer_at || footer_at - summary_start > limit as u64 {
         return None;
     }
     file.seek(SeekFrom::Start(summary_start)).ok()?;
@@ -815,12 +874,49 @@ mod tests {
             b[i] ^= 0x80;
             std::fs::write(&bad, &b).unwrap();
             if let Ok(mut r) = BagReader::open(&bad, 1 << 20) {
-                if drain(&mut r).is_err() {
+                let n = drain(&mut r).unwrap();
+                assert!(n <= 50, "flip at {i}: {n} messages");
+                if r.integrity_problem().is_some() {
                     errors += 1;
                 }
             }
         }
+        // Nearly every flip is in a chunk or the summary; all in chunks must be detected.
         assert!(errors > 0, "no flipped bit was detected");
+    }
+
+    #[test]
+    fn a_flip_inside_a_chunk_is_always_detected() {
+        let d = tempfile::tempdir().unwrap();
+        let p = small_bag(d.path());
+        let bytes = std::fs::read(&p).unwrap();
+        let header_len = u64::from_le_bytes(bytes[9..17].try_into().unwrap()) as usize;
+        let chunk = 8 + 9 + header_len;
+        assert_eq!(bytes[chunk], op::CHUNK);
+        let len = u64::from_le_bytes(bytes[chunk + 1..chunk + 9].try_into().unwrap()) as usize;
+        let bad = d.path().join("bad.mcap");
+        for i in (chunk..chunk + 9 + len).step_by(5) {
+            let mut b = bytes.clone();
+            b[i] ^= 0x04;
+            std::fs::write(&bad, &b).unwrap();
+            let mut r = BagReader::open(&bad, 1 << 20).unwrap();
+            let n = drain(&mut r).unwrap();
+            // The chunk CRC covers the records, the data-section CRC every byte.
+            assert!(
+                r.integrity_problem().is_some(),
+                "flip at {i} undetected ({n} read)"
+            );
+        }
+    }
+
+    #[test]
+    fn the_data_crc_is_checked() {
+        let d = tempfile::tempdir().unwrap();
+        let p = small_bag(d.path());
+        let mut r = BagReader::open(&p, 1 << 20).unwrap();
+        drain(&mut r).unwrap();
+        assert_eq!(r.stats().data_crc, DataCrc::Ok);
+        assert!(r.integrity_problem().is_none());
     }
 
     #[test]

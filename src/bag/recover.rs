@@ -48,7 +48,11 @@ impl fmt::Display for RecoverSummary {
 }
 
 /// Writes every readable message of `input` to a new, complete bag at `output`.
-pub fn recover(input: &Path, output: &Path, record_length_limit: usize) -> anyhow::Result<RecoverSummary> {
+pub fn recover(
+    input: &Path,
+    output: &Path,
+    record_length_limit: usize,
+) -> anyhow::Result<RecoverSummary> {
     if let (Ok(a), Ok(b)) = (input.canonicalize(), output.canonicalize()) {
         if a == b {
             bail!("output {} would overwrite the input", output.display());
