@@ -121,11 +121,23 @@ fn random_byte_damage_never_panics() {
         let i = 8 + (k * 7919) % (b.len() - 8);
         b[i] ^= 1 << (k % 8);
         std::fs::write(&bad, &b).unwrap();
-        if run(&bad, &out, &opts()).is_err() {
-            errors += 1;
+        // Detected: an error, or damage reported in the summary.
+        match run(&bad, &out, &opts()) {
+            Err(_) => errors += 1,
+            Ok(s) => {
+                if !s.skipped_chunks.is_empty()
+                    || matches!(s.data_crc, dept3r::bag::DataCrc::Bad { .. })
+                    || s.truncated.is_some()
+                {
+                    errors += 1;
+                }
+            }
         }
     }
-    assert!(errors > 0 && errors <= n, "{errors}");
+    assert!(
+        errors > n / 2 && errors <= n,
+        "{errors} of {n} flips detected"
+    );
 }
 
 #[test]
@@ -685,7 +697,9 @@ fn resynchronising_is_bounded_on_a_large_file() {
     let p = d.path().join("big.mcap");
     small_chunk_bag(&p, 4);
     let mut b = std::fs::read(&p).unwrap();
-    let at = chunk_offsets(&b)[0];
+    // Chunk 1: chunk 0 defines the channels, and the summary's offsets no longer fit once
+    // bytes are inserted.
+    let at = chunk_offsets(&b)[1];
     b[at + 8] ^= 0x01; // The length is now above 2^56.
                        // 32 MiB of chunk opcodes among pseudo-random bytes inside the broken chunk.
     let mut x = 12345u64;
