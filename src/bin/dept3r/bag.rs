@@ -26,8 +26,8 @@ it when complete; it ends a chunk after every window, so a replay killed with SI
 crash, or power loss) leaves a partial file holding every window but the last. `bag recover` \
 reads such a file (or any cut or damaged MCAP file) up to its last complete chunk, skipping \
 chunks whose CRC or compression is bad, and writes every readable message, with its channel, \
-schema, times and sequence number, to a new bag with an index and summary that `ros2 bag`, \
-the mcap tools and `dept3r replay` read normally. The input is not changed.
+schema, times and sequence number, to a new bag with a summary and footer, which the mcap \
+and rosbags readers and `dept3r replay` read normally. The input is not changed.
 
 Run it before the next replay to the same output: a new replay removes the partial files of \
 dead replays of that output.
