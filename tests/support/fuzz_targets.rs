@@ -10,6 +10,13 @@ use std::io::Write;
 use dept3r::msgs::from_cdr;
 use dept3r::msgs::sensor::{CameraInfo, CompressedImage, Image};
 use dept3r::pipeline::image::{decode_compressed, decode_image, RgbFrame};
+use dept3r::pipeline::limits::ImageLimits;
+
+/// The limits of the largest model input (518 wide, 518 high), which admit the largest
+/// images: what a node running VGGT-1B accepts from a peer.
+fn limits() -> ImageLimits {
+    ImageLimits::for_model(518, 518)
+}
 
 /// A fuzz target: arbitrary bytes in, nothing out.
 pub type Target = fn(&[u8]);
@@ -46,12 +53,12 @@ pub fn bag(data: &[u8]) {
                 match schema {
                     Some("sensor_msgs/msg/Image") => {
                         if let Ok(img) = from_cdr::<Image>(&m.data) {
-                            let _ = decode_image(&img);
+                            let _ = decode_image(&img, &limits());
                         }
                     }
                     Some("sensor_msgs/msg/CompressedImage") => {
                         if let Ok(img) = from_cdr::<CompressedImage>(&m.data) {
-                            let _ = decode_compressed(&img);
+                            let _ = decode_compressed(&img, &limits());
                         }
                     }
                     Some("sensor_msgs/msg/CameraInfo") => {
@@ -70,10 +77,10 @@ pub fn bag(data: &[u8]) {
 /// does with an image.
 pub fn cdr(data: &[u8]) {
     if let Ok(img) = from_cdr::<Image>(data) {
-        let _ = decode_image(&img);
+        let _ = decode_image(&img, &limits());
     }
     if let Ok(img) = from_cdr::<CompressedImage>(data) {
-        let _ = decode_compressed(&img);
+        let _ = decode_compressed(&img, &limits());
     }
     if let Ok(info) = from_cdr::<CameraInfo>(data) {
         let _ = info.k;
@@ -116,7 +123,7 @@ pub fn image(data: &[u8]) {
         data: data.get(14..).unwrap_or_default().to_vec(),
         ..Image::default()
     };
-    let _ = decode_image(&msg);
+    let _ = decode_image(&msg, &limits());
 }
 
 const FORMATS: &[&str] = &[
@@ -135,7 +142,7 @@ pub fn compressed(data: &[u8]) {
         data: data.get(1..).unwrap_or_default().to_vec(),
         ..CompressedImage::default()
     };
-    let _ = decode_compressed(&msg);
+    let _ = decode_compressed(&msg, &limits());
 }
 
 /// Resize and crop: a small frame (its size from the first bytes, possibly inconsistent with
