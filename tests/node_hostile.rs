@@ -1,0 +1,172 @@
+//! Issue 21 item 6: the node under hostile peers. `dept3r_node` (tiny network) runs as a
+//! process; `tests/python/node_hostile.py` (PyPI cyclonedds) publishes, case by case, input a
+//! broken or malicious peer could send (extreme image shapes, a PNG bomb, malformed CDR, NaN
+//! CameraInfo) and then a valid stream. The node must count every case in `/diagnostics`, stay
+//! under [`MEMORY_BOUND_MIB`] of peak resident memory, and still publish clouds for the valid
+//! stream afterwards. Inside a private network namespace.
+#![cfg(feature = "ros")]
+
+#[path = "node_common/mod.rs"]
+mod common;
+
+use common::*;
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+/// Peak resident memory (VmHWM) the node may reach over the whole run. The tiny model and a
+/// 280x224 stream need about 150 MiB; a hostile frame that were resized as sent (1x100000 to
+/// 70 wide is 70x7000000 RGB, 1.4 GiB) or a PNG decoded as its header claims would be far
+/// above it.
+const MEMORY_BOUND_MIB: u64 = 400;
+
+/// Skips with a printed reason outside CI; in CI (`CI=true`) a missing prerequisite fails.
+fn skip(reason: &str) {
+    if std::env::var("CI").as_deref() == Ok("true") {
+        panic!("{reason} (required in CI)");
+    }
+    eprintln!("skipping node_hostile: {reason}");
+}
+
+#[test]
+fn hostile_peer_in_a_private_namespace() {
+    let cyclone = Command::new("python3")
+        .args(["-c", "import cyclonedds"])
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    if !cyclone {
+        return skip("python3 with cyclonedds is required (pip install -r tests/requirements.txt)");
+    }
+    let netns = Command::new("unshare")
+        .args(["-n", "true"])
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    if !netns {
+        return skip("`unshare -n` failed: needs util-linux and root (a private network namespace)");
+    }
+    in_netns("inner_hostile_peer", Duration::from_secs(115));
+}
+
+/// `key: value kB` of /proc/PID/status, in kB.
+fn proc_status_kb(pid: u32, key: &str) -> Option<u64> {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let line = s.lines().find(|l| l.starts_with(key))?;
+    line[key.len()..]
+        .trim()
+        .trim_end_matches("kB")
+        .trim()
+        .parse()
+        .ok()
+}
+
+#[test]
+#[ignore = "run inside a private network namespace by hostile_peer_in_a_private_namespace"]
+fn inner_hostile_peer() {
+    assert_private_netns();
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("node.log");
+    let domain = 43;
+    let weights = root.join("tests/fixtures/vggt_tiny_a/weights.safetensors");
+    let mut node = Command::new(env!("CARGO_BIN_EXE_dept3r_node"))
+        .args(["--ros-args", "-p"])
+        .arg(format!("model.weights:={}", weights.display()))
+        .args(["-p", "model.config:=tiny", "-p", "model.input_width:=70"])
+        .args(["-p", "window_size:=2", "-p", "subscribe_compressed:=true"])
+        .env("ROS_DOMAIN_ID", domain.to_string())
+        .env("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&log).unwrap())
+        .spawn()
+        .unwrap();
+    let pid = node.id();
+    let out = Command::new("python3")
+        .arg(root.join("tests/python/node_hostile.py"))
+        .args([&domain.to_string(), "90"])
+        .stdin(Stdio::null())
+        .output()
+        .unwrap();
+    let alive = node.try_wait().unwrap().is_none();
+    let hwm_kb = proc_status_kb(pid, "VmHWM:");
+    let rss_kb = proc_status_kb(pid, "VmRSS:");
+    let _ = Command::new("kill").args(["-TERM", &pid.to_string()]).status();
+    let status = node.wait().unwrap();
+    let node_log = std::fs::read_to_string(&log).unwrap_or_default();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "python peer failed: {}\n{}\nnode log:\n{node_log}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(stdout.trim().lines().last().unwrap_or(""))
+            .unwrap_or_else(|e| panic!("bad report {stdout:?}: {e}\nnode log:\n{node_log}"));
+    eprintln!(
+        "node VmHWM {:?} kB, VmRSS {:?} kB; peer report:\n{}",
+        hwm_kb,
+        rss_kb,
+        serde_json::to_string_pretty(&report).unwrap()
+    );
+    assert!(alive, "the node died under hostile input\nnode log:\n{node_log}");
+    assert_eq!(report["errors"], serde_json::json!([]), "{report}");
+
+    let cases = report["cases"].as_array().expect("cases");
+    assert_eq!(cases.len(), 11, "{report}");
+    let moved = |name: &str| -> serde_json::Map<String, serde_json::Value> {
+        let c = cases
+            .iter()
+            .find(|c| c["name"] == name)
+            .unwrap_or_else(|| panic!("case {name} missing: {report}"));
+        c["moved"].as_object().cloned().unwrap_or_default()
+    };
+    // Every case is counted under some bad-input cause.
+    for c in cases {
+        let name = c["name"].as_str().unwrap_or("?");
+        let m = moved(name);
+        assert!(
+            m.iter()
+                .any(|(k, v)| k.starts_with("bad input: ") && v.as_i64() > Some(0)),
+            "{name}: no bad-input counter moved ({m:?})\nnode log:\n{node_log}"
+        );
+    }
+    // The causes the node names itself.
+    let expect = [
+        ("short Image payload", "bad input: undecodable image message"),
+        (
+            "Image frame_id length 2^31-1",
+            "bad input: undecodable image message",
+        ),
+        ("Image data length 2^31", "bad input: undecodable image message"),
+        ("Image rows x step lie", "bad input: image data too short"),
+        (
+            "CompressedImage data length 2^31",
+            "bad input: undecodable image message",
+        ),
+        ("PNG bomb 60000x60000", "bad input: undecodable compressed image"),
+        ("short CameraInfo payload", "bad input: undecodable camera_info"),
+        ("CameraInfo d length 2^31", "bad input: undecodable camera_info"),
+        ("NaN CameraInfo", "bad input: camera_info not finite"),
+    ];
+    for (name, key) in expect {
+        let m = moved(name);
+        assert!(
+            m.get(key).and_then(|v| v.as_i64()) > Some(0),
+            "{name}: {key:?} did not move ({m:?})"
+        );
+    }
+    let n = report["points"].as_u64().unwrap_or(0);
+    assert!(
+        n >= 2,
+        "{n} clouds for the valid stream after the hostile input\nnode log:\n{node_log}"
+    );
+    let hwm = hwm_kb.expect("VmHWM of the node") / 1024;
+    assert!(
+        hwm < MEMORY_BOUND_MIB,
+        "node peak RSS {hwm} MiB, bound {MEMORY_BOUND_MIB} MiB"
+    );
+    assert!(status.success(), "node exit {status}\n{node_log}");
+}
