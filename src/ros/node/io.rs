@@ -115,6 +115,24 @@ pub(super) fn diagnostics_publisher(
     publisher(node, &t.diagnostics, reliable_qos(10))
 }
 
+/// Drop cause of a CameraInfo with a NaN or infinite entry in D, K, R or P.
+pub const CAMERA_INFO_NOT_FINITE: &str = "camera_info not finite";
+
+/// Rounds of takes (one message per subscription each) in one [`Reader::drain`].
+const MAX_TAKES: usize = 256;
+
+/// The first CameraInfo matrix with a non-finite entry, by its field name.
+fn non_finite(info: &CameraInfo) -> Option<(&'static str, &[f64])> {
+    [
+        ("d", info.d.as_slice()),
+        ("k", info.k.as_slice()),
+        ("r", info.r.as_slice()),
+        ("p", info.p.as_slice()),
+    ]
+    .into_iter()
+    .find(|(_, v)| v.iter().any(|x| !x.is_finite()))
+}
+
 /// The input subscriptions and the image/CameraInfo pairing state.
 pub(super) struct Reader {
     image_sub: Subscription<Image>,
@@ -196,19 +214,29 @@ impl Reader {
                 }
             }
         };
-        // Edge-triggered: drain every subscription until empty, whatever woke us.
-        loop {
+        // Edge-triggered: drain every subscription until empty, whatever woke us, but at most
+        // MAX_TAKES rounds, so that a peer flooding faster than the node decodes cannot hold
+        // off `/diagnostics`; what is left is taken after the next poll, at most 100 ms on.
+        for _ in 0..MAX_TAKES {
             let mut any = false;
             match info_sub.take() {
                 Ok(Some((info, _))) => {
                     any = true;
-                    {
-                        let mut st = lock(&stats);
-                        st.camera_infos += 1;
+                    let mut st = lock(&stats);
+                    st.camera_infos += 1;
+                    if let Some((field, values)) = non_finite(&info) {
+                        // Kept out of the pairing: an image of the same stamp then takes the
+                        // nearest or latest usable CameraInfo instead of being rejected later.
+                        st.bad(
+                            CAMERA_INFO_NOT_FINITE,
+                            &format!("{field} = {values:?} (frame {:?})", info.header.frame_id),
+                        );
+                    } else {
                         st.last_camera_info = Some(Instant::now());
-                    }
-                    if let Some(p) = ingest.push_info(info) {
-                        handle(p);
+                        drop(st);
+                        if let Some(p) = ingest.push_info(info) {
+                            handle(p);
+                        }
                     }
                 }
                 Ok(None) => {}
@@ -300,6 +328,19 @@ pub(super) fn read_until_shutdown(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn non_finite_camera_info_names_the_matrix() {
+        let mut info = CameraInfo::centred(Default::default(), 4, 2, 3.0);
+        assert!(non_finite(&info).is_none());
+        info.d = vec![0.0, f64::INFINITY];
+        assert_eq!(non_finite(&info).map(|(f, _)| f), Some("d"));
+        info.d.clear();
+        info.p[3] = f64::NAN;
+        assert_eq!(non_finite(&info).map(|(f, _)| f), Some("p"));
+        info.k[0] = f64::NAN;
+        assert_eq!(non_finite(&info).map(|(f, _)| f), Some("k"));
+    }
 
     #[test]
     fn type_names_split_the_package() {
