@@ -16,7 +16,7 @@ use std::time::Duration;
 
 /// Peak resident memory (VmHWM) the node may reach over the whole run. The tiny model with
 /// this run's input peaks near 40 MiB; a hostile frame resized as sent (1x100000 to 70 wide
-/// is 70x7000000 RGB, 1.4 GiB; the node peaked at 4 GiB so) or a PNG decoded as its header
+/// is 70x7000000 RGB, 1.4 GiB: the node peaked at 4 GiB) or a PNG decoded as its header
 /// claims would be far above it.
 const MEMORY_BOUND_MIB: u64 = 400;
 
