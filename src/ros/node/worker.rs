@@ -233,8 +233,8 @@ fn worker(
 /// reads (a 1x100000 image scaled to 70 wide is 70x7000000 pixels, 1.4 GiB).
 const TOO_TALL: &str = "image aspect ratio out of range";
 
-/// Scaled rows the worker resizes per row of the largest model input; the model sees at least
-/// this fraction of an image's rows.
+/// Scaled rows the worker resizes per row of the largest model input, so that the model sees
+/// at least 1/8 of an image's rows and a resize costs at most 8 model inputs.
 const MAX_SCALED_ROWS_PER_INPUT_ROW: usize = 8;
 
 /// Why `rgb` is too tall to preprocess for a model input `model_width` wide and at most
