@@ -9,7 +9,6 @@ use crate::msgs::sensor::CameraInfo;
 use crate::msgs::Header;
 use crate::pipeline::engine::{Engine, Step};
 use crate::pipeline::image::RgbFrame;
-use crate::pipeline::preprocess::{input_size, PATCH};
 use crate::pipeline::WindowModel;
 use crate::ros::params::{self, Settings};
 use ros2_client::ParameterValue;
@@ -144,7 +143,6 @@ fn worker(
     let mut seen_gen = live.generation.load(Ordering::SeqCst);
     loop {
         let cfg = s.engine();
-        let model_width = model.input_width();
         let mut engine = match Engine::new(model.as_mut(), cfg.clone()) {
             Ok(e) => e,
             Err(e) => {
@@ -173,10 +171,6 @@ fn worker(
                     rebuild = true;
                 }
                 s = next;
-            }
-            if let Some(detail) = too_tall(&w.rgb, model_width, cfg.max_height) {
-                lock(&stats).bad(TOO_TALL, &detail);
-                continue;
             }
             engine.set_outputs(output_set(s.publish, ipc.is_some()));
             let t0 = Instant::now();
@@ -229,27 +223,6 @@ fn worker(
             }
         }
     }
-}
-
-/// Drop cause of an image that the preprocessing would scale to far more rows than the model
-/// reads (a 1x100000 image scaled to 70 wide is 70x7000000 pixels, 1.4 GiB).
-const TOO_TALL: &str = "image aspect ratio out of range";
-
-/// Scaled rows the worker resizes per row of the largest model input, so that the model sees
-/// at least 1/8 of an image's rows and a resize costs at most 8 model inputs.
-const MAX_SCALED_ROWS_PER_INPUT_ROW: usize = 8;
-
-/// Why `rgb` is too tall to preprocess for a model input `model_width` wide and at most
-/// `max_height` high, `None` when it is not (sizes the preprocessing refuses itself included).
-fn too_tall(rgb: &RgbFrame, model_width: usize, max_height: usize) -> Option<String> {
-    let (scaled, _) = input_size(rgb.width, rgb.height, model_width, max_height).ok()?;
-    let most = MAX_SCALED_ROWS_PER_INPUT_ROW * max_height.max(PATCH);
-    (scaled > most).then(|| {
-        format!(
-            "a {}x{} image scaled to width {model_width} is {scaled} rows high, more than {most}",
-            rgb.width, rgb.height
-        )
-    })
 }
 
 /// The messages the engine builds: those whose topic is on, and the tracks the iceoryx2
@@ -305,20 +278,6 @@ fn publish(out: &Outputs, o: crate::pipeline::Outputs, on: params::Publish) -> u
 mod tests {
     use super::*;
     use crate::msgs::Time;
-
-    #[test]
-    fn only_images_scaled_past_eight_model_heights_are_too_tall() {
-        let f = |width, height| RgbFrame {
-            width,
-            height,
-            data: Vec::new(),
-        };
-        assert!(too_tall(&f(1, 100_000), 70, 518).is_some());
-        assert!(too_tall(&f(280, 224), 70, 518).is_none());
-        // 70 wide: 4144 scaled rows is exactly eight model heights.
-        assert!(too_tall(&f(70, 4144), 70, 518).is_none());
-        assert!(too_tall(&f(70, 4145), 70, 518).is_some());
-    }
 
     #[test]
     fn queue_drops_the_oldest() {
