@@ -436,11 +436,13 @@ impl BagReader {
                 }
             },
             op::FOOTER => {
-                tracing::warn!(
-                    "{} has a footer but no data-end record",
-                    self.path.display()
-                );
-                self.done = true;
+                // A footer before the data end is damage: a chunk opcode (0x06) with one bit
+                // flipped reads as a footer (0x02).
+                self.resync_after(
+                    start,
+                    "footer before the data-end record".to_string(),
+                    false,
+                )?;
             }
             _ => {}
         }
