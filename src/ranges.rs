@@ -236,10 +236,10 @@ pub const TRAIN_STEPS: Count = Count::new(
     "10^6 steps is weeks of training already",
 );
 
-/// Held-out sequences per evaluation during training.
+/// Held-out sequences per evaluation during training (0: no evaluation).
 pub const EVAL_SEQUENCES: Count = Count::new(
     "sequence count",
-    1,
+    0,
     1000,
     "each is a full forward pass per evaluation",
 );

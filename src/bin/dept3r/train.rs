@@ -66,7 +66,7 @@ pub struct Args {
     /// Evaluate on held-out synthetic sequences every N steps (0: at the end only).
     #[arg(long, default_value_t = 0)]
     pub eval_every: usize,
-    /// Held-out sequences per evaluation, 1..=1000.
+    /// Held-out sequences per evaluation, 0..=1000 (0: none).
     #[arg(long, default_value_t = 4, value_parser = |s: &str| ranges::EVAL_SEQUENCES.parse_usize(s))]
     pub eval_sequences: usize,
     /// Frames of the periodic evaluation's sequences (the final `dept3r eval` uses 8), 1..=64.
