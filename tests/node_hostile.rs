@@ -140,8 +140,28 @@ fn inner_hostile_peer() {
             "{name}: no bad-input counter moved ({m:?})\nnode log:\n{node_log}"
         );
     }
-    // The causes of malformed messages and CameraInfo. Oversized images may be refused under
-    // a size cause or as undecodable (the PNG decoder's own allocation limit); either counts.
+    // Images outside the model's limits are refused from their header, under a limit cause
+    // (which rule fires first depends on the model input size), never by the decoder.
+    let limit_causes = [
+        "bad input: image too large",
+        "bad input: image too small",
+        "bad input: image aspect ratio out of range",
+    ];
+    for name in [
+        "mono8 1x100000 image",
+        "PNG bomb 60000x60000",
+        "PNG 1x200000",
+        "Image rows x step lie",
+    ] {
+        let m = moved(name);
+        assert!(
+            limit_causes
+                .iter()
+                .any(|k| m.get(*k).and_then(|v| v.as_i64()) > Some(0)),
+            "{name}: no limit cause moved ({m:?})"
+        );
+    }
+    // The causes of malformed messages and CameraInfo.
     let expect = [
         (
             "short Image payload",
@@ -155,7 +175,6 @@ fn inner_hostile_peer() {
             "Image data length 2^31",
             "bad input: undecodable image message",
         ),
-        ("Image rows x step lie", "bad input: image data too short"),
         (
             "CompressedImage data length 2^31",
             "bad input: undecodable image message",

@@ -46,6 +46,7 @@ impl Launch {
         let id = NodeId::new(&ns, &name)?;
         let values = params::initial_values(&ros, &id.fully_qualified())?;
         let settings = Settings::from_values(&values);
+        settings.validate().map_err(anyhow::Error::msg)?;
         let r = |n: &str| id.resolve(n, &ros.remaps);
         let image = r("image")?;
         // image_transport convention: the compressed stream is <image>/compressed, unless
