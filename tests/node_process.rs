@@ -306,7 +306,7 @@ fn inner_bad_input() {
     assert_eq!(v("bad input: image data too short"), "2");
     assert_eq!(v("bad input: unsupported image encoding"), "2");
     assert_eq!(v("bad input: empty image"), "2");
-    assert_eq!(v("bad input: camera_info without intrinsics"), "2");
+    assert_eq!(v("bad input: camera_info not finite"), "2");
     let unpaired: u64 = v("images without camera_info").parse().unwrap();
     assert!(unpaired >= 3, "{unpaired}");
     assert!(v("window resets").parse::<u64>().unwrap() >= 1);
@@ -317,7 +317,7 @@ fn inner_bad_input() {
         "bad input: image data too short",
         "bad input: unsupported image encoding",
         "bad input: empty image",
-        "bad input: camera_info without intrinsics",
+        "bad input: camera_info not finite",
         "no camera_info received",
     ] {
         assert_eq!(

@@ -50,14 +50,17 @@ pub fn write_sequence(seq: &Sequence, dir: &Path, opts: &WriteOptions) -> anyhow
         .with_context(|| format!("cannot create {}", rgb_dir.display()))?;
     for (k, f) in seq.frames.iter().enumerate() {
         let path = rgb_dir.join(format!("{k:05}.png"));
-        image::save_buffer(
-            &path,
-            &f.rgb,
-            w as u32,
-            h as u32,
-            image::ExtendedColorType::Rgb8,
-        )
-        .with_context(|| format!("cannot write {}", path.display()))?;
+        crate::output_file::write_atomically(&path, |tmp| {
+            image::save_buffer_with_format(
+                tmp,
+                &f.rgb,
+                w as u32,
+                h as u32,
+                image::ExtendedColorType::Rgb8,
+                image::ImageFormat::Png,
+            )
+            .with_context(|| format!("cannot write {}", path.display()))
+        })?;
     }
 
     let depth = f32_bytes(seq.frames.iter().flat_map(|f| f.depth.iter().copied()));
@@ -103,8 +106,10 @@ pub fn write_sequence(seq: &Sequence, dir: &Path, opts: &WriteOptions) -> anyhow
         ("query".to_string(), opts.query.to_string()),
     ]);
     let gt_path = dir.join("gt.safetensors");
-    safetensors::tensor::serialize_to_file(tensors, Some(meta), &gt_path)
-        .with_context(|| format!("cannot write {}", gt_path.display()))?;
+    crate::output_file::write_atomically(&gt_path, |tmp| {
+        safetensors::tensor::serialize_to_file(tensors, Some(meta), tmp)
+            .with_context(|| format!("cannot write {}", gt_path.display()))
+    })?;
 
     let exts = seq.extrinsics();
     // cameras.json stores each pose as its 3x4 `[R | t]` rows.
@@ -134,8 +139,10 @@ pub fn write_sequence(seq: &Sequence, dir: &Path, opts: &WriteOptions) -> anyhow
         "pose_encoding": exts.iter().map(|e| crate::geometry::extri_intri_to_pose_encoding(e, &k, h, w).to_vec()).collect::<Vec<_>>(),
     });
     let json_path = dir.join("cameras.json");
-    std::fs::write(&json_path, serde_json::to_string_pretty(&cameras)?)
-        .with_context(|| format!("cannot write {}", json_path.display()))?;
+    let text = serde_json::to_string_pretty(&cameras)?;
+    crate::output_file::write_atomically(&json_path, |tmp| {
+        std::fs::write(tmp, &text).with_context(|| format!("cannot write {}", json_path.display()))
+    })?;
     Ok(())
 }
 

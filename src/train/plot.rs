@@ -38,9 +38,10 @@ pub fn plot_losses(
     let mut buf = vec![255u8; (width * height * 3) as usize];
     draw(losses, &mut buf, width, height)?;
     let img = image::RgbImage::from_raw(width, height, buf).context("plot buffer size")?;
-    img.save(path)
-        .with_context(|| format!("cannot write {}", path.display()))?;
-    Ok(())
+    crate::output_file::write_atomically(path, |tmp| {
+        img.save_with_format(tmp, image::ImageFormat::Png)
+            .with_context(|| format!("cannot write {}", path.display()))
+    })
 }
 
 fn draw(losses: &[LossRecord], buf: &mut [u8], width: u32, height: u32) -> anyhow::Result<()> {
