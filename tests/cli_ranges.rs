@@ -1,5 +1,5 @@
 //! Out-of-range flags are usage errors naming the value and the allowed range, before any
-//! model is loaded or file read (issue 21: these panicked, aborted or never finished).
+//! model is loaded or file read (each of these once panicked, aborted or never finished).
 
 use std::process::Command;
 

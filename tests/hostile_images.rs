@@ -1,4 +1,4 @@
-//! Hostile input (issue 21): tiny messages that claim huge or degenerate images, and camera or
+//! Hostile input: tiny messages that claim huge or degenerate images, and camera or
 //! model values that overflow. Each must end as a counted drop with its reason, within a memory
 //! and time bound, and the replay must go on with the good frames.
 //!
@@ -420,7 +420,7 @@ fn a_replay_without_a_used_frame_is_an_error_with_its_summary() {
     );
 }
 
-/// Writes the bag of the before/after measurement in the report of issue 21 to
+/// Writes the bag of the tall-PNG memory measurement (docs/architecture.md, "Input limits") to
 /// `$HOSTILE_BAG`: two good 56 x 42 PNG frames around a 1 x 20000 PNG. Run with
 /// `HOSTILE_BAG=/tmp/png20000.mcap cargo test --test hostile_images -- --ignored`, then
 /// `/usr/bin/time -v dept3r replay /tmp/png20000.mcap --out /tmp/o.mcap`.
