@@ -180,6 +180,18 @@ fn topicless_bags_are_errors_naming_the_topics() {
     };
     let e = format!("{:#}", run(&p, &d.path().join("o.mcap"), &o).unwrap_err());
     assert!(e.contains("image topic /nope is not in"), "{e}");
+    // A named image topic that carries CameraInfo is a type error, not a run with 0 outputs.
+    let o = ReplayOptions {
+        image_topic: Some("/cam/camera_info".into()),
+        ..opts()
+    };
+    let err = run(&p, &d.path().join("o.mcap"), &o).unwrap_err();
+    assert!(
+        matches!(err, BagError::TopicType { role: "image", .. }),
+        "{err:?}"
+    );
+    let e = format!("{err:#}");
+    assert!(e.contains("sensor_msgs/msg/CameraInfo"), "{e}");
 }
 
 #[test]

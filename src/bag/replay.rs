@@ -568,7 +568,12 @@ pub fn replay(
                 tracing::info!("using image topic {} ({schema})", ch.topic);
                 image_topic = Some(ch.topic.clone());
             }
-            if info_topic.is_none() && schema == CameraInfo::type_name() {
+            // Never the image topic itself: `--image-topic` naming a CameraInfo topic must reach
+            // the image type check below, not be read as the intrinsics.
+            if info_topic.is_none()
+                && schema == CameraInfo::type_name()
+                && image_topic.as_deref() != Some(ch.topic.as_str())
+            {
                 let fits = image_topic
                     .as_deref()
                     .is_none_or(|t| namespace_of(t) == namespace_of(&ch.topic));
