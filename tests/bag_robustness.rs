@@ -532,28 +532,7 @@ fn disabled_outputs_get_no_messages() {
     use std::collections::BTreeMap;
     let d = tempfile::tempdir().unwrap();
     let p = d.path().join("in.mcap");
-    let mut w = BagWriter::create(&p).unwrap();
-    let ci = w
-        .add_topic::<Image>("/cam/image_raw", &Qos::default())
-        .unwrap();
-    let cc = w
-        .add_topic::<CameraInfo>("/cam/camera_info", &Qos::default())
-        .unwrap();
-    for i in 0..4i64 {
-        let t = header(i).stamp.to_nanos() as u64;
-        w.write(cc, &info(i, 56, 42), t).unwrap();
-        let img = Image {
-            header: header(i),
-            width: 56,
-            height: 42,
-            encoding: "rgb8".into(),
-            step: 3 * 56,
-            data: vec![100; 3 * 56 * 42],
-            ..Default::default()
-        };
-        w.write(ci, &img, t + 1).unwrap();
-    }
-    w.finish().unwrap();
+    frame_bag(&p, 4, (56, 42), None, |_, _| 100);
     let counts = |outputs: OutputSet| -> BTreeMap<String, usize> {
         let out = d.path().join("out.mcap");
         let _ = std::fs::remove_file(&out);
@@ -580,33 +559,46 @@ fn disabled_outputs_get_no_messages() {
     assert_eq!(some.get("/dept3r/window_state"), Some(&2), "{some:?}");
 }
 
-/// A bag of `frames` 28x28 frames in chunks of about one frame each.
-fn small_chunk_bag(p: &Path, frames: i64) {
-    let mut w = BagWriter::create_with_chunk_size(p, Some(2048)).unwrap();
-    let ci = w
+/// A bag of `frames` rgb8 frames of `size` with their CameraInfo, in chunks of about
+/// `chunk_size` bytes (the writer's default when `None`); `pixel(frame, byte)` fills the data.
+fn frame_bag(
+    p: &Path,
+    frames: i64,
+    (w, h): (u32, u32),
+    chunk_size: Option<u64>,
+    pixel: impl Fn(i64, usize) -> u8,
+) {
+    let mut bag = BagWriter::create_with_chunk_size(p, chunk_size).unwrap();
+    let ci = bag
         .add_topic::<Image>("/cam/image_raw", &Qos::default())
         .unwrap();
-    let cc = w
+    let cc = bag
         .add_topic::<CameraInfo>("/cam/camera_info", &Qos::default())
         .unwrap();
+    let len = 3 * w as usize * h as usize;
     for i in 0..frames {
         let t = header(i).stamp.to_nanos() as u64;
-        w.write(cc, &info(i, 28, 28), t).unwrap();
+        bag.write(cc, &info(i, w, h), t).unwrap();
         let img = Image {
             header: header(i),
-            width: 28,
-            height: 28,
+            width: w,
+            height: h,
             encoding: "rgb8".into(),
-            step: 3 * 28,
-            // Varied pixels, so zstd cannot shrink a chunk to a few bytes.
-            data: (0..3 * 28 * 28)
-                .map(|k| (k as i64 * 31 + i * 17) as u8)
-                .collect(),
+            step: 3 * w,
+            data: (0..len).map(|k| pixel(i, k)).collect(),
             ..Default::default()
         };
-        w.write(ci, &img, t + 1).unwrap();
+        bag.write(ci, &img, t + 1).unwrap();
     }
-    w.finish().unwrap();
+    bag.finish().unwrap();
+}
+
+/// A bag of `frames` 28x28 frames in chunks of about one frame each.
+fn small_chunk_bag(p: &Path, frames: i64) {
+    // Varied pixels, so zstd cannot shrink a chunk to a few bytes.
+    frame_bag(p, frames, (28, 28), Some(2048), |i, k| {
+        (k as i64 * 31 + i * 17) as u8
+    });
 }
 
 /// Offsets of the chunk records of a well-formed MCAP file.

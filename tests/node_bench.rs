@@ -15,8 +15,7 @@ mod common;
 use common::*;
 use dept3r::msgs::diagnostic::DiagnosticArray;
 use dept3r::msgs::sensor::{CameraInfo, Image};
-use std::path::Path;
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 fn env_or(k: &str, d: u64) -> u64 {
@@ -52,28 +51,28 @@ fn inner_node_overhead_benchmark() {
     let window = env_or("DEPT3R_BENCH_WINDOW", 8);
     let stride = env_or("DEPT3R_BENCH_STRIDE", 1);
     let width = env_or("DEPT3R_BENCH_WIDTH", 70);
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let weights = root.join("tests/fixtures/vggt_tiny_a/weights.safetensors");
     let domain = 51;
     let dir = tempfile::tempdir().unwrap();
     let log = dir.path().join("node.log");
-    let mut node = Command::new(env!("CARGO_BIN_EXE_dept3r_node"))
-        .args(["--ros-args", "-p"])
-        .arg(format!("model.weights:={}", weights.display()))
-        .args(["-p", "model.config:=tiny", "-p"])
-        .arg(format!("model.input_width:={width}"))
-        .arg("-p")
-        .arg(format!("window_size:={window}"))
-        .arg("-p")
-        .arg(format!("stride:={stride}"))
-        .args(["--log-level", "warn"])
-        .env("ROS_DOMAIN_ID", domain.to_string())
-        .env("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(std::fs::File::create(&log).unwrap())
-        .spawn()
-        .unwrap();
+    let (width, window, stride) = (
+        format!("model.input_width:={width}"),
+        format!("window_size:={window}"),
+        format!("stride:={stride}"),
+    );
+    let mut node = spawn_tiny_node(
+        domain,
+        &[
+            "-p",
+            &width,
+            "-p",
+            &window,
+            "-p",
+            &stride,
+            "--log-level",
+            "warn",
+        ],
+        &log,
+    );
     let pid = node.id();
     let mut peer = Peer::new(domain, "bench");
     let img_pub = peer.publisher::<Image>("/image");

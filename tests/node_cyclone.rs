@@ -33,19 +33,11 @@ fn inner_cyclone_dds_peer() {
     let dir = tempfile::tempdir().unwrap();
     let log = dir.path().join("node.log");
     let domain = 41;
-    let weights = root.join("tests/fixtures/vggt_tiny_a/weights.safetensors");
-    let mut node = Command::new(env!("CARGO_BIN_EXE_dept3r_node"))
-        .args(["--ros-args", "-p"])
-        .arg(format!("model.weights:={}", weights.display()))
-        .args(["-p", "model.config:=tiny", "-p", "model.input_width:=70"])
-        .args(["-p", "window_size:=2"])
-        .env("ROS_DOMAIN_ID", domain.to_string())
-        .env("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(std::fs::File::create(&log).unwrap())
-        .spawn()
-        .unwrap();
+    let mut node = spawn_tiny_node(
+        domain,
+        &["-p", "model.input_width:=70", "-p", "window_size:=2"],
+        &log,
+    );
     let out = Command::new("python3")
         .arg(root.join("tests/python/node_cyclone.py"))
         .args([&domain.to_string(), "60"])

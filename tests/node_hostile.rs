@@ -71,19 +71,18 @@ fn inner_hostile_peer() {
     let dir = tempfile::tempdir().unwrap();
     let log = dir.path().join("node.log");
     let domain = 43;
-    let weights = root.join("tests/fixtures/vggt_tiny_a/weights.safetensors");
-    let mut node = Command::new(env!("CARGO_BIN_EXE_dept3r_node"))
-        .args(["--ros-args", "-p"])
-        .arg(format!("model.weights:={}", weights.display()))
-        .args(["-p", "model.config:=tiny", "-p", "model.input_width:=70"])
-        .args(["-p", "window_size:=2", "-p", "subscribe_compressed:=true"])
-        .env("ROS_DOMAIN_ID", domain.to_string())
-        .env("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(std::fs::File::create(&log).unwrap())
-        .spawn()
-        .unwrap();
+    let mut node = spawn_tiny_node(
+        domain,
+        &[
+            "-p",
+            "model.input_width:=70",
+            "-p",
+            "window_size:=2",
+            "-p",
+            "subscribe_compressed:=true",
+        ],
+        &log,
+    );
     let pid = node.id();
     let out = Command::new("python3")
         .arg(root.join("tests/python/node_hostile.py"))

@@ -554,15 +554,7 @@ impl BagReader {
     fn apply(&mut self, r: Record<'static>) {
         match r {
             Record::Schema { header, data } => {
-                self.schemas.insert(
-                    header.id,
-                    Arc::new(Schema {
-                        id: header.id,
-                        name: header.name,
-                        encoding: header.encoding,
-                        data,
-                    }),
-                );
+                self.schemas.insert(header.id, schema(header, data));
             }
             Record::Channel(c) => {
                 self.channels.remove(&c.id);
@@ -790,15 +782,7 @@ fn read_summary_definitions(file: &mut File, size: u64, limit: usize) -> Option<
         let body = &buf[i + 9..i + 9 + len as usize];
         match mcap::parse_record(opcode, body).map(Record::into_owned) {
             Ok(Record::Schema { header, data }) => {
-                schemas.insert(
-                    header.id,
-                    Arc::new(Schema {
-                        id: header.id,
-                        name: header.name,
-                        encoding: header.encoding,
-                        data,
-                    }),
-                );
+                schemas.insert(header.id, schema(header, data));
             }
             Ok(Record::Channel(c)) => {
                 channels.insert(c.id, c);
@@ -808,6 +792,19 @@ fn read_summary_definitions(file: &mut File, size: u64, limit: usize) -> Option<
         i += 9 + len as usize;
     }
     Some((schemas, channels))
+}
+
+/// The schema a Schema record defines, shared by the channels that name it.
+fn schema(
+    header: records::SchemaHeader,
+    data: std::borrow::Cow<'static, [u8]>,
+) -> Arc<Schema<'static>> {
+    Arc::new(Schema {
+        id: header.id,
+        name: header.name,
+        encoding: header.encoding,
+        data,
+    })
 }
 
 #[cfg(test)]

@@ -4,7 +4,8 @@
 //! sees exactly that.
 #![allow(dead_code)]
 
-use std::process::{Command, Stdio};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 /// Runs the `#[ignore]`d test `inner` of this test binary inside a fresh network namespace
@@ -169,4 +170,24 @@ pub fn diag_value(d: &dept3r::msgs::diagnostic::DiagnosticArray, key: &str) -> O
         .flat_map(|s| s.values.iter())
         .find(|v| v.key == key)
         .map(|v| v.value.clone())
+}
+
+/// Starts `dept3r_node` on the tiny fixture network (`model.config:=tiny`) on DDS `domain`,
+/// discovering on localhost only, with `ros_args` after its own (`-p`, `name:=value`, ...);
+/// stdin and stdout closed, stderr to `log`.
+pub fn spawn_tiny_node(domain: u16, ros_args: &[&str], log: &Path) -> Child {
+    let weights = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/vggt_tiny_a/weights.safetensors");
+    Command::new(env!("CARGO_BIN_EXE_dept3r_node"))
+        .args(["--ros-args", "-p"])
+        .arg(format!("model.weights:={}", weights.display()))
+        .args(["-p", "model.config:=tiny"])
+        .args(ros_args)
+        .env("ROS_DOMAIN_ID", domain.to_string())
+        .env("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(log).unwrap())
+        .spawn()
+        .unwrap()
 }
