@@ -54,7 +54,7 @@ fn inner_node_overhead_benchmark() {
     let domain = 51;
     let dir = tempfile::tempdir().unwrap();
     let log = dir.path().join("node.log");
-    let (width, window, stride) = (
+    let (width_param, window_param, stride_param) = (
         format!("model.input_width:={width}"),
         format!("window_size:={window}"),
         format!("stride:={stride}"),
@@ -63,11 +63,11 @@ fn inner_node_overhead_benchmark() {
         domain,
         &[
             "-p",
-            &width,
+            &width_param,
             "-p",
-            &window,
+            &window_param,
             "-p",
-            &stride,
+            &stride_param,
             "--log-level",
             "warn",
         ],
