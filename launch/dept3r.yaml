@@ -13,6 +13,8 @@
     window_size: 8         # frames per window; changes apply from the next window
     stride: 1              # run the model every `stride` frames
     track_mode: query      # query | over_window
+    track_source: auto     # tracker (track head) | motion (motion head) | auto
+    track_chunk: 0         # queries per track-head run; 0 = as many as fit 4 GiB
     track_step: 16         # track grid spacing in model-input pixels
     motion_source: oldest  # oldest | previous
     confidence_threshold: 1.5

@@ -187,6 +187,30 @@ pub const TRACK_STEP: Count = Count::new(
     "at least one pixel, at most the largest input width",
 );
 
+/// Queries per track-head run (`--track-chunk`, `track_chunk`).
+pub const TRACK_CHUNK: Count = Count::new(
+    "track chunk",
+    1,
+    1 << 20,
+    "queries per tracker run; each holds its update-former activations",
+);
+
+/// The node's `track_chunk` parameter: 0 is the memory-budget default.
+pub const TRACK_CHUNK_PARAM: Count = Count::new(
+    "track chunk",
+    0,
+    1 << 20,
+    "queries per tracker run (0: as many as fit the memory budget)",
+);
+
+/// Query points one tracker call follows (`dept3r bench tracker --queries`).
+pub const TRACK_QUERIES: Count = Count::new(
+    "query count",
+    1,
+    1 << 20,
+    "each query is tracked through every frame",
+);
+
 /// Frames of one synthetic sequence (`dept3r synth`, training clips): rendering and the
 /// ground-truth tracks are linear in the frames, and a sequence is held in memory whole.
 pub const SYNTH_FRAMES: Count = Count::new(

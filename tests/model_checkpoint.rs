@@ -21,6 +21,98 @@ fn tiny_weights() -> PathBuf {
     fixtures().join("vggt_tiny_a/weights.safetensors")
 }
 
+fn track_weights() -> PathBuf {
+    fixtures().join("vggt_track_a/weights.safetensors")
+}
+
+/// The track fixture's weights without the tensors `drop` selects, as a new checkpoint.
+fn track_weights_without(dir: &std::path::Path, drop: impl Fn(&str) -> bool) -> PathBuf {
+    let ckpt = Checkpoint::open(&track_weights()).unwrap();
+    let kept: std::collections::HashMap<String, Tensor> = ckpt
+        .shapes()
+        .keys()
+        .filter(|n| !drop(n))
+        .map(|n| (n.clone(), ckpt.tensor(n, &Device::Cpu).unwrap()))
+        .collect();
+    let path = dir.join("partial.safetensors");
+    candle_core::safetensors::save(&kept, &path).unwrap();
+    path
+}
+
+#[test]
+fn track_head_config_json_loads_as_written_in_the_issue() {
+    let text = r#"{"features": 32, "out_channels": [16, 32, 64, 64], "intermediate_layer_idx": [0, 0, 1, 1],
+                   "hidden_size": 64, "corr_levels": 7, "corr_radius": 4, "stride": 2, "iters": 4}"#;
+    let t: dept3r::model::TrackHeadConfig = serde_json::from_str(text).unwrap();
+    assert_eq!(t, dept3r::model::TrackHeadConfig::tiny());
+    assert_eq!((t.depth, t.num_heads, t.num_virtual_tracks), (6, 8, 64));
+    let mut cfg: serde_json::Value = serde_json::from_str(&ModelConfig::tiny().to_json()).unwrap();
+    cfg["img_size"] = 154.into();
+    cfg["track_head"] = serde_json::from_str(text).unwrap();
+    assert_eq!(
+        ModelConfig::from_json(&cfg.to_string()).unwrap(),
+        ModelConfig::tiny_track()
+    );
+}
+
+#[test]
+fn a_checkpoint_without_the_track_head_loads_with_the_head_off() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = track_weights_without(dir.path(), |n| n.starts_with("track_head."));
+    let model = Dept3r::load(
+        &path,
+        Some(ModelConfig::tiny_track()),
+        &LoadOptions::default(),
+        &Device::Cpu,
+    )
+    .unwrap();
+    assert!(!model.has_tracker());
+    assert!(model.config().track_head.is_none());
+    // And the full one has it.
+    let model = Dept3r::load(
+        &track_weights(),
+        Some(ModelConfig::tiny_track()),
+        &LoadOptions::default(),
+        &Device::Cpu,
+    )
+    .unwrap();
+    assert!(model.has_tracker());
+}
+
+#[test]
+fn a_partial_track_head_is_an_error_naming_the_missing_tensor() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = "track_head.tracker.updateformer.time_blocks.3.attn.in_proj_weight";
+    let path = track_weights_without(dir.path(), |n| n == missing);
+    let e = err_of(Dept3r::load(
+        &path,
+        Some(ModelConfig::tiny_track()),
+        &LoadOptions::default(),
+        &Device::Cpu,
+    ));
+    assert!(e.contains(missing), "{e}");
+}
+
+#[test]
+fn bad_track_head_configs_name_the_value() {
+    let with = |edit: &dyn Fn(&mut dept3r::model::TrackHeadConfig)| {
+        let mut c = ModelConfig::tiny_track();
+        edit(c.track_head.as_mut().unwrap());
+        format!("{:#}", c.validate().unwrap_err())
+    };
+    let e = with(&|t| t.num_heads = 5);
+    assert!(
+        e.contains("hidden_size 64") && e.contains("num_heads 5"),
+        "{e}"
+    );
+    let e = with(&|t| t.corr_levels = 0);
+    assert!(e.contains("corr_levels") && e.contains('0'), "{e}");
+    let e = with(&|t| t.intermediate_layer_idx = [0, 0, 1, 9]);
+    assert!(e.contains("intermediate_layer_idx 9"), "{e}");
+    let e = with(&|t| t.features = 30);
+    assert!(e.contains("features") && e.contains("30"), "{e}");
+}
+
 fn requested_names(cfg: &ModelConfig) -> BTreeMap<String, Vec<usize>> {
     let requested = Arc::new(Mutex::new(BTreeMap::new()));
     let vb = VarBuilder::from_backend(
@@ -53,11 +145,17 @@ fn vggt_1b_config_asks_for_exactly_the_checkpoint_names() {
             .filter(|s| !s.is_empty())
             .map(|s| s.parse().unwrap())
             .collect();
-        if !name.starts_with("track_head.") {
-            expected.insert(name, shape);
-        }
+        expected.insert(name, shape);
     }
-    assert_eq!(expected.len(), 1403);
+    // The full checkpoint, track head included: 1403 + 394 track_head.* tensors.
+    assert_eq!(expected.len(), 1797);
+    assert_eq!(
+        expected
+            .keys()
+            .filter(|k| k.starts_with("track_head."))
+            .count(),
+        394
+    );
     let got = requested_names(&ModelConfig::vggt_1b());
     let missing: Vec<_> = expected.keys().filter(|k| !got.contains_key(*k)).collect();
     let extra: Vec<_> = got.keys().filter(|k| !expected.contains_key(*k)).collect();

@@ -350,6 +350,7 @@ fn cdr_bytes_equal_rosbags_for_every_type() {
             },
         ],
         confidences: vec![2.5, 1.25],
+        visible: vec![true, false],
     };
     c.add("track", &track);
     c.add(

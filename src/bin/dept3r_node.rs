@@ -75,7 +75,8 @@ fn real_main() -> anyhow::Result<()> {
         .model_precision
         .unwrap_or_else(|| dept3r::model::MatmulPrecision::default_for(&device));
     net.set_matmul_precision(precision)?;
-    let model = dept3r::pipeline::model::NetworkModel::new(net, s.model_input_width)?;
+    let mut model = dept3r::pipeline::model::NetworkModel::new(net, s.model_input_width)?;
+    model.set_track_chunk(Some(s.track_chunk).filter(|c| *c > 0));
 
     let shutdown = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {

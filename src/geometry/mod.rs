@@ -7,6 +7,7 @@
 
 pub mod align;
 pub mod camera;
+pub mod lift;
 pub mod metrics;
 pub mod normalize;
 pub mod pose_encoding;
@@ -17,6 +18,7 @@ pub use camera::{
     cam_from_world, invert_extrinsic, project, relative_to_first, unproject_depth, world_from_cam,
     Unprojected, DEPTH_EPS,
 };
+pub use lift::{lift_tracks, sample_point_map};
 pub use metrics::{
     global_median_scores, per_trajectory_scores, scores_with_scale, Scores, APD_THRESHOLDS,
 };

@@ -5,7 +5,8 @@
 //! [`amx_linear`]), blocked and flash-style exact attention ([`fused_self_attention`],
 //! [`blocked_attention`]), the direct 3x3 convolution ([`conv3x3`]) with its backward pass
 //! ([`conv3x3_differentiable`]), the per-channel bias ([`channel_bias`]) and the two-tap
-//! bilinear resize ([`resize_bilinear_taps`]). Each splits its work over rayon's pool only
+//! bilinear resize ([`resize_bilinear_taps`]), and the track head's correlation lookup
+//! ([`FeaturePyramid`]). Each splits its work over rayon's pool only
 //! when it is large enough.
 //!
 //! Which of them a model uses is its [`Backend`], chosen once when the model is built
@@ -18,6 +19,7 @@ mod attention;
 mod attention_avx512;
 mod conv;
 mod conv_avx512;
+mod correlation;
 mod linear;
 mod math;
 mod resize;
@@ -33,6 +35,7 @@ use candle_core::{CpuStorage, Device, Layout, Result};
 pub use amx::{amx_linear, PackedLinear};
 pub use attention::{blocked_attention, fused_self_attention, HeadKernel, QkNormHost, RopeHost};
 pub use conv::{channel_bias, conv3x3, conv3x3_differentiable};
+pub use correlation::FeaturePyramid;
 pub use linear::{gelu_erf, linear};
 pub use math::{erf, gelu};
 pub use resize::resize_bilinear_taps;

@@ -80,10 +80,181 @@ pub struct ModelConfig {
     /// DePT3R's query-frame embedding (1, 1, E) added to the query frame's tokens.
     #[serde(default)]
     pub query_embed: bool,
+    /// VGGT's track head (a feature-only DPT head and an iterative tracker); its presence
+    /// enables the head.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub track_head: Option<TrackHeadConfig>,
+}
+
+/// VGGT's `TrackHead`: a DPT feature extractor (`feature_only`, `down_ratio` 2, no position
+/// embedding) and `BaseTrackerPredictor`, refined `iters` times.
+///
+/// ```json
+/// "track_head": {"features": 32, "out_channels": [16, 32, 64, 64], "intermediate_layer_idx": [0, 0, 1, 1],
+///                "hidden_size": 64, "corr_levels": 7, "corr_radius": 4, "stride": 2, "iters": 4}
+/// ```
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrackHeadConfig {
+    /// Channels of the feature maps (the tracker's latent width).
+    pub features: usize,
+    #[serde(default = "default_track_out_channels")]
+    pub out_channels: [usize; 4],
+    #[serde(default = "default_track_layer_idx")]
+    pub intermediate_layer_idx: [usize; 4],
+    pub hidden_size: usize,
+    pub corr_levels: usize,
+    pub corr_radius: usize,
+    /// Feature-map pixels per image pixel: the tracker works on H/stride x W/stride maps.
+    pub stride: usize,
+    /// Refinement iterations.
+    pub iters: usize,
+    /// Update-former depth (time blocks; as many virtual-space blocks).
+    #[serde(default = "default_track_depth")]
+    pub depth: usize,
+    #[serde(default = "default_track_heads")]
+    pub num_heads: usize,
+    #[serde(default = "default_virtual_tracks")]
+    pub num_virtual_tracks: usize,
+    #[serde(default = "default_track_mlp_ratio")]
+    pub mlp_ratio: f64,
+    /// Divisor of the flow features (the image size VGGT was trained at).
+    #[serde(default = "default_track_max_scale")]
+    pub max_scale: f64,
+}
+
+fn default_track_out_channels() -> [usize; 4] {
+    [256, 512, 1024, 1024]
+}
+fn default_track_layer_idx() -> [usize; 4] {
+    [4, 11, 17, 23]
+}
+fn default_track_depth() -> usize {
+    6
+}
+fn default_track_heads() -> usize {
+    8
+}
+fn default_virtual_tracks() -> usize {
+    64
+}
+fn default_track_mlp_ratio() -> f64 {
+    4.0
+}
+fn default_track_max_scale() -> f64 {
+    518.0
+}
+
+impl TrackHeadConfig {
+    /// VGGT-1B's track head as released.
+    pub fn vggt_1b() -> Self {
+        Self {
+            features: 128,
+            out_channels: default_track_out_channels(),
+            intermediate_layer_idx: default_track_layer_idx(),
+            hidden_size: 384,
+            corr_levels: 7,
+            corr_radius: 4,
+            stride: 2,
+            iters: 4,
+            depth: default_track_depth(),
+            num_heads: default_track_heads(),
+            num_virtual_tracks: default_virtual_tracks(),
+            mlp_ratio: default_track_mlp_ratio(),
+            max_scale: default_track_max_scale(),
+        }
+    }
+
+    /// The `vggt_track_a` fixture's head.
+    pub fn tiny() -> Self {
+        Self {
+            features: 32,
+            out_channels: [16, 32, 64, 64],
+            intermediate_layer_idx: [0, 0, 1, 1],
+            hidden_size: 64,
+            ..Self::vggt_1b()
+        }
+    }
+
+    /// Width of the update-former's input tokens: flow embedding (+4), correlation and track
+    /// features.
+    pub fn transformer_dim(&self) -> usize {
+        3 * self.features + 4
+    }
+
+    /// Correlation taps per level.
+    pub fn taps(&self) -> usize {
+        (2 * self.corr_radius + 1).pow(2)
+    }
+
+    /// The smallest model-input height and width the correlation pyramid can be built on: the
+    /// H/stride x W/stride map is halved `corr_levels - 1` times and each level needs a pixel.
+    pub fn min_image_side(&self) -> usize {
+        self.stride << (self.corr_levels - 1)
+    }
+
+    /// The feature-map side DPT produces for an image side of `side` pixels.
+    pub fn feature_side(&self, side: usize, patch: usize) -> usize {
+        (side / patch) * patch / 2
+    }
+
+    fn validate(&self, aggregator_depth: usize) -> anyhow::Result<()> {
+        let count = |field: &str, min: usize, max: usize, v: usize| -> anyhow::Result<()> {
+            if v < min || v > max {
+                anyhow::bail!("model config track_head.{field}: {v} is out of range {min}..={max}");
+            }
+            Ok(())
+        };
+        count("features", 8, 4096, self.features)?;
+        if !self.features.is_multiple_of(4) {
+            anyhow::bail!(
+                "model config track_head.features: {} must be a multiple of 4 (the flow embedding takes features/2 sin-cos pairs)",
+                self.features
+            );
+        }
+        for (i, &c) in self.out_channels.iter().enumerate() {
+            count(&format!("out_channels[{i}]"), 1, 16384, c)?;
+        }
+        if let Some(&bad) = self
+            .intermediate_layer_idx
+            .iter()
+            .find(|&&i| i >= aggregator_depth)
+        {
+            anyhow::bail!(
+                "model config track_head.intermediate_layer_idx {bad} is out of range for aggregator depth {aggregator_depth}"
+            );
+        }
+        count("hidden_size", 1, 16384, self.hidden_size)?;
+        count("num_heads", 1, 1024, self.num_heads)?;
+        if !self.hidden_size.is_multiple_of(self.num_heads) {
+            anyhow::bail!(
+                "model config track_head.hidden_size {} is not divisible by num_heads {}",
+                self.hidden_size,
+                self.num_heads
+            );
+        }
+        count("corr_levels", 1, 16, self.corr_levels)?;
+        count("corr_radius", 0, 32, self.corr_radius)?;
+        count("stride", 1, 64, self.stride)?;
+        count("iters", 1, 64, self.iters)?;
+        count("depth", 1, 64, self.depth)?;
+        count("num_virtual_tracks", 1, 4096, self.num_virtual_tracks)?;
+        let real = |field: &str, v: f64| -> anyhow::Result<()> {
+            if !(v.is_finite() && v > 0.0 && v <= 1e6) {
+                anyhow::bail!(
+                    "model config track_head.{field}: {v} must be a positive finite number up to 1e6"
+                );
+            }
+            Ok(())
+        };
+        real("mlp_ratio", self.mlp_ratio)?;
+        real("max_scale", self.max_scale)?;
+        Ok(())
+    }
 }
 
 /// Names accepted by [`ModelConfig::preset`].
-pub const PRESETS: &[&str] = &["vggt-1b", "dept3r-1b", "tiny", "dept3r-tiny"];
+pub const PRESETS: &[&str] = &["vggt-1b", "dept3r-1b", "tiny", "tiny-track", "dept3r-tiny"];
 
 impl ModelConfig {
     /// VGGT-1B as released (`facebook/VGGT-1B`).
@@ -118,6 +289,7 @@ impl ModelConfig {
             motion_head: false,
             intrinsic_embed: false,
             query_embed: false,
+            track_head: Some(TrackHeadConfig::vggt_1b()),
         }
     }
 
@@ -169,6 +341,16 @@ impl ModelConfig {
             motion_head: false,
             intrinsic_embed: false,
             query_embed: false,
+            track_head: None,
+        }
+    }
+
+    /// The `vggt_track_a` fixture's model: `tiny` at `img_size` 154 with a track head.
+    pub fn tiny_track() -> Self {
+        Self {
+            img_size: 154,
+            track_head: Some(TrackHeadConfig::tiny()),
+            ..Self::tiny()
         }
     }
 
@@ -205,6 +387,7 @@ impl ModelConfig {
             motion_head: true,
             intrinsic_embed: true,
             query_embed: true,
+            track_head: None,
         }
     }
 
@@ -213,6 +396,7 @@ impl ModelConfig {
             "vggt-1b" | "vggt_1b" | "VGGT-1B" => Some(Self::vggt_1b()),
             "dept3r-1b" | "dept3r_1b" => Some(Self::dept3r_1b()),
             "tiny" | "tiny_a" => Some(Self::tiny()),
+            "tiny-track" | "tiny_track" | "vggt_track_a" => Some(Self::tiny_track()),
             "dept3r-tiny" | "dept3r_tiny" => Some(Self::dept3r_tiny()),
             _ => None,
         }
@@ -258,6 +442,9 @@ impl ModelConfig {
     /// Aggregator levels the heads read: the DPT layers and the last one (camera head).
     pub fn needed_layers(&self) -> Vec<usize> {
         let mut v: Vec<usize> = self.dpt.intermediate_layer_idx.to_vec();
+        if let Some(t) = &self.track_head {
+            v.extend_from_slice(&t.intermediate_layer_idx);
+        }
         v.push(self.aggregator.depth - 1);
         v.sort_unstable();
         v.dedup();
@@ -316,6 +503,9 @@ impl ModelConfig {
             .find(|&&c| c % 4 != 0 || c == 0)
         {
             anyhow::bail!("dpt.out_channels entry {bad} must be a positive multiple of 4");
+        }
+        if let Some(t) = &self.track_head {
+            t.validate(self.aggregator.depth)?;
         }
         Ok(())
     }

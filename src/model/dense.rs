@@ -40,6 +40,31 @@ pub struct DensePrediction {
     pub motion: Option<Vec<f32>>,
     /// `[S, H, W]` motion confidence.
     pub motion_conf: Option<Vec<f32>>,
+    /// The track head's tracks of the window's query pixels, when it was asked for them.
+    pub tracks: Option<TrackedPixels>,
+}
+
+/// 2D tracks from the track head: N query pixels of window frame 0 followed through the S
+/// frames, in model-input pixels.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct TrackedPixels {
+    /// The N queries (x, y).
+    pub queries: Vec<[f32; 2]>,
+    /// `[S, N]` positions (x, y); frame 0 is the query.
+    pub positions: Vec<[f32; 2]>,
+    /// `[S, N]` visibility in (0, 1).
+    pub vis: Vec<f32>,
+    /// `[S, N]` confidence in (0, 1).
+    pub conf: Vec<f32>,
+}
+
+/// How [`Dept3r::predict_dense_with`] tracks.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct TrackRequest<'a> {
+    /// Query pixels (x, y) of frame 0.
+    pub queries: &'a [[f32; 2]],
+    /// Queries per tracker run (the model's memory-budget default when `None`).
+    pub chunk: Option<usize>,
 }
 
 /// A prediction whose buffers do not fit its shape, or whose poses are not finite.
@@ -103,6 +128,12 @@ impl DensePrediction {
                 pose: format!("{e:?}"),
             });
         }
+        if let Some(t) = &self.tracks {
+            let n = t.queries.len();
+            check("track positions", t.positions.len(), s * n)?;
+            check("track vis", t.vis.len(), s * n)?;
+            check("track conf", t.conf.len(), s * n)?;
+        }
         if let Some(m) = &self.motion {
             check("motion", m.len(), s * hw * 3)?;
             match &self.motion_conf {
@@ -124,9 +155,21 @@ impl Dept3r {
     pub fn predict_dense(
         &self,
         images: &[f32],
+        shape: (usize, usize, usize),
+        intrinsics: Option<&[Matrix3<f64>]>,
+        query: usize,
+    ) -> anyhow::Result<DensePrediction> {
+        self.predict_dense_with(images, shape, intrinsics, query, None)
+    }
+
+    /// [`Dept3r::predict_dense`], also tracking `track`'s queries with the track head.
+    pub fn predict_dense_with(
+        &self,
+        images: &[f32],
         (frames, height, width): (usize, usize, usize),
         intrinsics: Option<&[Matrix3<f64>]>,
         query: usize,
+        track: Option<TrackRequest>,
     ) -> anyhow::Result<DensePrediction> {
         let expected = frames * 3 * height * width;
         anyhow::ensure!(
@@ -151,7 +194,38 @@ impl Dept3r {
             }
             None => None,
         };
-        let out = self.forward(&t, k.as_ref(), query)?;
+        let query_points = match track {
+            Some(r) => {
+                let flat: Vec<f32> = r.queries.iter().flatten().copied().collect();
+                Some(Tensor::from_vec(flat, (r.queries.len(), 2), &dev)?)
+            }
+            None => None,
+        };
+        let out = self.forward_with(
+            &t,
+            k.as_ref(),
+            &super::ForwardOptions {
+                query,
+                query_points,
+                track: super::TrackOptions {
+                    chunk: track.and_then(|r| r.chunk),
+                    ..Default::default()
+                },
+                ..Default::default()
+            },
+        )?;
+        let tracks = match (&out.tracks, track) {
+            (Some(p), Some(r)) => {
+                let pairs = |v: Vec<f32>| v.chunks_exact(2).map(|c| [c[0], c[1]]).collect();
+                Some(TrackedPixels {
+                    queries: r.queries.to_vec(),
+                    positions: pairs(host(&p.track)?),
+                    vis: host(&p.vis)?,
+                    conf: host(&p.conf)?,
+                })
+            }
+            _ => None,
+        };
         let ext = host(&out.extrinsics)?;
         let intr = host(&out.intrinsics)?;
         Ok(DensePrediction {
@@ -182,6 +256,7 @@ impl Dept3r {
                 .map(host)
                 .transpose()
                 .context("motion conf")?,
+            tracks,
         })
     }
 }

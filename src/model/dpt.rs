@@ -318,12 +318,39 @@ pub struct DptHead {
     layer_rn: Vec<Conv3x3>,
     refinenets: Vec<FusionBlock>, // refinenet1..4
     output_conv1: Conv3x3,
-    output_conv2a: Conv3x3,
-    output_conv2b: Conv1x1,
+    /// The prediction convolutions; absent for a feature extractor.
+    output_conv2: Option<(Conv3x3, Conv1x1)>,
     layer_idx: [usize; 4],
     patch: usize,
     activation: Activation,
+    /// The UV position embedding after the projections and after the upsampling.
+    pos_embed: bool,
+    /// The output is the image size divided by this.
+    down_ratio: usize,
     backend: Backend,
+}
+
+/// The sizes of one DPT head.
+#[derive(Clone, Copy, Debug)]
+pub struct DptSpec {
+    pub dim_in: usize,
+    pub patch: usize,
+    pub features: usize,
+    pub out_channels: [usize; 4],
+    pub layer_idx: [usize; 4],
+}
+
+impl DptSpec {
+    /// The depth, point and motion heads' sizes.
+    pub fn dense(cfg: &ModelConfig) -> Self {
+        Self {
+            dim_in: cfg.head_dim_in(),
+            patch: cfg.patch_size,
+            features: cfg.dpt.features,
+            out_channels: cfg.dpt.out_channels,
+            layer_idx: cfg.dpt.intermediate_layer_idx,
+        }
+    }
 }
 
 /// Predictions of one DPT head: values [B, S, H, W, C-1] and confidence [B, S, H, W].
@@ -333,6 +360,7 @@ pub struct DptOutput {
 }
 
 impl DptHead {
+    /// A prediction head: `output_dim` channels (the last is the confidence) at the image size.
     pub fn new(
         vb: VarBuilder,
         cfg: &ModelConfig,
@@ -340,9 +368,37 @@ impl DptHead {
         activation: Activation,
         backend: Backend,
     ) -> Result<Self> {
-        let dim_in = cfg.head_dim_in();
-        let oc = cfg.dpt.out_channels;
-        let f = cfg.dpt.features;
+        let spec = DptSpec::dense(cfg);
+        let mut head = Self::trunk(vb.clone(), spec, spec.features / 2, backend)?;
+        let f = spec.features;
+        let scratch = vb.pp("scratch");
+        head.output_conv2 = Some((
+            Conv3x3::new(scratch.pp("output_conv2.0"), f / 2, 32, true, backend)?,
+            Conv1x1::new(scratch.pp("output_conv2.2"), 32, output_dim, backend)?,
+        ));
+        head.activation = activation;
+        Ok(head)
+    }
+
+    /// VGGT's `feature_only` head (the track head's feature extractor): `features` channels at
+    /// the image size over `down_ratio`, without position embedding.
+    pub fn feature_extractor(
+        vb: VarBuilder,
+        spec: DptSpec,
+        down_ratio: usize,
+        backend: Backend,
+    ) -> Result<Self> {
+        let mut head = Self::trunk(vb, spec, spec.features, backend)?;
+        head.pos_embed = false;
+        head.down_ratio = down_ratio.max(1);
+        Ok(head)
+    }
+
+    /// Everything up to `output_conv1` (whose width is `conv1_out`).
+    fn trunk(vb: VarBuilder, spec: DptSpec, conv1_out: usize, backend: Backend) -> Result<Self> {
+        let dim_in = spec.dim_in;
+        let oc = spec.out_channels;
+        let f = spec.features;
         let projects = (0..4)
             .map(|i| {
                 let p = vb.pp(format!("projects.{i}"));
@@ -388,12 +444,13 @@ impl DptHead {
             resize_layers,
             layer_rn,
             refinenets,
-            output_conv1: Conv3x3::new(scratch.pp("output_conv1"), f, f / 2, true, backend)?,
-            output_conv2a: Conv3x3::new(scratch.pp("output_conv2.0"), f / 2, 32, true, backend)?,
-            output_conv2b: Conv1x1::new(scratch.pp("output_conv2.2"), 32, output_dim, backend)?,
-            layer_idx: cfg.dpt.intermediate_layer_idx,
-            patch: cfg.patch_size,
-            activation,
+            output_conv1: Conv3x3::new(scratch.pp("output_conv1"), f, conv1_out, true, backend)?,
+            output_conv2: None,
+            layer_idx: spec.layer_idx,
+            patch: spec.patch,
+            activation: Activation::Exp,
+            pos_embed: true,
+            down_ratio: 1,
             backend,
         })
     }
@@ -435,7 +492,11 @@ impl DptHead {
                 .transpose(1, 2)?
                 .contiguous()?
                 .reshape((n, oc, hp, wp))?;
-            let t = add_uv_embedding(&t, aspect)?;
+            let t = if self.pos_embed {
+                add_uv_embedding(&t, aspect)?
+            } else {
+                t
+            };
             feats.push(self.resize_layers[k].forward(&t)?);
         }
         let rn: Vec<Tensor> = feats
@@ -452,10 +513,42 @@ impl DptHead {
         let out = self.refinenets[1].forward(&out, Some(&rn[1]), Some(hw(&rn[0])?))?;
         let out = self.refinenets[0].forward(&out, Some(&rn[0]), None)?;
         let out = self.output_conv1.forward(&out)?;
-        let out = resize_bilinear(&out, hp * self.patch, wp * self.patch, self.backend)?;
+        // Upstream's int(patch_h * patch_size / down_ratio).
+        let (oh, ow) = (
+            hp * self.patch / self.down_ratio,
+            wp * self.patch / self.down_ratio,
+        );
+        let out = resize_bilinear(&out, oh, ow, self.backend)?;
+        let Some((conv2a, conv2b)) = &self.output_conv2 else {
+            return Ok(out);
+        };
         let out = add_uv_embedding(&out, aspect)?;
-        let out = self.output_conv2a.forward_relu(&out)?;
-        self.output_conv2b.forward(&out)
+        let out = conv2a.forward_relu(&out)?;
+        conv2b.forward(&out)
+    }
+
+    /// A feature extractor's maps [B, S, C, H/down_ratio, W/down_ratio], `chunk` frames at a
+    /// time.
+    pub fn forward_features(
+        &self,
+        levels: &[Option<Tensor>],
+        patch_start: usize,
+        image_hw: (usize, usize),
+        frames: usize,
+        chunk: usize,
+    ) -> Result<Tensor> {
+        let chunk = chunk.max(1);
+        let b = batch_of(levels)?;
+        let mut parts = Vec::new();
+        let mut start = 0;
+        while start < frames {
+            let len = chunk.min(frames - start);
+            let r = self.forward_frames(levels, patch_start, image_hw, start, len)?;
+            let (_, c, h, w) = r.dims4()?;
+            parts.push(r.reshape((b, len, c, h, w))?);
+            start += len;
+        }
+        Tensor::cat(&parts, 1)
     }
 
     /// Runs the head over all frames, `chunk` frames at a time (exact: frames are independent).
@@ -479,13 +572,7 @@ impl DptHead {
             ));
             start += len;
         }
-        let b = levels
-            .iter()
-            .flatten()
-            .next()
-            .map(|l| l.dim(0))
-            .transpose()?
-            .unwrap_or(1);
+        let b = batch_of(levels)?;
         // [b*len, C, H, W] -> [b, len, H, W, C], then concatenate along frames.
         let parts = raws
             .into_iter()
@@ -507,6 +594,17 @@ impl DptHead {
         };
         Ok(DptOutput { values, conf })
     }
+}
+
+/// The batch size of the kept aggregator levels.
+fn batch_of(levels: &[Option<Tensor>]) -> Result<usize> {
+    Ok(levels
+        .iter()
+        .flatten()
+        .next()
+        .map(|l| l.dim(0))
+        .transpose()?
+        .unwrap_or(1))
 }
 
 #[cfg(test)]

@@ -6,7 +6,7 @@
 //! - PyTorch `.pt` / `.pth` files (zip pickles) go through candle's pickle reader, with or
 //!   without a `state_dict` / `model` wrapper.
 //! - Loading is strict: a missing tensor, an unexpected one (apart from [`IGNORED_PREFIXES`]:
-//!   `track_head.*`, which this project does not port) or a mis-shaped one is an error that
+//!   `track_head.*` when the config has no track head) or a mis-shaped one is an error that
 //!   names the tensor and both shapes. Inference ([`strict_var_builder`]) and training
 //!   ([`Checkpoint::fill_varmap`]) resolve names through the same rules. Failures are
 //!   [`LoadError`]s, one variant per kind.
@@ -32,9 +32,10 @@ pub use error::LoadError;
 /// Safetensors metadata key holding the model config (JSON).
 pub const CONFIG_METADATA_KEY: &str = "dept3r_config";
 
-/// Prefixes of checkpoint tensors that are allowed to be present but unused: VGGT's tracking
-/// head (the released VGGT-1B checkpoint holds 394 such tensors), which DePT3R replaces with
-/// its motion head.
+/// Prefixes of checkpoint tensors that are allowed to be present but unused when the config
+/// does not build them: VGGT's track head (the released VGGT-1B checkpoint holds 394 such
+/// tensors), which DePT3R's models replace with the motion head. A config with a
+/// `track_head` section uses, and so requires, every one of them.
 pub const IGNORED_PREFIXES: &[&str] = &["track_head."];
 
 /// Whether a checkpoint tensor is one the loaders skip ([`IGNORED_PREFIXES`]).

@@ -27,6 +27,7 @@ pub mod layers;
 pub mod loading;
 pub mod resize;
 pub mod rope;
+pub mod track_head;
 
 use std::path::Path;
 use std::sync::Arc;
@@ -38,7 +39,7 @@ use candle_nn::VarBuilder;
 use crate::kernels::Backend;
 /// Process set-up the binaries run once at start-up (see [`crate::kernels`]).
 pub use crate::kernels::{pin_thread_count, tune_allocator};
-pub use config::ModelConfig;
+pub use config::{ModelConfig, TrackHeadConfig};
 pub use layers::MatmulPrecision;
 pub use loading::{save_checkpoint, Checkpoint, LoadError};
 
@@ -46,6 +47,8 @@ use aggregator::Aggregator;
 use camera_head::CameraHead;
 use dpt::{Activation, DptHead};
 use loading::{is_addition, MissingAdditions};
+use track_head::TrackHead;
+pub use track_head::{TrackOptions, TrackPredictions};
 
 /// How a checkpoint is turned into a model.
 #[derive(Clone, Debug, Default)]
@@ -70,6 +73,12 @@ pub struct ForwardOptions {
     pub keep_vit_tokens: bool,
     /// Frames per DPT-head chunk (memory bound); derived from the image size when `None`.
     pub dpt_frames_chunk: Option<usize>,
+    /// Query pixels (x, y) of frame 0, [B, N, 2] or [N, 2], for the track head; no tracking
+    /// when `None` (or when the model has no track head, which is an error if queries are
+    /// given).
+    pub query_points: Option<Tensor>,
+    /// How the track head runs.
+    pub track: TrackOptions,
 }
 
 /// Everything one forward pass predicts. B = batch, S = frames.
@@ -98,6 +107,8 @@ pub struct Predictions {
     pub aggregated_tokens: Vec<Option<Tensor>>,
     /// ViT patch tokens [B*S, Np, E] when asked for.
     pub vit_tokens: Option<Tensor>,
+    /// The track head's 2D tracks of [`ForwardOptions::query_points`].
+    pub tracks: Option<TrackPredictions>,
 }
 
 pub struct Dept3r {
@@ -107,6 +118,7 @@ pub struct Dept3r {
     point_head: DptHead,
     depth_head: DptHead,
     motion_head: Option<DptHead>,
+    track_head: Option<TrackHead>,
     device: Device,
     matmul_precision: MatmulPrecision,
     products_precision: MatmulPrecision,
@@ -154,6 +166,10 @@ impl Dept3r {
         } else {
             None
         };
+        let track_head = match &config.track_head {
+            Some(_) => Some(TrackHead::new(vb.pp("track_head"), config, backend)?),
+            None => None,
+        };
         Ok(Self {
             config: config.clone(),
             aggregator,
@@ -161,6 +177,7 @@ impl Dept3r {
             point_head,
             depth_head,
             motion_head,
+            track_head,
             device,
             matmul_precision: MatmulPrecision::F32,
             products_precision: MatmulPrecision::F32,
@@ -223,6 +240,15 @@ impl Dept3r {
                 config.query_embed = false;
                 config.intrinsic_embed = false;
             }
+        }
+        if config.track_head.is_some()
+            && !ckpt.shapes().keys().any(|n| n.starts_with("track_head."))
+        {
+            tracing::info!(
+                "{}: no track_head.* tensors; loading without the track head (no tracker tracks)",
+                path.display()
+            );
+            config.track_head = None;
         }
         let missing = if init {
             MissingAdditions::InitFromVggt
@@ -296,6 +322,18 @@ impl Dept3r {
         self.motion_head.is_some()
     }
 
+    /// Whether the model has VGGT's track head (2D tracks of query points).
+    pub fn has_tracker(&self) -> bool {
+        self.track_head.is_some()
+    }
+
+    /// Queries per tracker run by default at `frames` frames (`None` without a track head).
+    pub fn default_track_chunk(&self, frames: usize) -> Option<usize> {
+        self.track_head
+            .as_ref()
+            .map(|t| t.chunk_for_budget(frames, track_head::DEFAULT_CHUNK_BUDGET))
+    }
+
     /// `images` [B, S, 3, H, W] or [S, 3, H, W] in [0, 1]; `intrinsics` [B, S, 3, 3] (or
     /// [S, 3, 3]) of the model-input images, used by the intrinsic embedding; `query` the query
     /// frame index.
@@ -352,6 +390,10 @@ impl Dept3r {
         if intrinsics.is_some() && !self.config.intrinsic_embed {
             tracing::debug!("intrinsics given but the model has no intrinsic embedding: ignored");
         }
+        if let (Some(_), Some(head)) = (&opts.query_points, &self.track_head) {
+            // Before the aggregator's work: an input too small for the pyramid fails at once.
+            head.check_image_size(h, w, self.config.patch_size)?;
+        }
         let depth = self.config.aggregator.depth;
         let needed = self.config.needed_layers();
         let keep: Vec<bool> = (0..depth)
@@ -391,13 +433,36 @@ impl Dept3r {
             }
             None => (None, None),
         };
+        let t_motion = t_start.elapsed();
+        let tracks = match (&opts.query_points, &self.track_head) {
+            (None, _) => None,
+            (Some(_), None) => bail!("query points given but the model has no track head"),
+            (Some(q), Some(head)) => {
+                let q = match q.rank() {
+                    2 => q.unsqueeze(0)?.broadcast_as((b, q.dim(0)?, q.dim(1)?))?,
+                    3 => q.clone(),
+                    r => bail!("query points must be [N, 2] or [B, N, 2], got rank {r}"),
+                };
+                Some(head.forward(
+                    &agg.levels,
+                    ps,
+                    (h, w),
+                    self.config.patch_size,
+                    s,
+                    chunk,
+                    &q,
+                    &opts.track,
+                )?)
+            }
+        };
         tracing::debug!(
-            "forward {b}x{s} frames {w}x{h}: aggregator {:.3?}, camera head {:.3?}, depth head {:.3?}, point head {:.3?}, motion head {:.3?}",
+            "forward {b}x{s} frames {w}x{h}: aggregator {:.3?}, camera head {:.3?}, depth head {:.3?}, point head {:.3?}, motion head {:.3?}, track head {:.3?}",
             t_agg,
             t_cam - t_agg,
             t_depth - t_cam,
             t_point - t_depth,
-            t_start.elapsed() - t_point
+            t_motion - t_point,
+            t_start.elapsed() - t_motion
         );
         Ok(Predictions {
             pose_enc,
@@ -412,6 +477,7 @@ impl Dept3r {
             motion_conf,
             aggregated_tokens: agg.levels,
             vit_tokens: agg.vit_tokens,
+            tracks,
         })
     }
 

@@ -16,6 +16,7 @@ pub struct Track {
     pub stamps: Vec<Time>,
     pub positions: Vec<Point>,
     pub confidences: Vec<f32>,
+    pub visible: Vec<bool>,
 }
 
 /// `dept3r_msgs/TrackArray`.

@@ -44,6 +44,56 @@ pub enum TrackMode {
     OverWindow,
 }
 
+/// Where tracks come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum TrackSource {
+    /// The track head (VGGT's tracker): 2D tracks of a grid over the anchor frame at every
+    /// window time, lifted to 3D through each frame's point map, with visibility.
+    Tracker,
+    /// The motion head: each anchor pixel's point moved by M_{t->q}.
+    Motion,
+    /// The motion head when the model has one, else the track head.
+    #[default]
+    Auto,
+}
+
+impl TrackSource {
+    /// The node parameter's spelling.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            TrackSource::Tracker => "tracker",
+            TrackSource::Motion => "motion",
+            TrackSource::Auto => "auto",
+        }
+    }
+
+    /// Whether the track head makes the tracks for a model with these heads.
+    pub fn uses_tracker(self, has_motion: bool, has_tracker: bool) -> bool {
+        match self {
+            TrackSource::Tracker => true,
+            TrackSource::Motion => false,
+            TrackSource::Auto => !has_motion && has_tracker,
+        }
+    }
+}
+
+impl std::str::FromStr for TrackSource {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "tracker" => Ok(TrackSource::Tracker),
+            "motion" => Ok(TrackSource::Motion),
+            "auto" => Ok(TrackSource::Auto),
+            other => Err(format!(
+                "track source {other:?} is not one of tracker, motion, auto"
+            )),
+        }
+    }
+}
+
+/// A track-head point whose visibility is under this is marked not visible.
+pub const VISIBLE_THRESHOLD: f32 = 0.5;
+
 /// Engine settings.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EngineConfig {
@@ -56,6 +106,8 @@ pub struct EngineConfig {
     pub conf_threshold: f32,
     pub motion_source: MotionSource,
     pub track_mode: TrackMode,
+    /// Motion head or track head.
+    pub track_source: TrackSource,
     /// Spacing of the track grid in model-input pixels.
     pub track_step: usize,
     /// Largest model input height (VGGT: 518).
@@ -74,6 +126,7 @@ impl Default for EngineConfig {
             conf_threshold: 1.5,
             motion_source: MotionSource::Oldest,
             track_mode: TrackMode::Query,
+            track_source: TrackSource::Auto,
             track_step: 16,
             max_height: 518,
             world_frame: "dept3r_world".into(),
@@ -218,6 +271,11 @@ impl<'m> Engine<'m> {
         if cfg.track_step == 0 {
             return Err(PipelineError::Config(
                 "track grid step 0 is invalid: it must be at least 1 pixel".into(),
+            ));
+        }
+        if cfg.track_source == TrackSource::Tracker && !model.has_tracker() {
+            return Err(PipelineError::Config(
+                "track source `tracker` needs a model with a track head (VGGT's track_head.* weights); use `motion` or `auto`".into(),
             ));
         }
         let mw = model.input_width();
@@ -372,11 +430,19 @@ impl<'m> Engine<'m> {
             width: w,
             intrinsics: frames.iter().map(|f| f.pre.k).collect(),
             query: q,
+            track_queries: None,
         };
+        let tracker = self
+            .cfg
+            .track_source
+            .uses_tracker(self.model.has_motion(), self.model.has_tracker());
+        if tracker && (self.outputs.tracks || self.outputs.markers) {
+            input.track_queries = Some(track_grid(h, w, self.cfg.track_step));
+        }
         let start = Instant::now();
         // Over-window mode: one pass per query time t, kept for the track positions.
         let mut per_query: Vec<DensePrediction> = Vec::new();
-        if self.cfg.track_mode == TrackMode::OverWindow && self.model.has_motion() {
+        if self.cfg.track_mode == TrackMode::OverWindow && self.model.has_motion() && !tracker {
             for t in 0..q {
                 input.query = t;
                 let p = self.model.predict(&input).map_err(PipelineError::Model)?;
@@ -478,6 +544,20 @@ fn checked(
     // degenerate field of view (the random-weight fixture predicts an infinite fy) leaves the
     // geometry usable.
     Ok(None)
+}
+
+/// The track grid over a `h` x `w` model input: every `step` pixels from `step / 2`, rows
+/// outer, as (x, y).
+pub fn track_grid(h: usize, w: usize, step: usize) -> Vec<[f32; 2]> {
+    let step = step.max(1);
+    (step / 2..h)
+        .step_by(step)
+        .flat_map(|y| {
+            (step / 2..w)
+                .step_by(step)
+                .map(move |x| [x as f32, y as f32])
+        })
+        .collect()
 }
 
 fn vec3(buf: &[f32], i: usize) -> [f32; 3] {
@@ -586,6 +666,9 @@ impl Run<'_> {
         pred: &DensePrediction,
         per_query: &[DensePrediction],
     ) -> (Vec<Option<Vec<Point>>>, Vec<Track>) {
+        if let Some(tracked) = &pred.tracks {
+            return self.tracker_tracks(pred, tracked);
+        }
         let frames = self.frames;
         let q = frames.len() - 1;
         let (h, w) = (frames[q].pre.height, frames[q].pre.width);
@@ -630,12 +713,66 @@ impl Run<'_> {
                     id: (anchor.seq << 32) | slot,
                     u: u as f32,
                     v: v as f32,
+                    visible: vec![true; positions.len()],
                     stamps,
                     positions,
                     confidences,
                 });
                 slot += 1;
             }
+        }
+        (slots, tracks)
+    }
+
+    /// Tracks from the track head: each query (a grid pixel of the anchor frame) at every
+    /// window time, lifted through that frame's point map into the query camera. A query
+    /// whose anchor pixel is under the confidence threshold starts no track, as with the
+    /// motion head.
+    #[allow(clippy::type_complexity)]
+    fn tracker_tracks(
+        &self,
+        pred: &DensePrediction,
+        tracked: &crate::model::dense::TrackedPixels,
+    ) -> (Vec<Option<Vec<Point>>>, Vec<Track>) {
+        let frames = self.frames;
+        let s = frames.len();
+        let q = s - 1;
+        let (h, w) = (frames[q].pre.height, frames[q].pre.width);
+        let cam_from_world = pred.extrinsics[q];
+        let anchor = &frames[0];
+        let n = tracked.queries.len();
+        let lifted =
+            crate::geometry::lift_tracks(&pred.world_points, (s, h, w), &tracked.positions);
+        let mut slots = Vec::with_capacity(n);
+        let mut tracks = Vec::new();
+        for (slot, query) in tracked.queries.iter().enumerate() {
+            let (x, y) = (query[0] as usize, query[1] as usize);
+            let i = y * w + x;
+            let c0 = pred.world_points_conf.get(i).copied().unwrap_or(0.0);
+            if c0 < self.cfg.conf_threshold {
+                slots.push(None);
+                continue;
+            }
+            let mut positions = Vec::with_capacity(s);
+            let mut confidences = Vec::with_capacity(s);
+            let mut visible = Vec::with_capacity(s);
+            for t in 0..s {
+                let k = t * n + slot;
+                positions.push(to_point(transform_point(&cam_from_world, lifted[k])));
+                confidences.push(tracked.vis[k] * tracked.conf[k]);
+                visible.push(tracked.vis[k] >= VISIBLE_THRESHOLD);
+            }
+            let (u, v) = anchor.pre.to_input_pixel(query[0] as f64, query[1] as f64);
+            slots.push(Some(positions.clone()));
+            tracks.push(Track {
+                id: (anchor.seq << 32) | slot as u64,
+                u: u as f32,
+                v: v as f32,
+                stamps: frames.iter().map(|f| f.header.stamp).collect(),
+                positions,
+                confidences,
+                visible,
+            });
         }
         (slots, tracks)
     }
@@ -751,6 +888,73 @@ mod tests {
             crate::msgs::visualization::Marker::DELETEALL
         );
         assert!(o.motion.is_some());
+    }
+
+    /// Tracker tracks: a position at every window time, lifted through that frame's points,
+    /// confidence vis x conf, hidden where vis is low; `auto` picks the tracker only without a
+    /// motion head; `tracker` without a track head is a clear error.
+    #[test]
+    fn tracker_tracks_follow_every_frame_and_mark_hidden_points() {
+        let run = |motion: Option<[f32; 3]>, source: TrackSource| {
+            let mut m = PlaneModel::new(28);
+            m.motion = motion;
+            m.tracker = true;
+            let cfg = EngineConfig {
+                window: 3,
+                track_step: 7,
+                track_source: source,
+                ..Default::default()
+            };
+            let mut e = Engine::new(&mut m, cfg).unwrap();
+            let mut out = None;
+            for t in 0..3 {
+                if let Step::Ran(o) = e
+                    .push(header(t), &frame(56, 28), &info(56, 28, 50.0))
+                    .unwrap()
+                {
+                    out = Some(*o);
+                }
+            }
+            out.unwrap().tracks.unwrap()
+        };
+        let tracks = run(None, TrackSource::Auto);
+        // 28x14 input, step 7: x in 3, 10, 17, 24 and y in 3, 10; row 0 is low-confidence
+        // in the plane model but the grid starts at row 3, so all 8 start.
+        assert_eq!(tracks.tracks.len(), 8);
+        let t = &tracks.tracks[0];
+        assert_eq!(t.positions.len(), 3);
+        assert_eq!(t.stamps.len(), 3);
+        assert_eq!(t.visible, vec![true, false, true]);
+        assert!((t.confidences[0] - 0.9 * 0.8).abs() < 1e-6);
+        assert!((t.confidences[1] - PlaneModel::HIDDEN_VIS * 0.8).abs() < 1e-6);
+        // One pixel per frame at fx = 25 (50 scaled to the 28-wide input) on the depth-1 plane.
+        let dx = t.positions[2].x - t.positions[0].x;
+        assert!((dx - 2.0 / 25.0).abs() < 1e-5, "{dx}");
+        // With a motion head, auto uses it (two positions) and tracker forces the track head.
+        assert_eq!(
+            run(Some([0.01, 0.0, 0.0]), TrackSource::Auto).tracks[0]
+                .positions
+                .len(),
+            2
+        );
+        assert_eq!(
+            run(Some([0.01, 0.0, 0.0]), TrackSource::Tracker).tracks[0]
+                .positions
+                .len(),
+            3
+        );
+        let mut m = PlaneModel::new(28);
+        let err = Engine::new(
+            &mut m,
+            EngineConfig {
+                track_source: TrackSource::Tracker,
+                ..Default::default()
+            },
+        )
+        .err()
+        .unwrap();
+        assert!(err.to_string().contains("track head"), "{err}");
+        assert_eq!(track_grid(14, 28, 7).len(), 8);
     }
 
     #[test]

@@ -24,7 +24,7 @@ pub mod test_model;
 pub mod topics;
 pub mod window;
 
-pub use engine::{Engine, EngineConfig, MotionSource, OutputSet, Outputs, TrackMode};
+pub use engine::{Engine, EngineConfig, MotionSource, OutputSet, Outputs, TrackMode, TrackSource};
 pub use error::PipelineError;
 pub use image::{decode_compressed, decode_image, DecodeError, RgbFrame};
 pub use ingest::{Frame, ImageKind, ImageMessage, Ingest, Ingested};
@@ -34,7 +34,7 @@ pub use sync::{CameraInfoSync, SyncConfig};
 pub use window::SlidingWindow;
 
 /// The model's prediction for a window, the one type the network and the test model return.
-pub use crate::model::dense::{DensePrediction, InvalidPrediction};
+pub use crate::model::dense::{DensePrediction, InvalidPrediction, TrackedPixels};
 
 /// The input of one forward pass over a window.
 #[derive(Debug, Clone, PartialEq)]
@@ -51,6 +51,9 @@ pub struct WindowInput {
     pub intrinsics: Vec<[[f64; 3]; 3]>,
     /// Index of the query frame q: motion is predicted towards this frame's time.
     pub query: usize,
+    /// Pixels (x, y) of window frame 0 for the track head to follow; `None` for no tracker
+    /// tracks.
+    pub track_queries: Option<Vec<[f32; 2]>>,
 }
 
 /// A model that predicts geometry (and optionally motion) for a window of frames.
@@ -64,4 +67,8 @@ pub trait WindowModel: Send {
     fn has_motion(&self) -> bool;
     /// Model input width in pixels (a multiple of 14; 518 for VGGT).
     fn input_width(&self) -> usize;
+    /// Whether the model can follow [`WindowInput::track_queries`] (VGGT's track head).
+    fn has_tracker(&self) -> bool {
+        false
+    }
 }

@@ -7,6 +7,8 @@ use crate::model::Dept3r;
 pub struct NetworkModel {
     model: Dept3r,
     input_width: usize,
+    /// Queries per track-head run (the model's memory-budget default when `None`).
+    track_chunk: Option<usize>,
 }
 
 impl NetworkModel {
@@ -19,11 +21,21 @@ impl NetworkModel {
             input_width >= p && input_width.is_multiple_of(p),
             "model input width {input_width} must be a positive multiple of the patch size {p}"
         );
-        Ok(Self { model, input_width })
+        Ok(Self {
+            model,
+            input_width,
+            track_chunk: None,
+        })
     }
 
     pub fn network(&self) -> &Dept3r {
         &self.model
+    }
+
+    /// Queries per track-head run; chunks see only their own tracks in the tracker's space
+    /// attention, so the result is upstream's only when all queries fit in one.
+    pub fn set_track_chunk(&mut self, chunk: Option<usize>) {
+        self.track_chunk = chunk;
     }
 }
 
@@ -34,12 +46,25 @@ impl WindowModel for NetworkModel {
             .iter()
             .map(|k| nalgebra::Matrix3::from_fn(|r, c| k[r][c]))
             .collect();
-        self.model.predict_dense(
+        let track =
+            input
+                .track_queries
+                .as_deref()
+                .map(|queries| crate::model::dense::TrackRequest {
+                    queries,
+                    chunk: self.track_chunk,
+                });
+        self.model.predict_dense_with(
             &input.images,
             (input.frames, input.height, input.width),
             Some(&ks),
             input.query,
+            track,
         )
+    }
+
+    fn has_tracker(&self) -> bool {
+        self.model.has_tracker()
     }
 
     fn has_motion(&self) -> bool {

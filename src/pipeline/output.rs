@@ -373,6 +373,7 @@ mod tests {
             width: w,
             intrinsics: vec![k; 2],
             query: 1,
+            track_queries: None,
         };
         let mut prediction = PlaneModel::new(14).predict(&input).unwrap();
         prediction.world_points[3 * 7] = f32::INFINITY; // a non-finite point of frame 0

@@ -20,6 +20,9 @@ pub struct PlaneModel {
     /// The calls (counted from 1) whose prediction has a NaN depth at pixel (1, 1) of frame 0,
     /// as a diverging network would give.
     pub nan_calls: Vec<usize>,
+    /// Stands in for a track head too: each query moves one pixel right per frame, with
+    /// visibility 0.9 (0.2 in frame 1) and confidence 0.8.
+    pub tracker: bool,
 }
 
 impl PlaneModel {
@@ -33,8 +36,12 @@ impl PlaneModel {
             conf: 3.0,
             calls: 0,
             nan_calls: Vec::new(),
+            tracker: false,
         }
     }
+
+    /// Visibility of the stand-in tracker's points in frame 1 (under the visible threshold).
+    pub const HIDDEN_VIS: f32 = 0.2;
 }
 
 impl WindowModel for PlaneModel {
@@ -93,7 +100,15 @@ impl WindowModel for PlaneModel {
             world_points_conf: conf.clone(),
             motion: self.motion.map(|_| motion),
             motion_conf: self.motion.map(|_| conf),
+            tracks: match (&input.track_queries, self.tracker) {
+                (Some(q), true) => Some(stand_in_tracks(q, s)),
+                _ => None,
+            },
         })
+    }
+
+    fn has_tracker(&self) -> bool {
+        self.tracker
     }
 
     fn has_motion(&self) -> bool {
@@ -102,6 +117,24 @@ impl WindowModel for PlaneModel {
 
     fn input_width(&self) -> usize {
         self.width
+    }
+}
+
+fn stand_in_tracks(queries: &[[f32; 2]], s: usize) -> crate::pipeline::TrackedPixels {
+    let n = queries.len();
+    let mut positions = Vec::with_capacity(s * n);
+    let mut vis = Vec::with_capacity(s * n);
+    for f in 0..s {
+        for q in queries {
+            positions.push([q[0] + f as f32, q[1]]);
+            vis.push(if f == 1 { PlaneModel::HIDDEN_VIS } else { 0.9 });
+        }
+    }
+    crate::pipeline::TrackedPixels {
+        queries: queries.to_vec(),
+        positions,
+        vis,
+        conf: vec![0.8; s * n],
     }
 }
 
@@ -120,6 +153,7 @@ mod tests {
             width: 28,
             intrinsics: vec![k; 2],
             query: 1,
+            track_queries: None,
         };
         let p = m.predict(&input).unwrap();
         let shape = (2, 14, 28);

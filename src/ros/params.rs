@@ -7,7 +7,7 @@
 //! token and `**` any number (`/**` matches every node). Nested maps flatten to dotted names.
 
 use super::args::RosArgs;
-use crate::pipeline::{EngineConfig, MotionSource, SyncConfig, TrackMode};
+use crate::pipeline::{EngineConfig, MotionSource, SyncConfig, TrackMode, TrackSource};
 use crate::ranges::{self, Count, Real};
 use anyhow::{anyhow, bail, Context};
 use ros2_client::ParameterValue;
@@ -196,6 +196,20 @@ pub fn declarations() -> Vec<Decl> {
             change: Change::Live,
             description: "query (one pass per window) or over_window (one pass per frame time)",
             check: one_of_enum::<TrackMode>,
+        },
+        Decl {
+            name: "track_source",
+            default: P::String(value_name(&d.track_source)),
+            change: Change::Live,
+            description: "tracker (the track head), motion (the motion head) or auto (the motion head when the model has one, else the track head)",
+            check: one_of_enum::<TrackSource>,
+        },
+        Decl {
+            name: "track_chunk",
+            default: int(d.track_chunk),
+            change: Change::Startup,
+            description: "queries per track-head run, 0 for as many as fit a 4 GiB budget; a chunk smaller than the track grid changes the tracks (0..=1048576)",
+            check: |v| count_in(v, &ranges::TRACK_CHUNK_PARAM),
         },
         Decl {
             name: "track_step",
@@ -477,6 +491,9 @@ pub struct Settings {
     pub window_size: usize,
     pub stride: usize,
     pub track_mode: crate::pipeline::TrackMode,
+    pub track_source: crate::pipeline::TrackSource,
+    /// Queries per track-head run; 0 for the memory-budget default.
+    pub track_chunk: usize,
     pub track_step: usize,
     pub motion_source: crate::pipeline::MotionSource,
     pub confidence_threshold: f32,
@@ -530,6 +547,8 @@ impl Default for Settings {
             window_size: e.window,
             stride: e.stride,
             track_mode: e.track_mode,
+            track_source: e.track_source,
+            track_chunk: 0,
             track_step: e.track_step,
             motion_source: e.motion_source,
             confidence_threshold: e.conf_threshold,
@@ -587,6 +606,8 @@ impl Settings {
             stride: i("stride"),
             // Checked by the declarations, so the fallbacks are not reached.
             track_mode: parse_enum(&s("track_mode")).unwrap_or_default(),
+            track_source: parse_enum(&s("track_source")).unwrap_or_default(),
+            track_chunk: i("track_chunk"),
             track_step: i("track_step").max(1),
             motion_source: parse_enum(&s("motion_source")).unwrap_or_default(),
             confidence_threshold: f("confidence_threshold") as f32,
@@ -657,6 +678,7 @@ impl Settings {
             conf_threshold: self.confidence_threshold,
             motion_source: self.motion_source,
             track_mode: self.track_mode,
+            track_source: self.track_source,
             track_step: self.track_step,
             world_frame: self.world_frame.clone(),
             ..Default::default()

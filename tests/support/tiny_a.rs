@@ -35,6 +35,7 @@ pub fn run(model: &Dept3r) -> Predictions {
                 keep_all_levels: true,
                 keep_vit_tokens: true,
                 dpt_frames_chunk: None,
+                ..Default::default()
             },
         )
         .unwrap()

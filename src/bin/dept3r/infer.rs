@@ -17,6 +17,12 @@ use nalgebra::Matrix3;
 /// extrinsic [1,S,3,4] (camera-from-world, OpenCV, world = frame 0's camera), intrinsic
 /// [1,S,3,3] and, for models with a motion head, motion [1,S,H,W,3] (M_{t->query}) and
 /// motion_conf [1,S,H,W].
+///
+/// With query points (an input `query_points` [N,2] tensor, --query-points or --track-grid)
+/// and a model with VGGT's track head, it also holds the tracks: track [1,S,N,2] (pixels),
+/// vis and conf [1,S,N], track_list [iters,1,S,N,2] (every refinement) and track_world
+/// [1,S,N,3] (each track lifted through that frame's world_points, in the frame-0 world).
+/// Query pixels are those of the model input: the `images` tensor of the output.
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// Weights: .safetensors (memory-mapped) or PyTorch .pt/.pth, upstream tensor names.
@@ -54,6 +60,41 @@ pub struct Args {
     /// copied from the point head) instead of running reconstruction only.
     #[arg(long)]
     dept3r_init: bool,
+    /// Track these frame-0 pixels: a JSON file of [[x, y], ...] in model-input pixels.
+    #[arg(long, conflicts_with = "track_grid")]
+    query_points: Option<PathBuf>,
+    /// Track a grid over frame 0: one query every STEP model-input pixels, from STEP/2.
+    #[arg(long, value_parser = |s: &str| dept3r::ranges::TRACK_STEP.parse_usize(s))]
+    track_grid: Option<usize>,
+    /// Queries per tracker run. The tracker's space attention mixes the tracks of one run,
+    /// so a smaller chunk changes the tracks: they are upstream's exactly when every query
+    /// fits in one chunk. Default: as many as fit a 4 GiB activation budget (about 24k at
+    /// 10 frames for VGGT-1B).
+    #[arg(long, value_parser = |s: &str| dept3r::ranges::TRACK_CHUNK.parse_usize(s))]
+    track_chunk: Option<usize>,
+}
+
+/// Reads a JSON list of [x, y] query points, naming the offending entry.
+fn read_query_points(path: &Path) -> anyhow::Result<Vec<[f32; 2]>> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read query points {}", path.display()))?;
+    let rows: Vec<Vec<f64>> = serde_json::from_str(&text).with_context(|| {
+        format!(
+            "query points {} must be a JSON list of [x, y] pairs",
+            path.display()
+        )
+    })?;
+    rows.iter()
+        .enumerate()
+        .map(|(i, r)| match r.as_slice() {
+            [x, y] => Ok([*x as f32, *y as f32]),
+            _ => bail!(
+                "query points {}: entry {i} has {} values, not 2 ([x, y])",
+                path.display(),
+                r.len()
+            ),
+        })
+        .collect()
 }
 
 fn read_intrinsics(path: &Path, frames: usize) -> anyhow::Result<Vec<Matrix3<f64>>> {
@@ -96,12 +137,15 @@ fn read_intrinsics(path: &Path, frames: usize) -> anyhow::Result<Vec<Matrix3<f64
     Ok(mats)
 }
 
-fn load_input(path: &Path, dev: &Device) -> anyhow::Result<(Tensor, Option<Vec<ImageTransform>>)> {
+/// The input images, the resize of a folder's files, and the input's `query_points`.
+type Input = (Tensor, Option<Vec<ImageTransform>>, Option<Tensor>);
+
+fn load_input(path: &Path, dev: &Device) -> anyhow::Result<Input> {
     if path.is_dir() {
         let files = list_images(path)?;
         tracing::info!("{} image(s) from {}", files.len(), path.display());
         let (t, tr) = load_and_preprocess_images(&files, dev)?;
-        return Ok((t, Some(tr)));
+        return Ok((t, Some(tr), None));
     }
     if !path.exists() {
         bail!("input {} does not exist", path.display());
@@ -111,7 +155,7 @@ fn load_input(path: &Path, dev: &Device) -> anyhow::Result<(Tensor, Option<Vec<I
     let images = tensors
         .get("images")
         .with_context(|| format!("{} has no tensor named `images`", path.display()))?;
-    Ok((images.clone(), None))
+    Ok((images.clone(), None, tensors.get("query_points").cloned()))
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -142,7 +186,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.weights.display(),
         t0.elapsed()
     );
-    let (images, transforms) = load_input(&args.input, &device)?;
+    let (images, transforms, input_queries) = load_input(&args.input, &device)?;
     let images = match images.rank() {
         4 => images,
         5 if images.dim(0)? == 1 => images.squeeze(0)?,
@@ -177,19 +221,90 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             Some(Tensor::from_vec(flat, (1, s, 3, 3), &device)?)
         }
     };
+    let queries: Option<Vec<[f32; 2]>> = match (&args.query_points, args.track_grid, &input_queries)
+    {
+        (Some(p), _, _) => Some(read_query_points(p)?),
+        (None, Some(step), _) => Some(dept3r::pipeline::engine::track_grid(h, w, step)),
+        (None, None, Some(t)) => {
+            let t = t.to_dtype(candle_core::DType::F32)?;
+            let (_, two) = t.dims2().with_context(|| {
+                format!("{}: query_points must be [N, 2]", args.input.display())
+            })?;
+            anyhow::ensure!(
+                two == 2,
+                "{}: query_points must be [N, 2], got {:?}",
+                args.input.display(),
+                t.dims()
+            );
+            let v = t.flatten_all()?.to_vec1::<f32>()?;
+            Some(v.chunks_exact(2).map(|c| [c[0], c[1]]).collect())
+        }
+        (None, None, None) => None,
+    };
+    if let Some(q) = &queries {
+        if !model.has_tracker() {
+            bail!(
+                "{} query point(s) given, but the model has no track head (VGGT's track_head.* weights)",
+                q.len()
+            );
+        }
+        dept3r::model::track_head::check_queries(q, h, w)?;
+        tracing::info!("tracking {} query point(s)", q.len());
+    }
     tracing::info!("{s} frame(s) of {w}x{h}, query frame {}", args.query);
     let t1 = Instant::now();
-    let out = model.forward(&images, intrinsics.as_ref(), args.query)?;
+    let query_points = match &queries {
+        Some(q) => Some(Tensor::from_vec(
+            q.iter().flatten().copied().collect::<Vec<f32>>(),
+            (q.len(), 2),
+            &device,
+        )?),
+        None => None,
+    };
+    let out = model.forward_with(
+        &images,
+        intrinsics.as_ref(),
+        &dept3r::model::ForwardOptions {
+            query: args.query,
+            query_points,
+            track: dept3r::model::TrackOptions {
+                chunk: args.track_chunk,
+                ..Default::default()
+            },
+            ..Default::default()
+        },
+    )?;
     tracing::info!("forward pass in {:.2?}", t1.elapsed());
     let mut tensors: HashMap<String, Tensor> = HashMap::new();
     tensors.insert("pose_enc".into(), out.pose_enc);
     tensors.insert("depth".into(), out.depth);
     tensors.insert("depth_conf".into(), out.depth_conf);
-    tensors.insert("world_points".into(), out.world_points);
+    tensors.insert("world_points".into(), out.world_points.clone());
     tensors.insert("world_points_conf".into(), out.world_points_conf);
     tensors.insert("extrinsic".into(), out.extrinsics);
     tensors.insert("intrinsic".into(), out.intrinsics);
     tensors.insert("images".into(), images.unsqueeze(0)?);
+    if let Some(t) = out.tracks {
+        let n = t.track.dim(2)?;
+        let positions: Vec<[f32; 2]> = t
+            .track
+            .flatten_all()?
+            .to_vec1::<f32>()?
+            .chunks_exact(2)
+            .map(|c| [c[0], c[1]])
+            .collect();
+        let points = out.world_points.get(0)?.flatten_all()?.to_vec1::<f32>()?;
+        let lifted = dept3r::geometry::lift_tracks(&points, (s, h, w), &positions);
+        let flat: Vec<f32> = lifted.into_iter().flatten().collect();
+        tensors.insert(
+            "track_world".into(),
+            Tensor::from_vec(flat, (1, s, n, 3), &device)?,
+        );
+        tensors.insert("track_list".into(), Tensor::stack(&t.track_list, 0)?);
+        tensors.insert("track".into(), t.track);
+        tensors.insert("vis".into(), t.vis);
+        tensors.insert("conf".into(), t.conf);
+    }
     if let (Some(m), Some(c)) = (out.motion, out.motion_conf) {
         tensors.insert("motion".into(), m);
         tensors.insert("motion_conf".into(), c);

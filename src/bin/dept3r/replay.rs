@@ -12,7 +12,9 @@ use dept3r::bag::{replay, ReplayOptions, DEFAULT_RECORD_LENGTH_LIMIT};
 use dept3r::pipeline::engine::DEFAULT_DEVICE;
 use dept3r::pipeline::model::NetworkModel;
 use dept3r::pipeline::topics::default_node_fqn;
-use dept3r::pipeline::{EngineConfig, MotionSource, SyncConfig, TrackMode, WindowModel};
+use dept3r::pipeline::{
+    EngineConfig, MotionSource, SyncConfig, TrackMode, TrackSource, WindowModel,
+};
 use dept3r::ranges;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -79,6 +81,16 @@ pub struct Args {
     /// `over_window` runs the model once per window time for full tracks (about N times slower).
     #[arg(long, value_enum, default_value_t = EngineConfig::default().track_mode)]
     pub track_mode: TrackMode,
+    /// Where tracks come from: `tracker` (the track head, models with VGGT's track_head.*:
+    /// positions at every window time with visibility), `motion` (the motion head) or `auto`
+    /// (the motion head when there is one, else the track head).
+    #[arg(long, value_enum, default_value_t = EngineConfig::default().track_source)]
+    pub track_source: TrackSource,
+    /// Queries per track-head run. The tracker's space attention mixes the tracks of one run,
+    /// so a chunk smaller than the grid changes the tracks (upstream's exactly when the whole
+    /// grid fits in one). Default: as many as fit a 4 GiB activation budget.
+    #[arg(long, value_parser = |s: &str| ranges::TRACK_CHUNK.parse_usize(s))]
+    pub track_chunk: Option<usize>,
     /// Grid spacing of the tracks in model-input pixels, 1..=1036.
     #[arg(long, default_value_t = EngineConfig::default().track_step,
           value_parser = |s: &str| ranges::TRACK_STEP.parse_usize(s))]
@@ -127,13 +139,16 @@ fn load_model(
     input_width: Option<usize>,
     device: &str,
     precision: Option<dept3r::model::MatmulPrecision>,
+    track_chunk: Option<usize>,
 ) -> anyhow::Result<Box<dyn WindowModel>> {
     let device = dept3r::model::device_from_name(device)?;
     let mut model = dept3r::model::load_for_cli(weights, config, &device)?;
     model.set_matmul_precision(
         precision.unwrap_or_else(|| dept3r::model::MatmulPrecision::default_for(&device)),
     )?;
-    Ok(Box::new(NetworkModel::new(model, input_width)?))
+    let mut net = NetworkModel::new(model, input_width)?;
+    net.set_track_chunk(track_chunk);
+    Ok(Box::new(net))
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -143,6 +158,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.model_input_width,
         &args.device,
         args.model_precision,
+        args.track_chunk,
     )?;
     let opts = ReplayOptions {
         image_topic: args.image_topic,
@@ -159,6 +175,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             conf_threshold: args.confidence_threshold,
             motion_source: args.motion_source,
             track_mode: args.track_mode,
+            track_source: args.track_source,
             world_frame: args.world_frame,
             track_step: args.track_step,
             ..EngineConfig::default()
@@ -249,7 +266,7 @@ mod tests {
     }
 
     /// The node parameters that `dept3r replay` takes as flags too.
-    const SHARED: [&str; 13] = [
+    const SHARED: [&str; 14] = [
         "model.weights",
         "model.config",
         "model.input_width",
@@ -258,6 +275,7 @@ mod tests {
         "window_size",
         "stride",
         "track_mode",
+        "track_source",
         "track_step",
         "motion_source",
         "confidence_threshold",
