@@ -15,13 +15,16 @@ def generate_launch_description():
         DeclareLaunchArgument("image", default_value="/camera/image_raw"),
         DeclareLaunchArgument("camera_info", default_value="/camera/camera_info"),
         DeclareLaunchArgument("namespace", default_value=""),
+        DeclareLaunchArgument("image_transport", default_value="raw",
+                              description="raw or compressed (subscribes image/compressed)"),
         DeclareLaunchArgument("params", default_value=os.path.join(share, "launch", "dept3r.yaml")),
         Node(
             package="dept3r",
             executable="dept3r_node",
             name="dept3r",
             namespace=LaunchConfiguration("namespace"),
-            parameters=[LaunchConfiguration("params")],
+            parameters=[LaunchConfiguration("params"),
+                        {"image_transport": LaunchConfiguration("image_transport")}],
             remappings=[
                 ("image", LaunchConfiguration("image")),
                 ("camera_info", LaunchConfiguration("camera_info")),

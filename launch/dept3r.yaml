@@ -18,8 +18,12 @@
     confidence_threshold: 1.5
     world_frame: dept3r_world
     sync_slop: 0.02        # s, image/camera_info nearest-stamp match
+    info_max_age: 1.0      # s, furthest latest camera_info an image falls back to; else dropped as stale
     queue_size: 2          # paired frames waiting for inference; oldest dropped when full
-    subscribe_compressed: false
+    image_transport: raw   # raw (<image>) | compressed (<image>/compressed); one subscription
+    subscribe_compressed: false  # deprecated alias of image_transport: compressed
+    lifecycle: false       # managed node: start unconfigured, `ros2 lifecycle set` drives it
+    use_sim_time: false    # report times on /clock (rosgraph_msgs/Clock)
     output_qos:
       reliability: best_effort   # best_effort | reliable (for RViz's default reliable displays)
       depth: 2

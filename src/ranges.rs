@@ -307,6 +307,14 @@ pub const SYNC_SLOP_S: Real = Real::new(
     "images and camera infos further apart than 10 s are not one frame",
 );
 
+/// Largest stamp difference between an image and the latest CameraInfo it falls back to, s.
+pub const INFO_MAX_AGE_S: Real = Real::new(
+    "camera_info max age (s)",
+    0.0,
+    86400.0,
+    "a day; a driver that publishes camera_info once needs a large value",
+);
+
 /// Start and end offsets into a bag, seconds (stamps are i64 nanoseconds: ~292 years).
 pub const BAG_OFFSET_S: Real = Real::new(
     "bag offset (s)",

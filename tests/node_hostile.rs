@@ -63,15 +63,24 @@ fn proc_status_kb(pid: u32, key: &str) -> Option<u64> {
         .ok()
 }
 
-#[test]
-#[ignore = "run inside a private network namespace by hostile_peer_in_a_private_namespace"]
-fn inner_hostile_peer() {
-    assert_private_netns();
+/// What one node run under one hostile peer gave.
+struct Run {
+    report: serde_json::Value,
+    alive: bool,
+    hwm_kb: Option<u64>,
+    node_log: String,
+    status: std::process::ExitStatus,
+}
+
+/// Starts a node reading `transport` on `domain` and its hostile peer; `finish` waits for both.
+fn start(
+    domain: u16,
+    transport: &str,
+    dir: &Path,
+) -> (std::process::Child, std::process::Child, std::path::PathBuf) {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let dir = tempfile::tempdir().unwrap();
-    let log = dir.path().join("node.log");
-    let domain = 43;
-    let mut node = spawn_tiny_node(
+    let log = dir.join(format!("node_{transport}.log"));
+    let node = spawn_tiny_node(
         domain,
         &[
             "-p",
@@ -79,17 +88,24 @@ fn inner_hostile_peer() {
             "-p",
             "window_size:=2",
             "-p",
-            "subscribe_compressed:=true",
+            &format!("image_transport:={transport}"),
         ],
         &log,
     );
-    let pid = node.id();
-    let out = Command::new("python3")
+    let peer = Command::new("python3")
         .arg(root.join("tests/python/node_hostile.py"))
-        .args([&domain.to_string(), "90"])
+        .args([&domain.to_string(), "90", transport])
         .stdin(Stdio::null())
-        .output()
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
         .unwrap();
+    (node, peer, log)
+}
+
+fn finish(mut node: std::process::Child, peer: std::process::Child, log: &Path) -> Run {
+    let pid = node.id();
+    let out = peer.wait_with_output().unwrap();
     let alive = node.try_wait().unwrap().is_none();
     let hwm_kb = proc_status_kb(pid, "VmHWM:");
     let rss_kb = proc_status_kb(pid, "VmRSS:");
@@ -97,7 +113,7 @@ fn inner_hostile_peer() {
         .args(["-TERM", &pid.to_string()])
         .status();
     let status = node.wait().unwrap();
-    let node_log = std::fs::read_to_string(&log).unwrap_or_default();
+    let node_log = std::fs::read_to_string(log).unwrap_or_default();
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
         out.status.success(),
@@ -114,25 +130,55 @@ fn inner_hostile_peer() {
         rss_kb,
         serde_json::to_string_pretty(&report).unwrap()
     );
-    assert!(
+    Run {
+        report,
         alive,
+        hwm_kb,
+        node_log,
+        status,
+    }
+}
+
+/// The node reads one image transport, so each is attacked by its own peer: a node reading
+/// raw images (Image and CameraInfo cases) and one reading `<image>/compressed`
+/// (CompressedImage cases), side by side on two domains.
+#[test]
+#[ignore = "run inside a private network namespace by hostile_peer_in_a_private_namespace"]
+fn inner_hostile_peer() {
+    assert_private_netns();
+    let dir = tempfile::tempdir().unwrap();
+    let (raw_node, raw_peer, raw_log) = start(43, "raw", dir.path());
+    let (comp_node, comp_peer, comp_log) = start(45, "compressed", dir.path());
+    let raw = finish(raw_node, raw_peer, &raw_log);
+    let comp = finish(comp_node, comp_peer, &comp_log);
+    judge(&raw, 8);
+    judge(&comp, 3);
+}
+
+fn judge(run: &Run, n_cases: usize) {
+    let Run {
+        report,
+        alive,
+        hwm_kb,
+        node_log,
+        status,
+    } = run;
+    assert!(
+        *alive,
         "the node died under hostile input\nnode log:\n{node_log}"
     );
     assert_eq!(report["errors"], serde_json::json!([]), "{report}");
 
     let cases = report["cases"].as_array().expect("cases");
-    assert_eq!(cases.len(), 11, "{report}");
-    let moved = |name: &str| -> serde_json::Map<String, serde_json::Value> {
-        let c = cases
-            .iter()
-            .find(|c| c["name"] == name)
-            .unwrap_or_else(|| panic!("case {name} missing: {report}"));
-        c["moved"].as_object().cloned().unwrap_or_default()
+    assert_eq!(cases.len(), n_cases, "{report}");
+    let moved = |name: &str| -> Option<serde_json::Map<String, serde_json::Value>> {
+        let c = cases.iter().find(|c| c["name"] == name)?;
+        Some(c["moved"].as_object().cloned().unwrap_or_default())
     };
     // Every case is counted under some bad-input cause.
     for c in cases {
         let name = c["name"].as_str().unwrap_or("?");
-        let m = moved(name);
+        let m = moved(name).unwrap_or_default();
         assert!(
             m.iter()
                 .any(|(k, v)| k.starts_with("bad input: ") && v.as_i64() > Some(0)),
@@ -152,7 +198,7 @@ fn inner_hostile_peer() {
         "PNG 1x200000",
         "Image rows x step lie",
     ] {
-        let m = moved(name);
+        let Some(m) = moved(name) else { continue };
         assert!(
             limit_causes
                 .iter()
@@ -189,7 +235,7 @@ fn inner_hostile_peer() {
         ("NaN CameraInfo", "bad input: camera_info not finite"),
     ];
     for (name, key) in expect {
-        let m = moved(name);
+        let Some(m) = moved(name) else { continue };
         assert!(
             m.get(key).and_then(|v| v.as_i64()) > Some(0),
             "{name}: {key:?} did not move ({m:?})"

@@ -332,8 +332,10 @@ fn compressed_input_in_a_private_namespace() {
     in_netns("inner_compressed_input", Duration::from_secs(90));
 }
 
-/// With `subscribe_compressed`, PNG frames on `<image>/compressed` (here remapped image
-/// `/cam/image_raw`, so `/cam/image_raw/compressed`) are decoded and processed like raw ones.
+/// With `image_transport:=compressed`, PNG frames on `<image>/compressed` (here remapped image
+/// `/cam/image_raw`, so `/cam/image_raw/compressed`, with camera_info beside it on
+/// `/cam/camera_info`) are decoded and processed like raw ones, and only they: the same frames
+/// also offered raw on `/cam/image_raw` are not read (they would be repeated stamps).
 #[test]
 #[ignore = "run inside a private network namespace by compressed_input_in_a_private_namespace"]
 fn inner_compressed_input() {
@@ -345,7 +347,7 @@ fn inner_compressed_input() {
         "-r",
         "image:=/cam/image_raw",
         "-p",
-        "subscribe_compressed:=true",
+        "image_transport:=compressed",
         "-p",
         "window_size:=2",
     ]
@@ -355,6 +357,7 @@ fn inner_compressed_input() {
     let (_, ros) = args::split(&argv).unwrap();
     let launch = node::Launch::new(ros).unwrap();
     assert_eq!(launch.topics.image_compressed, "/cam/image_raw/compressed");
+    assert_eq!(launch.topics.camera_info, "/cam/camera_info");
     let shutdown = Arc::new(AtomicBool::new(false));
     let runner = {
         let shutdown = shutdown.clone();
@@ -369,7 +372,8 @@ fn inner_compressed_input() {
     };
     let mut peer = Peer::new(domain, "png_tester");
     let png_pub = peer.publisher::<CompressedImage>("/cam/image_raw/compressed");
-    let info_pub = peer.publisher::<CameraInfo>("/camera_info");
+    let raw_pub = peer.publisher::<Image>("/cam/image_raw");
+    let info_pub = peer.publisher::<CameraInfo>("/cam/camera_info");
     let points = peer.subscription::<PointCloud2>("/dept3r/points");
     let raw = image(64, 48, 0, "cam");
     let mut png = Vec::new();
@@ -377,6 +381,7 @@ fn inner_compressed_input() {
         .write_image(&raw.data, 64, 48, image::ExtendedColorType::Rgb8)
         .unwrap();
     let mut got = vec![];
+    let mut sent = 0;
     let mut sec = 500;
     let start = Instant::now();
     while start.elapsed() < Duration::from_secs(30) && got.len() < 2 && !runner.is_finished() {
@@ -390,6 +395,8 @@ fn inner_compressed_input() {
                 data: png.clone(),
             })
             .unwrap();
+        raw_pub.publish(image(64, 48, sec, "png_cam")).unwrap();
+        sent += 1;
         sec += 1;
         std::thread::sleep(Duration::from_millis(50));
         drain(&points, &mut got);
@@ -403,6 +410,11 @@ fn inner_compressed_input() {
     );
     assert_eq!(got[0].header.frame_id, "png_cam");
     assert_eq!((got[0].width, got[0].height), (28, 14));
+    assert!(
+        summary.stats.images <= sent,
+        "{} images read for {sent} compressed ones sent: the raw stream was read too",
+        summary.stats.images
+    );
     assert!(
         summary.stats.bad_input.is_empty(),
         "{:?}",

@@ -11,7 +11,9 @@ use crate::msgs::tf2::TFMessage;
 use crate::msgs::visualization::MarkerArray;
 use crate::msgs::{from_cdr, RosMessage};
 use crate::pipeline::engine::{Engine, EngineConfig, OutputSet, Outputs, Step};
-use crate::pipeline::ingest::{Frame, ImageKind, Ingest, Ingested, NO_CAMERA_INFO};
+use crate::pipeline::ingest::{
+    Frame, ImageKind, Ingest, Ingested, NO_CAMERA_INFO, STALE_CAMERA_INFO,
+};
 use crate::pipeline::limits::ImageLimits;
 use crate::pipeline::sync::SyncConfig;
 use crate::pipeline::topics::{default_node_fqn, OutputTopic};
@@ -391,6 +393,21 @@ impl Run<'_, '_> {
                     tag.index, header.stamp, tag.log_time
                 );
                 self.summary.drop_frame(NO_CAMERA_INFO, &detail);
+            }
+            Ingested::StaleInfo {
+                header,
+                info_stamp_ns,
+                tag,
+            } => {
+                let detail = format!(
+                    "image #{} stamped {:?} at log time {}: the latest camera_info is stamped \
+                     {:?} (beyond info_max_age)",
+                    tag.index,
+                    header.stamp,
+                    tag.log_time,
+                    crate::msgs::Time::from_nanos(info_stamp_ns)
+                );
+                self.summary.drop_frame(STALE_CAMERA_INFO, &detail);
             }
             Ingested::Undecodable { header, error, tag } => {
                 let at = match header {

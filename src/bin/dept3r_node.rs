@@ -18,8 +18,9 @@ dept3r_node: dense 3D reconstruction and point tracking as a ROS 2 node
 usage: dept3r_node [--ros-args [-r from:=to] [-p name:=value] [--params-file FILE]
                    [--log-level LEVEL] [--]]
 
-Subscribes image (sensor_msgs/Image), camera_info (sensor_msgs/CameraInfo) and optionally
-<image>/compressed. Environment: ROS_DOMAIN_ID, ROS_AUTOMATIC_DISCOVERY_RANGE,
+Subscribes image (sensor_msgs/Image; or <image>/compressed with -p image_transport:=compressed)
+and camera_info (sensor_msgs/CameraInfo, beside the image topic). Serves ~/reset
+(std_srvs/Trigger); with -p lifecycle:=true a managed node (ros2 lifecycle). Environment: ROS_DOMAIN_ID, ROS_AUTOMATIC_DISCOVERY_RANGE,
 ROS_LOCALHOST_ONLY.
 ";
 
@@ -60,22 +61,32 @@ fn real_main() -> anyhow::Result<()> {
         None => tracing_subscriber::EnvFilter::try_from_default_env()
             .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
     };
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .init();
+    {
+        use tracing_subscriber::prelude::*;
+        // Every record goes to stderr and, once the node exists, to /rosout.
+        tracing_subscriber::registry()
+            .with(filter)
+            .with(tracing_subscriber::fmt::layer().with_writer(std::io::stderr))
+            .with(dept3r::ros::rosout::RosoutLayer)
+            .init();
+    }
 
     let env = DdsEnv::from_env()?;
     let launch = node::Launch::new(ros)?;
-    let s = &launch.settings;
-    let device = dept3r::model::device_from_name(&s.device)?;
-    let weights = s.model_weights.as_deref().map(std::path::Path::new);
-    let mut net = dept3r::model::load_for_cli(weights, s.model_config.as_deref(), &device)?;
-    let precision = s
-        .model_precision
-        .unwrap_or_else(|| dept3r::model::MatmulPrecision::default_for(&device));
-    net.set_matmul_precision(precision)?;
-    let model = dept3r::pipeline::model::NetworkModel::new(net, s.model_input_width)?;
+    let s = launch.settings.clone();
+    // Called at configure: at once without lifecycle, on `ros2 lifecycle set ... configure`
+    // with it (a cleanup unloads the model, the next configure loads it again).
+    let load: node::ModelLoader = Box::new(move || {
+        let device = dept3r::model::device_from_name(&s.device)?;
+        let weights = s.model_weights.as_deref().map(std::path::Path::new);
+        let mut net = dept3r::model::load_for_cli(weights, s.model_config.as_deref(), &device)?;
+        let precision = s
+            .model_precision
+            .unwrap_or_else(|| dept3r::model::MatmulPrecision::default_for(&device));
+        net.set_matmul_precision(precision)?;
+        let model = dept3r::pipeline::model::NetworkModel::new(net, s.model_input_width)?;
+        Ok(Box::new(model) as Box<dyn dept3r::pipeline::WindowModel>)
+    });
 
     let shutdown = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
@@ -83,7 +94,7 @@ fn real_main() -> anyhow::Result<()> {
         signal_hook::flag::register_conditional_shutdown(sig, 130, shutdown.clone())?;
         signal_hook::flag::register(sig, shutdown.clone())?;
     }
-    node::run(&launch, &env, Box::new(model), shutdown)?;
+    node::run_with_loader(&launch, &env, load, shutdown)?;
     Ok(())
 }
 

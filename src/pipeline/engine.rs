@@ -182,6 +182,9 @@ pub enum Step {
 
 /// Drop reason of a run whose prediction holds a non-finite value.
 pub const NON_FINITE_PREDICTION: &str = "non-finite model output";
+/// Drop reason of a frame whose stamp is already in the window (the same image delivered
+/// twice, by two transports or a republisher).
+pub const DUPLICATE_STAMP: &str = "stamp already in the window";
 /// Drop reason of a frame whose intrinsics are not finite once scaled to the model input.
 pub const NON_FINITE_INTRINSICS: &str = "non-finite intrinsics after scaling";
 
@@ -263,6 +266,14 @@ impl<'m> Engine<'m> {
         self.resets
     }
 
+    /// Empties the window and starts a new segment: the next run is marked as a reset, as
+    /// after a camera change (tracks and odometry restart from it).
+    pub fn reset(&mut self) {
+        self.window.reset();
+        self.camera = None;
+        self.reset_pending = true;
+    }
+
     /// Frames currently in the window.
     pub fn window_len(&self) -> usize {
         self.window.len()
@@ -278,6 +289,20 @@ impl<'m> Engine<'m> {
         image: &RgbFrame,
         info: &CameraInfo,
     ) -> Result<Step, PipelineError> {
+        if self
+            .window
+            .frames()
+            .iter()
+            .any(|f| f.header.stamp == header.stamp)
+        {
+            return Ok(Step::Rejected(Rejected {
+                reason: DUPLICATE_STAMP,
+                detail: format!(
+                    "stamp {}.{:09} (frame {:?}) is already in the window",
+                    header.stamp.sec, header.stamp.nanosec, header.frame_id
+                ),
+            }));
+        }
         if info.k.iter().any(|v| !v.is_finite()) || info.k[0] <= 0.0 || info.k[4] <= 0.0 {
             return Ok(Step::Rejected(Rejected {
                 reason: "camera_info without intrinsics",
@@ -860,6 +885,28 @@ mod tests {
         assert!(o.tracks.is_none());
         assert_eq!(o.header, header(2));
         assert_eq!(o.window_index, 1);
+    }
+
+    #[test]
+    fn a_stamp_already_in_the_window_is_dropped() {
+        let mut m = PlaneModel::new(28);
+        let cfg = EngineConfig {
+            window: 3,
+            ..Default::default()
+        };
+        let mut e = Engine::new(&mut m, cfg).unwrap();
+        let push = |e: &mut Engine, s| e.push(header(s), &frame(14, 14), &info(14, 14, 20.0));
+        assert!(matches!(push(&mut e, 0).unwrap(), Step::Buffered));
+        assert!(matches!(push(&mut e, 1).unwrap(), Step::Buffered));
+        let Step::Rejected(r) = push(&mut e, 1).unwrap() else {
+            panic!("a repeated stamp entered the window");
+        };
+        assert_eq!(r.reason, DUPLICATE_STAMP);
+        assert_eq!((e.resets(), e.window_len()), (0, 2));
+        assert!(matches!(push(&mut e, 2).unwrap(), Step::Ran(_)));
+        // Stamp 0 has slid out of the window: it is not a duplicate any more.
+        assert!(matches!(push(&mut e, 3).unwrap(), Step::Ran(_)));
+        assert!(matches!(push(&mut e, 0).unwrap(), Step::Ran(_)));
     }
 
     #[test]

@@ -15,6 +15,8 @@ use std::time::{Duration, Instant};
 
 /// Drop cause of an image that had to be resolved before any CameraInfo was received.
 pub const NO_CAMERA_INFO: &str = "no camera_info received yet";
+/// Drop cause of an image whose only CameraInfo candidate is further than `info_max_age`.
+pub const STALE_CAMERA_INFO: &str = "camera_info too old";
 
 /// Which image message type a topic carries.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -100,6 +102,13 @@ pub enum Ingested<T> {
         header: Header,
         tag: T,
     },
+    /// The latest CameraInfo is further than `info_max_age` from the image (stamp of that
+    /// CameraInfo in `info_stamp_ns`).
+    StaleInfo {
+        header: Header,
+        info_stamp_ns: i64,
+        tag: T,
+    },
 }
 
 impl<T> Ingested<T> {
@@ -109,6 +118,7 @@ impl<T> Ingested<T> {
             Ingested::Frame(_) => None,
             Ingested::Undecodable { error, .. } => Some(error.cause()),
             Ingested::Unpaired { .. } => Some(NO_CAMERA_INFO),
+            Ingested::StaleInfo { .. } => Some(STALE_CAMERA_INFO),
         }
     }
 }
@@ -136,6 +146,15 @@ fn resolve<T>(p: Paired<Pending<T>>) -> Ingested<T> {
             header: image.header,
             tag: image.tag,
         },
+        Paired::Stale {
+            image,
+            info_stamp_ns,
+            ..
+        } => Ingested::StaleInfo {
+            header: image.header,
+            info_stamp_ns,
+            tag: image.tag,
+        },
     }
 }
 
@@ -159,6 +178,11 @@ impl<T> Ingest<T> {
     pub fn with_limits(mut self, limits: ImageLimits) -> Self {
         self.limits = limits;
         self
+    }
+
+    /// [`with_limits`](Self::with_limits) on a running ingest (a model loaded later).
+    pub fn set_limits(&mut self, limits: ImageLimits) {
+        self.limits = limits;
     }
 
     pub fn limits(&self) -> &ImageLimits {

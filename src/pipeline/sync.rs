@@ -3,8 +3,10 @@
 //! Drivers publish `image_raw` and `camera_info` with identical stamps, usually image first, so an
 //! image that has no exact CameraInfo yet waits (at most one image) for the next message. When
 //! the next image arrives, or the stream ends, a waiting image takes the CameraInfo nearest in
-//! stamp within the slop, else the latest received one (drivers that publish CameraInfo once or
-//! at a lower rate), else it is dropped as unpaired.
+//! stamp within the slop, else the latest received one if its stamp is within `info_max_age` of
+//! the image (drivers that publish CameraInfo at a lower rate), else it is dropped: as unpaired
+//! when no CameraInfo was received, as stale when the latest one is too far from the image.
+//! A stale CameraInfo is never used silently: the caller counts the drop.
 
 use crate::msgs::sensor::CameraInfo;
 use std::collections::VecDeque;
@@ -14,6 +16,9 @@ use std::collections::VecDeque;
 pub struct SyncConfig {
     /// Largest stamp difference for a "nearest" match, in nanoseconds.
     pub slop_ns: i64,
+    /// Largest stamp difference between an image and the latest CameraInfo for the "latest"
+    /// fallback, in nanoseconds; further apart, the image is dropped as [`Paired::Stale`].
+    pub info_max_age_ns: i64,
     /// How many CameraInfo messages are kept for matching.
     pub keep: usize,
 }
@@ -22,6 +27,7 @@ impl Default for SyncConfig {
     fn default() -> Self {
         SyncConfig {
             slop_ns: 20_000_000,
+            info_max_age_ns: 1_000_000_000,
             keep: 64,
         }
     }
@@ -47,6 +53,14 @@ pub enum Paired<I> {
     },
     /// No CameraInfo had been received.
     Unpaired { image: I, stamp_ns: i64 },
+    /// The nearest CameraInfo is further than the slop and the latest one further than
+    /// `info_max_age` from the image: using it would apply old intrinsics.
+    Stale {
+        image: I,
+        stamp_ns: i64,
+        /// Stamp of the latest CameraInfo.
+        info_stamp_ns: i64,
+    },
 }
 
 /// The pairing state machine; `I` is whatever the caller carries per image.
@@ -124,11 +138,26 @@ impl<I> CameraInfoSync<I> {
                 info: Box::new(info.clone()),
                 how: if d == 0 { Match::Exact } else { Match::Nearest },
             },
-            (None, Some(info)) => Paired::Matched {
+            (None, Some(info))
+                if info
+                    .header
+                    .stamp
+                    .to_nanos()
+                    .abs_diff(stamp_ns)
+                    .try_into()
+                    .is_ok_and(|d: i64| d <= self.cfg.info_max_age_ns) =>
+            {
+                Paired::Matched {
+                    image,
+                    stamp_ns,
+                    info: Box::new(info.clone()),
+                    how: Match::Latest,
+                }
+            }
+            (None, Some(info)) => Paired::Stale {
                 image,
                 stamp_ns,
-                info: Box::new(info.clone()),
-                how: Match::Latest,
+                info_stamp_ns: info.header.stamp.to_nanos(),
             },
             (None, None) => Paired::Unpaired { image, stamp_ns },
         })
@@ -153,6 +182,7 @@ mod tests {
                 image, how, info, ..
             } => (*image, Some(*how), info.k[0]),
             Paired::Unpaired { image, .. } => (*image, None, 0.0),
+            Paired::Stale { image, .. } => (*image, None, -1.0),
         }
     }
 
@@ -175,6 +205,7 @@ mod tests {
     fn nearest_within_slop_else_latest_else_unpaired() {
         let mut s = CameraInfoSync::new(SyncConfig {
             slop_ns: 10,
+            info_max_age_ns: 5000,
             keep: 8,
         });
         assert!(s.push_image(0, 0u32).is_empty());
@@ -191,6 +222,7 @@ mod tests {
     fn keeps_a_bounded_number_of_infos() {
         let mut s = CameraInfoSync::<u32>::new(SyncConfig {
             slop_ns: 0,
+            info_max_age_ns: 100,
             keep: 2,
         });
         for t in 0..10 {
@@ -200,5 +232,49 @@ mod tests {
         s.push_image(0, 9);
         // stamp 0 was evicted: no exact match, falls back to the latest (stamp 9).
         assert_eq!(how(&s.flush().unwrap()), (9, Some(Match::Latest), 9.0));
+    }
+
+    #[test]
+    fn latest_fallback_obeys_info_max_age() {
+        let mut s = CameraInfoSync::new(SyncConfig {
+            slop_ns: 10,
+            info_max_age_ns: 1000,
+            keep: 8,
+        });
+        s.push_info(info(10_000, 1.0));
+        // 1000 ns after the only CameraInfo: still the latest fallback.
+        assert!(s.push_image(11_000, 1u32).is_empty());
+        assert_eq!(how(&s.flush().unwrap()), (1, Some(Match::Latest), 1.0));
+        // 1001 ns after it: stale, never paired with the old intrinsics.
+        assert!(s.push_image(11_001, 2).is_empty());
+        match s.flush().unwrap() {
+            Paired::Stale {
+                image,
+                stamp_ns,
+                info_stamp_ns,
+            } => assert_eq!((image, stamp_ns, info_stamp_ns), (2, 11_001, 10_000)),
+            other => panic!("expected a stale drop, got {other:?}"),
+        }
+        // An image older than the CameraInfo by more than the age is stale too.
+        assert!(s.push_image(8_000, 3).is_empty());
+        assert!(matches!(s.flush(), Some(Paired::Stale { image: 3, .. })));
+        // Within the slop the nearest match wins whatever the age limit.
+        s.push_info(info(50_000, 5.0));
+        assert!(s.push_image(50_005, 4).is_empty());
+        assert_eq!(how(&s.flush().unwrap()), (4, Some(Match::Nearest), 5.0));
+    }
+
+    #[test]
+    fn zero_info_max_age_allows_only_exact_and_nearest() {
+        let mut s = CameraInfoSync::new(SyncConfig {
+            slop_ns: 0,
+            info_max_age_ns: 0,
+            keep: 8,
+        });
+        s.push_info(info(100, 1.0));
+        let out = s.push_image(100, 1u32);
+        assert_eq!(how(&out[0]), (1, Some(Match::Exact), 1.0));
+        assert!(s.push_image(101, 2).is_empty());
+        assert!(matches!(s.flush(), Some(Paired::Stale { image: 2, .. })));
     }
 }

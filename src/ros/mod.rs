@@ -5,6 +5,8 @@
 
 pub mod args;
 pub mod dds;
+pub mod interfaces;
 pub mod names;
 pub mod node;
 pub mod params;
+pub mod rosout;

@@ -240,10 +240,42 @@ pub fn declarations() -> Vec<Decl> {
             check: |v| count_in(v, &ranges::QUEUE),
         },
         Decl {
-            name: "subscribe_compressed",
-            default: P::Boolean(d.subscribe_compressed),
+            name: "info_max_age",
+            default: P::Double(d.info_max_age_ns as f64 / 1e9),
             change: Change::Startup,
-            description: "also subscribe <image>/compressed (sensor_msgs/CompressedImage)",
+            description: "largest image/camera_info stamp difference for falling back to the \
+                          latest camera_info, s (0..=86400); further, the image is dropped as stale",
+            check: |v| real_in(v, &ranges::INFO_MAX_AGE_S),
+        },
+        Decl {
+            name: "image_transport",
+            default: P::String(d.image_transport.name().into()),
+            change: Change::Startup,
+            description: "raw: subscribe <image> (sensor_msgs/Image); compressed: subscribe \
+                          <image>/compressed (sensor_msgs/CompressedImage) instead",
+            check: |v| one_of(v, &[ImageTransport::Raw.name(), ImageTransport::Compressed.name()]),
+        },
+        Decl {
+            name: "subscribe_compressed",
+            default: P::Boolean(false),
+            change: Change::Startup,
+            description: "deprecated alias: true means image_transport compressed",
+            check: any,
+        },
+        Decl {
+            name: "lifecycle",
+            default: P::Boolean(d.lifecycle),
+            change: Change::Startup,
+            description: "managed node: start unconfigured and follow lifecycle_msgs transitions \
+                          (configure loads the model, activate starts publishing)",
+            check: any,
+        },
+        Decl {
+            name: "use_sim_time",
+            default: P::Boolean(d.use_sim_time),
+            change: Change::Startup,
+            description: "report times (diagnostics stamps, latency) on the /clock time \
+                          (rosgraph_msgs/Clock) instead of the system clock",
             check: any,
         },
         Decl {
@@ -283,6 +315,30 @@ pub fn declarations() -> Vec<Decl> {
             check: any,
         },
     ]
+}
+
+/// The shared range a numeric parameter is held to, for its descriptor.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Bounds {
+    Count(&'static Count),
+    Real(&'static Real),
+}
+
+/// The range of the declared parameter `name`, if it has one (the same one its check uses;
+/// a unit test holds the two together).
+pub fn bounds(name: &str) -> Option<Bounds> {
+    use Bounds::{Count as C, Real as R};
+    Some(match name {
+        "model.input_width" => C(&ranges::INPUT_WIDTH),
+        "window_size" => C(&ranges::WINDOW),
+        "stride" => C(&ranges::STRIDE),
+        "track_step" => C(&ranges::TRACK_STEP),
+        "confidence_threshold" => R(&ranges::CONFIDENCE),
+        "sync_slop" => R(&ranges::SYNC_SLOP_S),
+        "info_max_age" => R(&ranges::INFO_MAX_AGE_S),
+        "queue_size" | "output_qos.depth" => C(&ranges::QUEUE),
+        _ => return None,
+    })
 }
 
 fn type_name(v: &ParameterValue) -> &'static str {
@@ -444,11 +500,6 @@ pub fn initial_values(
         .map(|d| (d.name.to_string(), d.default))
         .collect();
     let mut apply = |name: &str, v: &Value, source: &str| -> anyhow::Result<()> {
-        if name == "use_sim_time" {
-            // Handled by ros2-client (it is always declared); ours is wall time.
-            tracing::warn!("{source}: use_sim_time is not supported by this node and is ignored");
-            return Ok(());
-        }
         let pv = from_yaml(v).map_err(|e| anyhow!("{source}: parameter {name}: {e}"))?;
         let pv = validate(name, &pv).map_err(|e| anyhow!("{source}: {e}"))?;
         values.insert(name.to_string(), pv);
@@ -482,12 +533,36 @@ pub struct Settings {
     pub confidence_threshold: f32,
     pub world_frame: String,
     pub sync_slop_ns: i64,
+    pub info_max_age_ns: i64,
     pub queue_size: usize,
-    pub subscribe_compressed: bool,
+    pub image_transport: ImageTransport,
+    /// Start unconfigured and follow lifecycle transitions.
+    pub lifecycle: bool,
+    /// Report times on `/clock`.
+    pub use_sim_time: bool,
     pub output_reliable: bool,
     pub output_depth: usize,
     pub publish: Publish,
     pub ipc_enable: bool,
+}
+
+/// Which image subscription the node makes (image_transport's transport hint).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum ImageTransport {
+    /// `<image>`, sensor_msgs/Image.
+    #[default]
+    Raw,
+    /// `<image>/compressed`, sensor_msgs/CompressedImage.
+    Compressed,
+}
+
+impl ImageTransport {
+    pub fn name(self) -> &'static str {
+        match self {
+            ImageTransport::Raw => "raw",
+            ImageTransport::Compressed => "compressed",
+        }
+    }
 }
 
 /// The per-output enable flags.
@@ -535,8 +610,11 @@ impl Default for Settings {
             confidence_threshold: e.conf_threshold,
             world_frame: e.world_frame,
             sync_slop_ns: SyncConfig::default().slop_ns,
+            info_max_age_ns: SyncConfig::default().info_max_age_ns,
             queue_size: 2,
-            subscribe_compressed: false,
+            image_transport: ImageTransport::Raw,
+            lifecycle: false,
+            use_sim_time: false,
             output_reliable: false,
             output_depth: 2,
             publish: Publish::default(),
@@ -592,8 +670,17 @@ impl Settings {
             confidence_threshold: f("confidence_threshold") as f32,
             world_frame: s("world_frame"),
             sync_slop_ns: (f("sync_slop") * 1e9).round() as i64,
+            info_max_age_ns: (f("info_max_age") * 1e9).round() as i64,
             queue_size: i("queue_size").max(1),
-            subscribe_compressed: b("subscribe_compressed"),
+            image_transport: if s("image_transport") == ImageTransport::Compressed.name()
+                || b("subscribe_compressed")
+            {
+                ImageTransport::Compressed
+            } else {
+                ImageTransport::Raw
+            },
+            lifecycle: b("lifecycle"),
+            use_sim_time: b("use_sim_time"),
             output_reliable: s("output_qos.reliability") == "reliable",
             output_depth: i("output_qos.depth").max(1),
             publish: Publish {
@@ -641,12 +728,26 @@ impl Settings {
             &ranges::SYNC_SLOP_S,
             self.sync_slop_ns as f64 / 1e9,
         )?;
+        real(
+            "info_max_age",
+            &ranges::INFO_MAX_AGE_S,
+            self.info_max_age_ns as f64 / 1e9,
+        )?;
         count("queue_size", &ranges::QUEUE, self.queue_size)?;
         count("output_qos.depth", &ranges::QUEUE, self.output_depth)?;
         if self.device.is_empty() {
             return Err("parameter device: empty (cpu, cuda or cuda:N)".into());
         }
         Ok(())
+    }
+
+    /// The image/CameraInfo pairing these parameters select.
+    pub fn sync(&self) -> SyncConfig {
+        SyncConfig {
+            slop_ns: self.sync_slop_ns,
+            info_max_age_ns: self.info_max_age_ns,
+            ..SyncConfig::default()
+        }
     }
 
     /// The engine settings these parameters select.
@@ -724,6 +825,60 @@ mod tests {
             let row = format!("| `{}` | `{}` |", t.name(), t.type_name());
             assert!(doc.contains(&row), "docs/ros.md lacks {row}");
         }
+    }
+
+    #[test]
+    fn bounds_are_the_ranges_the_checks_use() {
+        for d in declarations() {
+            let Some(b) = bounds(d.name) else {
+                // A numeric parameter without bounds would describe no range.
+                assert!(
+                    !matches!(d.default, P::Integer(_) | P::Double(_)),
+                    "{} has no bounds",
+                    d.name
+                );
+                continue;
+            };
+            let (inside, below, above) = match b {
+                Bounds::Count(c) => (
+                    P::Integer(c.max as i64),
+                    P::Integer(c.min as i64 - 1),
+                    P::Integer(c.max as i64 + 1),
+                ),
+                Bounds::Real(r) => (
+                    P::Double(r.max),
+                    P::Double(r.min - 1.0),
+                    P::Double(r.max * 2.0 + 1.0),
+                ),
+            };
+            assert!(validate(d.name, &inside).is_ok(), "{}", d.name);
+            assert!(validate(d.name, &above).is_err(), "{}", d.name);
+            // model.input_width also takes 0 ("the model's own"), just below its range.
+            if d.name != "model.input_width" {
+                assert!(validate(d.name, &below).is_err(), "{}", d.name);
+            }
+        }
+    }
+
+    #[test]
+    fn image_transport_info_max_age_and_sim_time_are_typed() {
+        let values = BTreeMap::from([
+            (
+                "image_transport".to_string(),
+                P::String("compressed".into()),
+            ),
+            ("info_max_age".to_string(), P::Double(2.5)),
+            ("use_sim_time".to_string(), P::Boolean(true)),
+            ("lifecycle".to_string(), P::Boolean(true)),
+        ]);
+        let s = Settings::from_values(&values);
+        assert_eq!(s.image_transport, ImageTransport::Compressed);
+        assert_eq!(s.info_max_age_ns, 2_500_000_000);
+        assert_eq!(s.sync().info_max_age_ns, 2_500_000_000);
+        assert!(s.use_sim_time && s.lifecycle);
+        let e = validate("info_max_age", &P::Double(f64::NAN)).unwrap_err();
+        assert!(e.contains("info_max_age"), "{e}");
+        assert!(validate("image_transport", &P::String("theora".into())).is_err());
     }
 
     #[test]

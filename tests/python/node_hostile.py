@@ -7,11 +7,15 @@ matches and receives them) and NaN CameraInfo. After each case it waits for the 
 /diagnostics to change and records which counters moved. Then it publishes a valid stream and
 counts the node's ~/points clouds. Prints one JSON line; tests/node_hostile.rs judges it.
 
+The node reads one image transport (its `image_transport` parameter), so TRANSPORT picks the
+cases: `raw` sends the Image and CameraInfo cases and a raw valid stream, `compressed` the
+CompressedImage cases and a PNG valid stream.
+
 Each hostile sample is sent at most SENDS times (the node's subscriptions are best effort, so a
 sample may be lost) and each wait is bounded, so the whole run is bounded by SECONDS.
 Run inside a private network namespace only; Cyclone is restricted to lo and 127.0.0.1.
 
-usage: node_hostile.py DOMAIN SECONDS
+usage: node_hostile.py DOMAIN SECONDS TRANSPORT
 """
 
 import binascii
@@ -27,6 +31,8 @@ from dataclasses import dataclass
 
 DOMAIN = int(sys.argv[1])
 SECONDS = float(sys.argv[2])
+TRANSPORT = sys.argv[3]
+assert TRANSPORT in ("raw", "compressed"), TRANSPORT
 SENDS = 3
 WAIT_PER_SEND = 2.5
 
@@ -98,7 +104,8 @@ def bad_total(d):
 # Discovery: every writer matched by the node, and the node's diagnostics arriving.
 while time.time() < deadline:
     poll_diagnostics()
-    if diag and all(w.get_matched_subscriptions() for w in (img_w, info_w, comp_w)):
+    image_w = img_w if TRANSPORT == "raw" else comp_w
+    if diag and all(w.get_matched_subscriptions() for w in (image_w, info_w)):
         break
     time.sleep(0.1)
 else:
@@ -123,7 +130,7 @@ def lie(ros_type, fields):
     # different types.
     p = DomainParticipant(DOMAIN)
     w = DataWriter(p, Topic(p, topic, cls), qos=reliable)
-    LIES.append((p, w))
+    LIES.append((p, w, topic))
     return cls, w
 
 
@@ -143,7 +150,10 @@ CompLie, comp_lie_w = lie("CompressedImage", HEAD + [("frame_id", str), ("format
                                                     ("len", uint32), ("tail", array[uint8, 8])])
 
 # Discovery of the lying writers too.
-while time.time() < deadline and not all(w.get_matched_subscriptions() for _, w in LIES):
+# (Only those on a topic the node reads: rt/image or rt/image/compressed by the transport.)
+READ = {"rt/camera_info", "rt/image" if TRANSPORT == "raw" else "rt/image/compressed"}
+while time.time() < deadline and not all(w.get_matched_subscriptions()
+                                         for _, w, t in LIES if t in READ):
     time.sleep(0.1)
 
 
@@ -224,19 +234,22 @@ def case_nan_camera_info():
     info_w.write(camera_info(next_sec(), 7, "hostile", W, H, F, [math.nan] * 9))
 
 
-CASES = [
-    ("mono8 1x100000 image", case_mono_1x100000),
+COMPRESSED_CASES = [
     ("PNG bomb 60000x60000", case_png_bomb),
     ("PNG 1x200000", case_png_1x200000),
+    ("CompressedImage data length 2^31", case_compressed_sequence_2_31),
+]
+RAW_CASES = [
+    ("mono8 1x100000 image", case_mono_1x100000),
     ("short Image payload", case_short_image),
     ("Image frame_id length 2^31-1", case_image_string_length),
     ("Image data length 2^31", case_image_sequence_2_31),
     ("Image rows x step lie", case_image_rows_lie),
     ("short CameraInfo payload", case_short_camera_info),
     ("CameraInfo d length 2^31", case_camera_info_sequence_2_31),
-    ("CompressedImage data length 2^31", case_compressed_sequence_2_31),
     ("NaN CameraInfo", case_nan_camera_info),
 ]
+CASES = RAW_CASES if TRANSPORT == "raw" else COMPRESSED_CASES
 
 for name, send in CASES:
     poll_diagnostics()
@@ -268,11 +281,15 @@ for name, send in CASES:
 # A valid stream afterwards: the node must still pair, run and publish.
 pixels = bytes((x * 255 // W) if c == 0 else (y * 255 // H) if c == 1 else 90
                for y in range(H) for x in range(W) for c in range(3))
+grey_png = png(W, H, b"".join(b"\0" + bytes(x % 256 for x in range(W)) for _ in range(H)))
 clouds = []
 while time.time() < deadline:
     s = next_sec()
     info_w.write(camera_info(s, 7, "cyclone_optical", W, H, F))
-    img_w.write(Image(Header(Time(s, 7), "cyclone_optical"), H, W, "rgb8", 0, W * 3, pixels))
+    if TRANSPORT == "raw":
+        img_w.write(Image(Header(Time(s, 7), "cyclone_optical"), H, W, "rgb8", 0, W * 3, pixels))
+    else:
+        comp_w.write(CompressedImage(Header(Time(s, 7), "cyclone_optical"), "png", grey_png))
     time.sleep(0.1)
     clouds.extend(c for c in points_r.take(N=20) if c.header.frame_id == "cyclone_optical")
     if len(clouds) >= 2:

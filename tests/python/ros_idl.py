@@ -8,7 +8,7 @@ other interface.
 from dataclasses import dataclass
 
 from cyclonedds.idl import IdlStruct
-from cyclonedds.idl.types import array, float32, float64, int32, sequence, uint8, uint32
+from cyclonedds.idl.types import array, float32, float64, int32, sequence, uint8, uint32, uint64
 
 LOCALHOST_URI = (
     "<CycloneDDS><Domain id='any'>"
@@ -225,3 +225,92 @@ def camera_info(sec, nanosec, frame, w, h, f, k=None):
     return CameraInfo(Header(Time(sec, nanosec), frame), h, w, "plumb_bob", [0.0] * 5, k,
                       [1, 0, 0, 0, 1, 0, 0, 0, 1], [f, 0, cx, 0, 0, f, cy, 0, 0, 0, 1, 0],
                       0, 0, RegionOfInterest(0, 0, 0, 0, False))
+
+
+# Services and the node's bring-up interfaces. A request without fields carries rosidl's
+# placeholder member.
+
+@dataclass
+class EmptyRequest(IdlStruct, typename="std_srvs::srv::dds_::Trigger_Request_"):
+    structure_needs_at_least_one_member: uint8
+
+
+@dataclass
+class TriggerResponse(IdlStruct, typename="std_srvs::srv::dds_::Trigger_Response_"):
+    success: bool
+    message: str
+
+
+@dataclass
+class LifecycleState(IdlStruct, typename="lifecycle_msgs::msg::dds_::State_"):
+    id: uint8
+    label: str
+
+
+@dataclass
+class LifecycleTransition(IdlStruct, typename="lifecycle_msgs::msg::dds_::Transition_"):
+    id: uint8
+    label: str
+
+
+@dataclass
+class TransitionDescription(IdlStruct, typename="lifecycle_msgs::msg::dds_::TransitionDescription_"):
+    transition: LifecycleTransition
+    start_state: LifecycleState
+    goal_state: LifecycleState
+
+
+@dataclass
+class TransitionEvent(IdlStruct, typename="lifecycle_msgs::msg::dds_::TransitionEvent_"):
+    timestamp: uint64
+    transition: LifecycleTransition
+    start_state: LifecycleState
+    goal_state: LifecycleState
+
+
+@dataclass
+class ChangeStateRequest(IdlStruct, typename="lifecycle_msgs::srv::dds_::ChangeState_Request_"):
+    transition: LifecycleTransition
+
+
+@dataclass
+class ChangeStateResponse(IdlStruct, typename="lifecycle_msgs::srv::dds_::ChangeState_Response_"):
+    success: bool
+
+
+@dataclass
+class GetStateRequest(IdlStruct, typename="lifecycle_msgs::srv::dds_::GetState_Request_"):
+    structure_needs_at_least_one_member: uint8
+
+
+@dataclass
+class GetStateResponse(IdlStruct, typename="lifecycle_msgs::srv::dds_::GetState_Response_"):
+    current_state: LifecycleState
+
+
+@dataclass
+class GetAvailableTransitionsRequest(
+        IdlStruct, typename="lifecycle_msgs::srv::dds_::GetAvailableTransitions_Request_"):
+    structure_needs_at_least_one_member: uint8
+
+
+@dataclass
+class GetAvailableTransitionsResponse(
+        IdlStruct, typename="lifecycle_msgs::srv::dds_::GetAvailableTransitions_Response_"):
+    available_transitions: sequence[TransitionDescription]
+
+
+@dataclass
+class Log(IdlStruct, typename="rcl_interfaces::msg::dds_::Log_"):
+    stamp: Time
+    level: uint8
+    name: str
+    msg: str
+    file: str
+    function: str
+    line: uint32
+
+
+@dataclass
+class Clock(IdlStruct, typename="rosgraph_msgs::msg::dds_::Clock_"):
+    clock: Time

@@ -88,6 +88,12 @@ pub struct Args {
     #[arg(long, default_value_t = SyncConfig::default().slop_ns as f64 / 1e9,
           value_parser = |s: &str| ranges::SYNC_SLOP_S.parse(s))]
     pub sync_slop: f64,
+    /// Largest stamp difference, in seconds, between an image and the latest camera_info it
+    /// falls back to when none is within the slop; further, the image is dropped as stale
+    /// (finite, 0..=86400).
+    #[arg(long, default_value_t = SyncConfig::default().info_max_age_ns as f64 / 1e9,
+          value_parser = |s: &str| ranges::INFO_MAX_AGE_S.parse(s))]
+    pub info_max_age: f64,
     /// World frame name announced on /tf.
     #[arg(long, default_value_t = EngineConfig::default().world_frame)]
     pub world_frame: String,
@@ -165,6 +171,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         },
         sync: SyncConfig {
             slop_ns: (args.sync_slop * 1e9).round() as i64,
+            info_max_age_ns: (args.info_max_age * 1e9).round() as i64,
             ..SyncConfig::default()
         },
         #[cfg(feature = "ipc")]
@@ -249,7 +256,7 @@ mod tests {
     }
 
     /// The node parameters that `dept3r replay` takes as flags too.
-    const SHARED: [&str; 13] = [
+    const SHARED: [&str; 14] = [
         "model.weights",
         "model.config",
         "model.input_width",
@@ -263,6 +270,7 @@ mod tests {
         "confidence_threshold",
         "world_frame",
         "sync_slop",
+        "info_max_age",
     ];
 
     #[test]

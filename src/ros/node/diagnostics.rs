@@ -60,9 +60,38 @@ pub struct Stats {
     pub window_size: usize,
     pub last_camera_info: Option<Instant>,
     pub worker_error: Option<String>,
+    /// The lifecycle state's label (`active` for a node without lifecycle once running).
+    pub lifecycle_state: &'static str,
+    /// `~/reset` calls answered.
+    pub reset_requests: u64,
+    /// When the last stale-camera_info warning was logged (they are throttled).
+    pub stale_warned: Option<Instant>,
 }
 
+/// Stale-camera_info warnings are logged at most this often.
+pub const STALE_WARN_PERIOD: Duration = Duration::from_secs(5);
+
 impl Stats {
+    /// Counts an image dropped for a stale CameraInfo under `cause`, with a warning at most
+    /// every [`STALE_WARN_PERIOD`] (a camera that stopped publishing camera_info would
+    /// otherwise log every frame, or only once and then never again).
+    pub fn stale(&mut self, cause: &str, detail: &str) {
+        let n = self.bad_input.entry(cause.to_string()).or_insert(0);
+        *n += 1;
+        let n = *n;
+        if self
+            .stale_warned
+            .is_none_or(|t| t.elapsed() >= STALE_WARN_PERIOD)
+        {
+            self.stale_warned = Some(Instant::now());
+            tracing::warn!(
+                "image dropped, {cause}: {detail} ({n} so far; raise info_max_age for a camera \
+                 that publishes camera_info rarely; warned at most every {} s)",
+                STALE_WARN_PERIOD.as_secs()
+            );
+        }
+    }
+
     /// Counts a bad input; the first of each cause is logged with its detail.
     pub fn bad(&mut self, cause: &str, detail: &str) {
         let n = self.bad_input.entry(cause.to_string()).or_insert(0);
@@ -189,8 +218,12 @@ pub fn diagnostics_message(fqn: &str, st: &Stats, rates: (f64, f64), _seq: u64) 
                 .unwrap_or_else(|| "never received".into()),
         ),
         kv("model errors", st.model_errors.to_string()),
+        kv("reset requests", st.reset_requests.to_string()),
         kv("publish errors", st.publish_errors.to_string()),
     ];
+    if !st.lifecycle_state.is_empty() {
+        values.push(kv("lifecycle state", st.lifecycle_state.to_string()));
+    }
     for (cause, n) in &st.bad_input {
         values.push(kv(&format!("bad input: {cause}"), n.to_string()));
     }
@@ -256,5 +289,22 @@ mod tests {
         assert_eq!(get("input rate (Hz)").as_deref(), Some("30.00"));
         assert_eq!(get("inference latency p95 (ms)").as_deref(), Some("3.00"));
         assert_eq!(get("end-to-end latency p50 (ms)").as_deref(), Some("n/a"));
+    }
+
+    #[test]
+    fn stale_camera_info_is_counted_every_time_and_warned_throttled() {
+        let mut st = Stats::default();
+        st.stale("camera_info too old", "first");
+        let first = st.stale_warned.unwrap();
+        st.stale("camera_info too old", "second");
+        assert_eq!(
+            st.stale_warned,
+            Some(first),
+            "warned twice within the period"
+        );
+        assert_eq!(st.bad_input["camera_info too old"], 2);
+        st.stale_warned = first.checked_sub(STALE_WARN_PERIOD);
+        st.stale("camera_info too old", "third");
+        assert!(st.stale_warned.unwrap() > first);
     }
 }

@@ -2,7 +2,7 @@
 //! takes input messages, decodes and pairs them, queues them for the worker and publishes
 //! `/diagnostics`.
 
-use super::diagnostics::{DiagnosticsClock, Stats};
+use super::diagnostics::Stats;
 use super::launch::Topics;
 use super::worker::{Queue, Work};
 use super::{lock, Shared};
@@ -13,15 +13,14 @@ use crate::msgs::tf2::TFMessage;
 use crate::msgs::visualization::MarkerArray;
 use crate::msgs::RosMessage;
 use crate::pipeline::image::DecodeError;
-use crate::pipeline::ingest::{ImageMessage, Ingest, Ingested};
-use crate::pipeline::sync::SyncConfig;
+use crate::pipeline::ingest::{ImageMessage, Ingest, Ingested, STALE_CAMERA_INFO};
+use crate::ros::interfaces::{clock_type, Clock};
 use crate::ros::names::to_client_name;
-use crate::ros::params::Settings;
-use anyhow::{anyhow, Context as _};
+use crate::ros::params::{ImageTransport, Settings};
+use anyhow::anyhow;
 use ros2_client::dds::rustdds::mio1;
 use ros2_client::qos::{Durability, History, Reliability, WhenFull};
 use ros2_client::{MessageTypeName, Node, Publisher, QosProfile, Subscription};
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 /// Sensor-data QoS: best effort, volatile, keep last 5.
@@ -133,11 +132,36 @@ fn non_finite(info: &CameraInfo) -> Option<(&'static str, &[f64])> {
     .find(|(_, v)| v.iter().any(|x| !x.is_finite()))
 }
 
+/// The one image subscription the `image_transport` parameter selects.
+pub(super) enum ImageSub {
+    Raw(Subscription<Image>),
+    Compressed(Subscription<CompressedImage>),
+}
+
+impl ImageSub {
+    fn take(&self) -> Option<Result<ImageMessage, DecodeError>> {
+        let bad = |e| Some(Err(DecodeError::Message(format!("{e:?}"))));
+        match self {
+            ImageSub::Raw(s) => match s.take() {
+                Ok(Some((m, _))) => Some(Ok(ImageMessage::Raw(m))),
+                Ok(None) => None,
+                Err(e) => bad(e),
+            },
+            ImageSub::Compressed(s) => match s.take() {
+                Ok(Some((m, _))) => Some(Ok(ImageMessage::Compressed(m))),
+                Ok(None) => None,
+                Err(e) => bad(e),
+            },
+        }
+    }
+}
+
 /// The input subscriptions and the image/CameraInfo pairing state.
 pub(super) struct Reader {
-    image_sub: Subscription<Image>,
-    info_sub: Subscription<CameraInfo>,
-    compressed_sub: Option<Subscription<CompressedImage>>,
+    pub(super) image_sub: ImageSub,
+    pub(super) info_sub: Subscription<CameraInfo>,
+    /// `/clock`, with `use_sim_time`.
+    pub(super) clock_sub: Option<Subscription<Clock>>,
     ingest: Ingest<()>,
 }
 
@@ -148,37 +172,61 @@ impl Reader {
         s: &Settings,
         limits: crate::pipeline::ImageLimits,
     ) -> anyhow::Result<Self> {
-        let image_sub = subscription::<Image>(node, &t.image)?;
+        // One transport, as image_transport's subscriber with a transport hint: never both,
+        // so a camera publishing raw and compressed is not read twice.
+        let image_sub = match s.image_transport {
+            ImageTransport::Raw => ImageSub::Raw(subscription::<Image>(node, &t.image)?),
+            ImageTransport::Compressed => {
+                ImageSub::Compressed(subscription::<CompressedImage>(node, &t.image_compressed)?)
+            }
+        };
         let info_sub = subscription::<CameraInfo>(node, &t.camera_info)?;
-        let compressed_sub = if s.subscribe_compressed {
-            Some(subscription::<CompressedImage>(node, &t.image_compressed)?)
+        let clock_sub = if s.use_sim_time {
+            let qos = sensor_qos();
+            let topic = node
+                .create_topic(&to_client_name("/clock")?, clock_type(), &qos)
+                .map_err(|e| anyhow!("cannot create topic /clock: {e:?}"))?;
+            Some(
+                node.create_subscription::<Clock>(&topic, Some(qos))
+                    .map_err(|e| anyhow!("cannot subscribe to /clock: {e:?}"))?,
+            )
         } else {
             None
         };
-        let ingest = Ingest::new(SyncConfig {
-            slop_ns: s.sync_slop_ns,
-            ..Default::default()
-        })
-        .with_limits(limits);
+        let ingest = Ingest::new(s.sync()).with_limits(limits);
         Ok(Reader {
             image_sub,
             info_sub,
-            compressed_sub,
+            clock_sub,
             ingest,
         })
     }
 
+    pub(super) fn set_limits(&mut self, limits: crate::pipeline::ImageLimits) {
+        self.ingest.set_limits(limits);
+    }
+
+    /// Takes every waiting `/clock` message; the latest sets the node's time.
+    pub(super) fn follow_clock(&mut self) {
+        if let Some(c) = &self.clock_sub {
+            while let Ok(Some((m, _))) = c.take() {
+                super::set_sim_time(m.clock.to_nanos());
+            }
+        }
+    }
+
     /// Drains every input subscription until all are empty: counts CameraInfo, hands images
-    /// (raw, or compressed when subscribed) to the pipeline's [`Ingest`], which decodes them
-    /// and pairs them with CameraInfo as the replay does, and queues the pairs for the worker
-    /// (dropping the oldest when the queue is full). Bad input is counted by its
+    /// (of the one transport subscribed) to the pipeline's [`Ingest`], which decodes them and
+    /// pairs them with CameraInfo as the replay does, and queues the pairs for the worker
+    /// (dropping the oldest when the queue is full). Without a `queue` (the node is not
+    /// active) images are taken and discarded undecoded. Bad input is counted by its
     /// [`DecodeError::cause`] in `stats`.
-    fn drain(&mut self, t: &Topics, stats: &Shared<Stats>, queue: &Queue) {
+    pub(super) fn drain(&mut self, t: &Topics, stats: &Shared<Stats>, queue: Option<&Queue>) {
         let Reader {
             image_sub,
             info_sub,
-            compressed_sub,
             ingest,
+            ..
         } = self;
         // An owned handle, as the reader thread holds it, so that `lock(&stats)` below takes
         // the Arc itself.
@@ -198,6 +246,26 @@ impl Reader {
                     );
                 }
             }
+            Ingested::StaleInfo {
+                header: h,
+                info_stamp_ns,
+                ..
+            } => {
+                let info = crate::msgs::Time::from_nanos(info_stamp_ns);
+                lock(&stats).stale(
+                    STALE_CAMERA_INFO,
+                    &format!(
+                        "image {:?} stamped {}.{:09}, latest camera_info on {} stamped \
+                         {}.{:09}",
+                        h.frame_id,
+                        h.stamp.sec,
+                        h.stamp.nanosec,
+                        t.camera_info,
+                        info.sec,
+                        info.nanosec
+                    ),
+                );
+            }
             Ingested::Undecodable { header, error, .. } => {
                 let detail = match header {
                     Some(h) => format!("{error} (frame {:?})", h.frame_id),
@@ -209,6 +277,7 @@ impl Reader {
                 lock(&stats)
                     .decode_ms
                     .push(f.decode_time.as_secs_f64() * 1e3);
+                let Some(queue) = queue else { return };
                 let dropped = queue.push(Work {
                     header: f.header,
                     rgb: f.rgb,
@@ -251,24 +320,12 @@ impl Reader {
                     lock(&stats).bad("undecodable camera_info", &format!("{e:?}"));
                 }
             }
-            let mut got: Option<Result<ImageMessage, DecodeError>> = None;
-            match image_sub.take() {
-                Ok(Some((img, _))) => got = Some(Ok(ImageMessage::Raw(img))),
-                Ok(None) => {}
-                Err(e) => got = Some(Err(DecodeError::Message(format!("{e:?}")))),
-            }
-            if got.is_none() {
-                if let Some(c) = compressed_sub.as_ref() {
-                    match c.take() {
-                        Ok(Some((img, _))) => got = Some(Ok(ImageMessage::Compressed(img))),
-                        Ok(None) => {}
-                        Err(e) => got = Some(Err(DecodeError::Message(format!("{e:?}")))),
-                    }
-                }
-            }
-            if let Some(g) = got {
+            if let Some(g) = image_sub.take() {
                 any = true;
                 lock(&stats).images += 1;
+                if queue.is_none() {
+                    continue;
+                }
                 let out = match g {
                     Ok(msg) => ingest.push_image(&msg, ()),
                     Err(error) => vec![Ingested::Undecodable {
@@ -288,45 +345,20 @@ impl Reader {
     }
 }
 
-/// Reads input until `shutdown` is set, publishing `/diagnostics` at 1 Hz. Never waits on
-/// the worker.
-pub(super) fn read_until_shutdown(
-    reader: &mut Reader,
-    diagnostics: &Publisher<DiagnosticArray>,
-    t: &Topics,
-    fqn: &str,
-    stats: &Shared<Stats>,
-    queue: &Queue,
-    shutdown: &AtomicBool,
-) -> anyhow::Result<()> {
-    let mut poll = mio1::Poll::new()?;
-    let mut events = mio1::Events::with_capacity(16);
-    const IMAGE: mio1::Token = mio1::Token(0);
-    const INFO: mio1::Token = mio1::Token(1);
-    const COMPRESSED: mio1::Token = mio1::Token(2);
-    poll.registry()
-        .register(&mut reader.image_sub, IMAGE, mio1::Interest::READABLE)?;
-    poll.registry()
-        .register(&mut reader.info_sub, INFO, mio1::Interest::READABLE)?;
-    if let Some(c) = reader.compressed_sub.as_mut() {
-        poll.registry()
-            .register(c, COMPRESSED, mio1::Interest::READABLE)?;
+/// Registers the reader's subscriptions on `poll` (tokens 0..=2).
+pub(super) fn register(poll: &mio1::Poll, reader: &mut Reader) -> std::io::Result<()> {
+    let r = poll.registry();
+    match &mut reader.image_sub {
+        ImageSub::Raw(s) => r.register(s, mio1::Token(0), mio1::Interest::READABLE)?,
+        ImageSub::Compressed(s) => r.register(s, mio1::Token(0), mio1::Interest::READABLE)?,
     }
-
-    let mut clock = DiagnosticsClock::new();
-    while !shutdown.load(Ordering::SeqCst) {
-        if let Err(e) = poll.poll(&mut events, Some(clock.wait())) {
-            if e.kind() != std::io::ErrorKind::Interrupted {
-                return Err(e).context("waiting on the input subscriptions");
-            }
-        }
-        reader.drain(t, stats, queue);
-        let msg = clock.due(fqn, &lock(stats));
-        if let Some(msg) = msg {
-            if diagnostics.publish(msg).is_err() {
-                lock(stats).publish_errors += 1;
-            }
-        }
+    r.register(
+        &mut reader.info_sub,
+        mio1::Token(1),
+        mio1::Interest::READABLE,
+    )?;
+    if let Some(c) = reader.clock_sub.as_mut() {
+        r.register(c, mio1::Token(2), mio1::Interest::READABLE)?;
     }
     Ok(())
 }

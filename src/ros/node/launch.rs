@@ -26,6 +26,8 @@ pub struct Topics {
     pub window_state: String,
     pub tf: String,
     pub diagnostics: String,
+    /// The `~/reset` service.
+    pub reset: String,
 }
 
 /// Everything decided from the command line before any DDS traffic.
@@ -47,6 +49,12 @@ impl Launch {
         let values = params::initial_values(&ros, &id.fully_qualified())?;
         let settings = Settings::from_values(&values);
         settings.validate().map_err(anyhow::Error::msg)?;
+        if values.get("subscribe_compressed") == Some(&ParameterValue::Boolean(true)) {
+            tracing::warn!(
+                "parameter subscribe_compressed is deprecated: use image_transport:=compressed \
+                 (the node subscribes <image>/compressed only)"
+            );
+        }
         let r = |n: &str| id.resolve(n, &ros.remaps);
         let image = r("image")?;
         // image_transport convention: the compressed stream is <image>/compressed, unless
@@ -60,8 +68,19 @@ impl Launch {
                 format!("{image}/compressed")
             }
         };
+        // image_transport convention: camera_info sits beside the image topic (a camera driver
+        // publishes <ns>/image_raw and <ns>/camera_info), unless `camera_info` is remapped.
+        let camera_info = {
+            let direct = id.expand("camera_info")?;
+            let remapped = r("camera_info")?;
+            if remapped != direct {
+                remapped
+            } else {
+                beside(&image, "camera_info")
+            }
+        };
         let topics = Topics {
-            camera_info: r("camera_info")?,
+            camera_info,
             points: r(OutputTopic::Points.name())?,
             motion: r(OutputTopic::Motion.name())?,
             tracks: r(OutputTopic::Tracks.name())?,
@@ -70,6 +89,7 @@ impl Launch {
             window_state: r(OutputTopic::WindowState.name())?,
             tf: r(OutputTopic::Tf.name())?,
             diagnostics: r(OutputTopic::Diagnostics.name())?,
+            reset: r("~/reset")?,
             image,
             image_compressed,
         };
@@ -80,6 +100,14 @@ impl Launch {
             settings,
             topics,
         })
+    }
+}
+
+/// `name` in the namespace of the absolute topic `topic` (`/cam/image_raw` -> `/cam/name`).
+fn beside(topic: &str, name: &str) -> String {
+    match topic.rsplit_once('/') {
+        Some((ns, _)) if !ns.is_empty() => format!("{ns}/{name}"),
+        _ => format!("/{name}"),
     }
 }
 
@@ -143,10 +171,47 @@ mod tests {
         assert_eq!(l.id.fully_qualified(), "/cam0/recon");
         assert_eq!(l.topics.image, "/camera/image_raw");
         assert_eq!(l.topics.image_compressed, "/camera/image_raw/compressed");
-        assert_eq!(l.topics.camera_info, "/cam0/camera_info");
+        // Beside the remapped image, as image_transport's CameraSubscriber resolves it.
+        assert_eq!(l.topics.camera_info, "/camera/camera_info");
         assert_eq!(l.topics.points, "/cam0/cloud");
         assert_eq!(l.topics.depth, "/cam0/recon/depth");
         assert_eq!(l.settings.window_size, 4);
         assert!(launch(&["--ros-args", "-p", "window_size:=0"]).is_err());
+    }
+
+    #[test]
+    fn camera_info_sits_beside_the_image_unless_remapped() {
+        let l = launch(&["--ros-args", "-r", "__ns:=/robot"]).unwrap();
+        assert_eq!(
+            (l.topics.image.as_str(), l.topics.camera_info.as_str()),
+            ("/robot/image", "/robot/camera_info")
+        );
+        let l = launch(&["--ros-args", "-r", "image:=/front/rgb/image_raw"]).unwrap();
+        assert_eq!(l.topics.camera_info, "/front/rgb/camera_info");
+        let l = launch(&["--ros-args", "-r", "image:=/top_level"]).unwrap();
+        assert_eq!(l.topics.camera_info, "/camera_info");
+        let l = launch(&[
+            "--ros-args",
+            "-r",
+            "image:=/front/image_raw",
+            "-r",
+            "camera_info:=/calib/info",
+        ])
+        .unwrap();
+        assert_eq!(l.topics.camera_info, "/calib/info");
+    }
+
+    #[test]
+    fn image_transport_picks_one_subscription() {
+        use crate::ros::params::ImageTransport;
+        let l = launch(&[]).unwrap();
+        assert_eq!(l.settings.image_transport, ImageTransport::Raw);
+        let l = launch(&["--ros-args", "-p", "image_transport:=compressed"]).unwrap();
+        assert_eq!(l.settings.image_transport, ImageTransport::Compressed);
+        // The deprecated alias still selects the compressed transport.
+        let l = launch(&["--ros-args", "-p", "subscribe_compressed:=true"]).unwrap();
+        assert_eq!(l.settings.image_transport, ImageTransport::Compressed);
+        let e = launch(&["--ros-args", "-p", "image_transport:=theora"]).unwrap_err();
+        assert!(format!("{e:#}").contains("theora"), "{e:#}");
     }
 }

@@ -1,6 +1,6 @@
-//! The `dept3r_node` runtime: DDS reading on the calling thread, the model on a worker thread,
-//! a bounded latest-wins queue between them, `/diagnostics` at 1 Hz, parameter services on a
-//! spinner thread, and a clean shutdown when the `shutdown` flag is raised.
+//! The `dept3r_node` runtime: DDS reading and the node's services on the calling thread, the
+//! model on a worker thread, a bounded latest-wins queue between them, `/diagnostics` at 1 Hz,
+//! and a clean shutdown when the `shutdown` flag is raised.
 //!
 //! Threads:
 //! - **reader** (the caller of [`run`], [`io`]): waits on the input subscriptions with mio,
@@ -9,11 +9,20 @@
 //!   publishes diagnostics ([`diagnostics`]).
 //! - **worker** ([`worker`]): owns the model and the [`Engine`](crate::pipeline::engine::Engine);
 //!   preprocesses, runs the model, publishes.
-//! - **spinner**: ros2-client's parameter services (`ros2 param`) and graph events.
+//! - **spinner**: ros2-client's graph events and discovery info.
+//!
+//! The reader thread also answers the node's services ([`services`]: `~/reset`, the
+//! lifecycle ones; [`param_services`]: `ros2 param`) and follows `/clock` with `use_sim_time`. Without `lifecycle` the node
+//! configures and activates itself at start; with it, it waits unconfigured for
+//! `ros2 lifecycle set`.
 
+mod control;
 mod diagnostics;
 mod io;
 mod launch;
+pub mod lifecycle;
+mod param_services;
+mod services;
 mod worker;
 
 pub use diagnostics::{diagnostics_message, Recent, Stats};
@@ -25,10 +34,13 @@ use super::params::{self, Change};
 use crate::pipeline::WindowModel;
 use anyhow::anyhow;
 use ros2_client::{Context, Node, NodeName, NodeOptions};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicI64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::SystemTime;
-use worker::{Live, Queue};
+use worker::Live;
+
+/// Loads the model; `configure` calls it (once at start without lifecycle).
+pub type ModelLoader = Box<dyn FnMut() -> anyhow::Result<Box<dyn WindowModel>> + Send>;
 
 type Shared<T> = Arc<Mutex<T>>;
 
@@ -36,11 +48,26 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|p| p.into_inner())
 }
 
-fn now_ns() -> i64 {
+/// Whether the node's time is `/clock` (`use_sim_time`); one node per process.
+static SIM_TIME: AtomicBool = AtomicBool::new(false);
+/// The latest `/clock`, nanoseconds (0 until one arrives, as rclcpp's sim time).
+static SIM_NOW_NS: AtomicI64 = AtomicI64::new(0);
+
+/// The node's time, in nanoseconds since the epoch: `/clock` with `use_sim_time`, else the
+/// system clock. Every time the node reports (diagnostics and log stamps, end-to-end latency,
+/// transition events) is read here.
+pub(crate) fn now_ns() -> i64 {
+    if SIM_TIME.load(Ordering::Relaxed) {
+        return SIM_NOW_NS.load(Ordering::Relaxed);
+    }
     SystemTime::now()
         .duration_since(SystemTime::UNIX_EPOCH)
         .map(|d| d.as_nanos() as i64)
         .unwrap_or(0)
+}
+
+fn set_sim_time(ns: i64) {
+    SIM_NOW_NS.store(ns, Ordering::Relaxed);
 }
 
 /// What a run did.
@@ -54,8 +81,10 @@ pub struct Summary {
 /// goes through; accepted values are stored in `live` for the worker.
 fn create_node(context: &Context, launch: &Launch, live: Arc<Live>) -> anyhow::Result<Node> {
     let mut opts = NodeOptions::new()
-        .enable_rosout(true)
-        .start_parameter_services(true);
+        // /rosout is written by crate::ros::rosout, the parameter services by
+        // param_services (with descriptors), both on the node's own terms.
+        .enable_rosout(false)
+        .start_parameter_services(false);
     for (name, v) in &launch.values {
         opts = opts.declare_parameter(name, v.clone());
     }
@@ -66,9 +95,6 @@ fn create_node(context: &Context, launch: &Launch, live: Arc<Live>) -> anyhow::R
     let started_a = started.clone();
     let opts = opts
         .parameter_validator(Box::new(move |name, value| {
-            if name == "use_sim_time" {
-                return Err("use_sim_time is not supported by this node".into());
-            }
             let decls = params::declarations();
             if let Some(d) = decls.iter().find(|d| d.name == name) {
                 if d.change == Change::Startup && started_v.load(Ordering::SeqCst) {
@@ -97,11 +123,28 @@ fn create_node(context: &Context, launch: &Launch, live: Arc<Live>) -> anyhow::R
     Ok(node)
 }
 
-/// Runs the node until `shutdown` is set. `model` is moved to the worker thread.
+/// Runs the node until `shutdown` is set with `model` (which a lifecycle `cleanup` unloads
+/// for good: a second `configure` fails). [`run_with_loader`] reloads instead.
 pub fn run(
     launch: &Launch,
     env: &DdsEnv,
     model: Box<dyn WindowModel>,
+    shutdown: Arc<AtomicBool>,
+) -> anyhow::Result<Summary> {
+    let mut model = Some(model);
+    let loader: ModelLoader = Box::new(move || {
+        model.take().ok_or_else(|| {
+            anyhow!("the model given to this node was unloaded by cleanup; restart the node")
+        })
+    });
+    run_with_loader(launch, env, loader, shutdown)
+}
+
+/// Runs the node until `shutdown` is set; `load` gives the model at each `configure`.
+pub fn run_with_loader(
+    launch: &Launch,
+    env: &DdsEnv,
+    load: ModelLoader,
     shutdown: Arc<AtomicBool>,
 ) -> anyhow::Result<Summary> {
     for w in &env.warnings {
@@ -111,21 +154,20 @@ pub fn run(
         tracing::warn!("--ros-args {i} is not supported and is ignored");
     }
     let s = launch.settings.clone();
+    SIM_TIME.store(s.use_sim_time, Ordering::Relaxed);
     let fqn = launch.id.fully_qualified();
     let ipc_node = s.ipc_enable.then(|| fqn.clone());
     let t = &launch.topics;
     let context = env.context()?;
-    let live = Arc::new(Live {
-        values: Mutex::new(launch.values.clone()),
-        generation: AtomicU64::new(0),
-    });
+    let live = Arc::new(Live::new(launch.values.clone()));
     let mut node = create_node(&context, launch, live.clone())?;
+    super::rosout::attach(&mut node, &context)?;
 
-    let outputs = io::Outputs::new(&mut node, t, &s)?;
     let diagnostics = io::diagnostics_publisher(&mut node, t)?;
-    let limits =
-        crate::pipeline::ImageLimits::for_model(model.input_width(), s.engine().max_height);
-    let mut reader = io::Reader::new(&mut node, t, &s, limits)?;
+    // The model's limits replace these at configure, before any image is decoded.
+    let mut reader = io::Reader::new(&mut node, t, &s, Default::default())?;
+    let mut services = services::Services::new(&mut node, &fqn, &t.reset, s.lifecycle)?;
+    let mut param_services = param_services::ParamServices::new(&mut node, &fqn)?;
 
     let spinner = node
         .spinner()
@@ -142,59 +184,76 @@ pub fn run(
         window_size: s.window_size,
         ..Default::default()
     }));
-    let queue = Arc::new(Queue::new(s.queue_size));
-    let worker = worker::spawn(
-        model,
-        s.clone(),
-        outputs,
-        queue.clone(),
-        stats.clone(),
-        live,
-        ipc_node,
-    )?;
+    let mut control = control::Control::new(load, t.clone(), stats.clone(), live, ipc_node);
 
     tracing::info!(
-        "node {} on domain {}: image {} camera_info {}{} -> {}, {}, {}, {}, {}, {}, {}",
+        "node {} on domain {}: image {} ({} transport) camera_info {} -> {}, {}, {}, {}, {}, \
+         {}, {}; services {}{}{}",
         fqn,
         env.domain_id,
-        t.image,
-        t.camera_info,
-        if s.subscribe_compressed {
-            format!(" compressed {}", t.image_compressed)
-        } else {
-            String::new()
+        match s.image_transport {
+            params::ImageTransport::Raw => &t.image,
+            params::ImageTransport::Compressed => &t.image_compressed,
         },
+        s.image_transport.name(),
+        t.camera_info,
         t.points,
         t.motion,
         t.tracks,
         t.track_markers,
         t.depth,
         t.window_state,
-        t.tf
+        t.tf,
+        t.reset,
+        if s.lifecycle {
+            format!(", {fqn}/change_state, ... (lifecycle: unconfigured)")
+        } else {
+            String::new()
+        },
+        if s.use_sim_time {
+            "; time from /clock"
+        } else {
+            ""
+        },
     );
-
-    io::read_until_shutdown(
-        &mut reader,
-        &diagnostics,
-        t,
-        &fqn,
-        &stats,
-        &queue,
-        &shutdown,
-    )?;
+    let result = if s.lifecycle {
+        Ok(())
+    } else {
+        // An unmanaged node is configured and active from the start, as before lifecycle
+        // support; a model that does not load is a start-up error.
+        control
+            .configure(&mut node)
+            .and_then(|()| control.activate())
+            .map(|()| control.set_state(lifecycle::state::ACTIVE))
+    };
+    let result = result.and_then(|()| {
+        read_until_shutdown(
+            &mut reader,
+            &mut services,
+            &mut param_services,
+            &mut control,
+            &mut node,
+            &diagnostics,
+            t,
+            &fqn,
+            &stats,
+            &shutdown,
+        )
+    });
 
     tracing::info!("shutting down: finishing the window in flight, abandoning queued frames");
-    queue.close();
-    if worker.join().is_err() {
-        tracing::error!("worker thread panicked");
-    }
+    drop(control);
     node.stop_spinner();
     let _ = spin_thread.join();
     let stats = lock(&stats).clone();
+    super::rosout::detach();
+    drop(services);
+    drop(param_services);
     drop(reader);
     drop(diagnostics);
     drop(node);
     drop(context);
+    result?;
     let bad: Vec<String> = stats
         .bad_input
         .iter()
@@ -209,4 +268,50 @@ pub fn run(
         bad.join(", ")
     );
     Ok(Summary { fqn, stats })
+}
+
+/// Reads input and answers services until `shutdown` is set, publishing `/diagnostics` at
+/// 1 Hz. Never waits on the worker.
+#[allow(clippy::too_many_arguments)]
+fn read_until_shutdown(
+    reader: &mut io::Reader,
+    services: &mut services::Services,
+    param_services: &mut param_services::ParamServices,
+    control: &mut control::Control,
+    node: &mut Node,
+    diagnostics: &ros2_client::Publisher<crate::msgs::diagnostic::DiagnosticArray>,
+    t: &Topics,
+    fqn: &str,
+    stats: &Shared<Stats>,
+    shutdown: &AtomicBool,
+) -> anyhow::Result<()> {
+    use anyhow::Context as _;
+    use ros2_client::dds::rustdds::mio1;
+    let mut poll = mio1::Poll::new()?;
+    let mut events = mio1::Events::with_capacity(32);
+    io::register(&poll, reader)?;
+    services.register(&poll)?;
+    param_services.register(&poll)?;
+    let mut clock = diagnostics::DiagnosticsClock::new();
+    while !shutdown.load(Ordering::SeqCst) {
+        if let Err(e) = poll.poll(&mut events, Some(clock.wait())) {
+            if e.kind() != std::io::ErrorKind::Interrupted {
+                return Err(e).context("waiting on the input subscriptions");
+            }
+        }
+        reader.follow_clock();
+        services.serve(control, node);
+        param_services.serve(node);
+        if let Some(l) = control.take_limits() {
+            reader.set_limits(l);
+        }
+        reader.drain(t, stats, control.queue());
+        let msg = clock.due(fqn, &lock(stats));
+        if let Some(msg) = msg {
+            if diagnostics.publish(msg).is_err() {
+                lock(stats).publish_errors += 1;
+            }
+        }
+    }
+    Ok(())
 }

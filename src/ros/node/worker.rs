@@ -13,7 +13,7 @@ use crate::pipeline::WindowModel;
 use crate::ros::params::{self, Settings};
 use ros2_client::ParameterValue;
 use std::collections::{BTreeMap, VecDeque};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
@@ -69,16 +69,39 @@ impl Queue {
         }
     }
 
+    /// Drops every queued entry; returns how many.
+    pub(super) fn clear(&self) -> usize {
+        let mut g = lock(&self.items);
+        let n = g.0.len();
+        g.0.clear();
+        n
+    }
+
     pub(super) fn close(&self) {
         lock(&self.items).1 = true;
         self.ready.notify_all();
     }
 }
 
-/// The live-changeable parameters, as last set.
+/// The live-changeable parameters, as last set, and the requests of the services.
 pub(super) struct Live {
     pub(super) values: Mutex<BTreeMap<String, ParameterValue>>,
     pub(super) generation: AtomicU64,
+    /// Outputs are published only while set (the lifecycle's active state).
+    pub(super) active: AtomicBool,
+    /// Set by `~/reset`: the worker empties the window before its next frame.
+    pub(super) reset: AtomicBool,
+}
+
+impl Live {
+    pub(super) fn new(values: BTreeMap<String, ParameterValue>) -> Self {
+        Live {
+            values: Mutex::new(values),
+            generation: AtomicU64::new(0),
+            active: AtomicBool::new(false),
+            reset: AtomicBool::new(false),
+        }
+    }
 }
 
 /// Starts [`worker`] on its own thread. A panic in the pipeline does not take the node down
@@ -162,6 +185,11 @@ fn worker(
         let mut rebuild = false;
         loop {
             let Some(w) = queue.pop() else { return };
+            if live.reset.swap(false, Ordering::SeqCst) {
+                engine.reset();
+                carried = Duration::ZERO;
+                tracing::info!("reset: window emptied, a new segment starts");
+            }
             let g = live.generation.load(Ordering::SeqCst);
             if g != seen_gen {
                 seen_gen = g;
@@ -191,18 +219,24 @@ fn worker(
                     let forward = o.latency;
                     let stamp = o.stamp;
                     let mut ipc_errors = 0;
-                    if let Some(p) = ipc.as_mut() {
+                    let active = live.active.load(Ordering::SeqCst);
+                    if let Some(p) = ipc.as_mut().filter(|_| active) {
                         if let Err(e) = p.publish(&o) {
                             tracing::warn!("iceoryx2 publish failed: {e:#}");
                             ipc_errors = 1;
                         }
                     }
-                    let errors = publish(&out, *o, s.publish) + ipc_errors;
+                    // A window in flight when the node was deactivated is not published.
+                    let errors = if active {
+                        publish(&out, *o, s.publish) + ipc_errors
+                    } else {
+                        0
+                    };
                     let total = carried + w.decode + t0.elapsed();
                     carried = Duration::ZERO;
                     let e2e = (now_ns() - stamp.to_nanos()) as f64 / 1e6;
                     let mut st = lock(&stats);
-                    st.windows += 1;
+                    st.windows += u64::from(active);
                     st.publish_errors += errors;
                     st.inference_ms.push(forward.as_secs_f64() * 1e3);
                     st.overhead_ms
