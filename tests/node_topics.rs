@@ -210,11 +210,15 @@ fn parameter_services_in_a_private_namespace() {
 
 /// What `ros2 param set` does: call `<node>/set_parameters` (rcl_interfaces, the Fast DDS
 /// request/reply mapping). An invalid value is refused with the reason, a start-up parameter is
-/// refused, and a valid window size applies from the next window.
+/// refused, and a valid window size applies from the next window. `ros2 param describe`'s
+/// `<node>/describe_parameters` gives the declaration's description, range and read-only flag.
 #[test]
 #[ignore = "run inside a private network namespace by parameter_services_in_a_private_namespace"]
 fn inner_parameter_services() {
-    use ros2_client::rcl_interfaces::{SetParametersRequest, SetParametersResponse};
+    use ros2_client::rcl_interfaces::{
+        DescribeParametersRequest, DescribeParametersResponse, SetParametersRequest,
+        SetParametersResponse,
+    };
     use ros2_client::{Name, Parameter, ParameterValue, ServiceMapping, ServiceTypeName};
     assert_private_netns();
     let domain = 12;
@@ -293,6 +297,57 @@ fn inner_parameter_services() {
     );
     let (ok, reason) = set("model.weights", ParameterValue::String("/x".into()));
     assert!(!ok && reason.contains("start-up"), "{reason}");
+
+    let qos = ros2_client::QosProfile::publisher_default()
+        .history(ros2_client::qos::History::KeepLast { depth: 10 });
+    let describe = peer
+        .node
+        .create_client::<DescribeParametersRequest, DescribeParametersResponse>(
+            ServiceMapping::Enhanced,
+            &Name::new("/dept3r", "describe_parameters").unwrap(),
+            &ServiceTypeName::new("rcl_interfaces", "DescribeParameters"),
+            qos.clone(),
+            qos,
+        )
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let mut described = None;
+    while described.is_none() && Instant::now() < deadline {
+        let req = DescribeParametersRequest {
+            names: vec!["window_size".into(), "sync_slop".into()],
+        };
+        let Ok(id) = describe.send_request(req) else {
+            std::thread::sleep(Duration::from_millis(100));
+            continue;
+        };
+        let wait = Instant::now() + Duration::from_millis(700);
+        while Instant::now() < wait {
+            if let Ok(Some((rid, resp))) = describe.receive_response() {
+                if rid == id {
+                    described = Some(resp.values);
+                    break;
+                }
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+    let d = described.expect("no answer from /dept3r/describe_parameters");
+    assert_eq!(d.len(), 2);
+    assert!(d[0].description.starts_with("frames per window"), "{d:?}");
+    assert!(!d[0].read_only, "window_size is live");
+    let w = dept3r::ranges::WINDOW;
+    assert_eq!(
+        (
+            d[0].integer_range[0].from_value,
+            d[0].integer_range[0].to_value
+        ),
+        (w.min as i64, w.max as i64)
+    );
+    assert!(d[1].read_only, "sync_slop is fixed at start-up");
+    assert_eq!(
+        d[1].floating_point_range[0].to_value,
+        dept3r::ranges::SYNC_SLOP_S.max
+    );
 
     // Stream until windows of 3 arrive, switch to 4, and expect windows of 4 afterwards.
     let mut got: Vec<WindowState> = vec![];

@@ -1,5 +1,8 @@
-//! `/rosout`: every log event of the process, as `rcl_interfaces/msg/Log` records, besides
-//! stderr. [`RosoutLayer`] is a `tracing` layer (installed by `dept3r_node` next to the stderr
+//! `/rosout`: the node's log events, as `rcl_interfaces/msg/Log` records, besides stderr:
+//! every record of this crate the level filter passes, and errors of the DDS stack
+//! (ros2-client, RustDDS). Their info and warning chatter (RustDDS reports each unhandled
+//! HEARTBEAT_FRAG of a fragmented image, tens a second) stays on stderr: on `/rosout` it would
+//! cost a DDS message each and bury the node's own records. [`RosoutLayer`] is a `tracing` layer (installed by `dept3r_node` next to the stderr
 //! formatter, under the same level filter); it publishes once [`attach`] gave it the node's
 //! publisher and stays silent before and after.
 //!
@@ -66,6 +69,11 @@ pub fn detach() {
     SINK.lock().unwrap_or_else(|p| p.into_inner()).take();
 }
 
+/// Whether a record of `target` at `level` goes to `/rosout` (see the module docs).
+pub fn forwarded(target: &str, level: &Level) -> bool {
+    target == "dept3r" || target.starts_with("dept3r::") || *level == Level::ERROR
+}
+
 /// rcl_interfaces/msg/Log severity of a `tracing` level.
 pub fn severity(level: &Level) -> u8 {
     match *level {
@@ -113,6 +121,9 @@ impl<S: Subscriber> Layer<S> for RosoutLayer {
         let Ok(guard) = SINK.try_lock() else { return };
         let Some(sink) = guard.as_ref() else { return };
         let meta = event.metadata();
+        if !forwarded(meta.target(), meta.level()) {
+            return;
+        }
         let mut msg = Message::default();
         event.record(&mut msg);
         let record = Log {
@@ -143,5 +154,15 @@ mod tests {
         assert_eq!(severity(&Level::INFO), 20);
         assert_eq!(severity(&Level::ERROR), 40);
         assert_eq!(severity(&Level::TRACE), 10);
+    }
+
+    #[test]
+    fn the_nodes_records_and_the_stacks_errors_are_forwarded() {
+        assert!(forwarded("dept3r::ros::node::control", &Level::INFO));
+        assert!(forwarded("dept3r", &Level::DEBUG));
+        assert!(!forwarded("rustdds::rtps::reader", &Level::INFO));
+        assert!(!forwarded("rustdds::network::udp_sender", &Level::WARN));
+        assert!(forwarded("ros2_client::service", &Level::ERROR));
+        assert!(!forwarded("dept3rx", &Level::INFO));
     }
 }

@@ -101,10 +101,12 @@ report = {"errors": [], "steps": {}}
 err = report["errors"]
 pixels = bytes((x * 255 // W) if c == 0 else (y * 255 // H) if c == 1 else 90
                for y in range(H) for x in range(W) for c in range(3))
-state = {"sec": 7000, "raw_sent": 0, "points": [], "diag": [], "events": []}
+state = {"sec": 7000, "raw_sent": 0, "points": [], "diag": [], "events": [], "logs": []}
 
 
 def collect():
+    # /rosout records expire after their 10 s lifespan, in the reader too: take them as they come.
+    state["logs"].extend(rosout_r.take(N=200))
     state["points"].extend(points_r.take(N=50))
     state["diag"].extend(diag_r.take(N=50))
     state["events"].extend(events_r.take(N=50))
@@ -204,7 +206,7 @@ for want in [(1, "unconfigured", "configuring"), (10, "configuring", "inactive")
     if want not in events:
         err.append(f"transition event {want} missing")
 
-logs = rosout_r.take(N=1000)
+logs = state["logs"]
 mine = [g for g in logs if g.name == "dept3r"]
 report["rosout"] = len(mine)
 located = [g for g in mine if g.level == 20 and g.file.endswith(".rs") and g.line > 0 and g.msg]
