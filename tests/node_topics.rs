@@ -210,11 +210,15 @@ fn parameter_services_in_a_private_namespace() {
 
 /// What `ros2 param set` does: call `<node>/set_parameters` (rcl_interfaces, the Fast DDS
 /// request/reply mapping). An invalid value is refused with the reason, a start-up parameter is
-/// refused, and a valid window size applies from the next window.
+/// refused, and a valid window size applies from the next window. `ros2 param describe`'s
+/// `<node>/describe_parameters` gives the declaration's description, range and read-only flag.
 #[test]
 #[ignore = "run inside a private network namespace by parameter_services_in_a_private_namespace"]
 fn inner_parameter_services() {
-    use ros2_client::rcl_interfaces::{SetParametersRequest, SetParametersResponse};
+    use ros2_client::rcl_interfaces::{
+        DescribeParametersRequest, DescribeParametersResponse, SetParametersRequest,
+        SetParametersResponse,
+    };
     use ros2_client::{Name, Parameter, ParameterValue, ServiceMapping, ServiceTypeName};
     assert_private_netns();
     let domain = 12;
@@ -294,6 +298,57 @@ fn inner_parameter_services() {
     let (ok, reason) = set("model.weights", ParameterValue::String("/x".into()));
     assert!(!ok && reason.contains("start-up"), "{reason}");
 
+    let qos = ros2_client::QosProfile::publisher_default()
+        .history(ros2_client::qos::History::KeepLast { depth: 10 });
+    let describe = peer
+        .node
+        .create_client::<DescribeParametersRequest, DescribeParametersResponse>(
+            ServiceMapping::Enhanced,
+            &Name::new("/dept3r", "describe_parameters").unwrap(),
+            &ServiceTypeName::new("rcl_interfaces", "DescribeParameters"),
+            qos.clone(),
+            qos,
+        )
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let mut described = None;
+    while described.is_none() && Instant::now() < deadline {
+        let req = DescribeParametersRequest {
+            names: vec!["window_size".into(), "sync_slop".into()],
+        };
+        let Ok(id) = describe.send_request(req) else {
+            std::thread::sleep(Duration::from_millis(100));
+            continue;
+        };
+        let wait = Instant::now() + Duration::from_millis(700);
+        while Instant::now() < wait {
+            if let Ok(Some((rid, resp))) = describe.receive_response() {
+                if rid == id {
+                    described = Some(resp.values);
+                    break;
+                }
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+    let d = described.expect("no answer from /dept3r/describe_parameters");
+    assert_eq!(d.len(), 2);
+    assert!(d[0].description.starts_with("frames per window"), "{d:?}");
+    assert!(!d[0].read_only, "window_size is live");
+    let w = dept3r::ranges::WINDOW;
+    assert_eq!(
+        (
+            d[0].integer_range[0].from_value,
+            d[0].integer_range[0].to_value
+        ),
+        (w.min as i64, w.max as i64)
+    );
+    assert!(d[1].read_only, "sync_slop is fixed at start-up");
+    assert_eq!(
+        d[1].floating_point_range[0].to_value,
+        dept3r::ranges::SYNC_SLOP_S.max
+    );
+
     // Stream until windows of 3 arrive, switch to 4, and expect windows of 4 afterwards.
     let mut got: Vec<WindowState> = vec![];
     let mut sec = 100;
@@ -332,8 +387,10 @@ fn compressed_input_in_a_private_namespace() {
     in_netns("inner_compressed_input", Duration::from_secs(90));
 }
 
-/// With `subscribe_compressed`, PNG frames on `<image>/compressed` (here remapped image
-/// `/cam/image_raw`, so `/cam/image_raw/compressed`) are decoded and processed like raw ones.
+/// With `image_transport:=compressed`, PNG frames on `<image>/compressed` (here remapped image
+/// `/cam/image_raw`, so `/cam/image_raw/compressed`, with camera_info beside it on
+/// `/cam/camera_info`) are decoded and processed like raw ones, and only they: the same frames
+/// also offered raw on `/cam/image_raw` are not read (they would be repeated stamps).
 #[test]
 #[ignore = "run inside a private network namespace by compressed_input_in_a_private_namespace"]
 fn inner_compressed_input() {
@@ -345,7 +402,7 @@ fn inner_compressed_input() {
         "-r",
         "image:=/cam/image_raw",
         "-p",
-        "subscribe_compressed:=true",
+        "image_transport:=compressed",
         "-p",
         "window_size:=2",
     ]
@@ -355,6 +412,7 @@ fn inner_compressed_input() {
     let (_, ros) = args::split(&argv).unwrap();
     let launch = node::Launch::new(ros).unwrap();
     assert_eq!(launch.topics.image_compressed, "/cam/image_raw/compressed");
+    assert_eq!(launch.topics.camera_info, "/cam/camera_info");
     let shutdown = Arc::new(AtomicBool::new(false));
     let runner = {
         let shutdown = shutdown.clone();
@@ -369,7 +427,8 @@ fn inner_compressed_input() {
     };
     let mut peer = Peer::new(domain, "png_tester");
     let png_pub = peer.publisher::<CompressedImage>("/cam/image_raw/compressed");
-    let info_pub = peer.publisher::<CameraInfo>("/camera_info");
+    let raw_pub = peer.publisher::<Image>("/cam/image_raw");
+    let info_pub = peer.publisher::<CameraInfo>("/cam/camera_info");
     let points = peer.subscription::<PointCloud2>("/dept3r/points");
     let raw = image(64, 48, 0, "cam");
     let mut png = Vec::new();
@@ -377,6 +436,7 @@ fn inner_compressed_input() {
         .write_image(&raw.data, 64, 48, image::ExtendedColorType::Rgb8)
         .unwrap();
     let mut got = vec![];
+    let mut sent = 0;
     let mut sec = 500;
     let start = Instant::now();
     while start.elapsed() < Duration::from_secs(30) && got.len() < 2 && !runner.is_finished() {
@@ -390,6 +450,8 @@ fn inner_compressed_input() {
                 data: png.clone(),
             })
             .unwrap();
+        raw_pub.publish(image(64, 48, sec, "png_cam")).unwrap();
+        sent += 1;
         sec += 1;
         std::thread::sleep(Duration::from_millis(50));
         drain(&points, &mut got);
@@ -403,6 +465,11 @@ fn inner_compressed_input() {
     );
     assert_eq!(got[0].header.frame_id, "png_cam");
     assert_eq!((got[0].width, got[0].height), (28, 14));
+    assert!(
+        summary.stats.images <= sent,
+        "{} images read for {sent} compressed ones sent: the raw stream was read too",
+        summary.stats.images
+    );
     assert!(
         summary.stats.bad_input.is_empty(),
         "{:?}",
