@@ -273,7 +273,7 @@ mod tests {
     }
 
     /// The node parameters that `dept3r replay` takes as flags too.
-    const SHARED: [&str; 14] = [
+    const SHARED: [&str; 15] = [
         "model.weights",
         "model.config",
         "model.input_width",
