@@ -15,6 +15,7 @@
 
   <!-- Message packages the node's topics use; needed by tools (ros2 topic echo, RViz), not by
        the node itself, which carries its own serializers. -->
+  <exec_depend>dept3r_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>tf2_msgs</exec_depend>

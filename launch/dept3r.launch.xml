@@ -4,9 +4,11 @@
   <arg name="camera_info" default="/camera/camera_info" description="sensor_msgs/CameraInfo input"/>
   <arg name="namespace" default="" description="namespace of the node"/>
   <arg name="params" default="$(find-pkg-share dept3r)/launch/dept3r.yaml" description="parameters file"/>
+  <arg name="rviz" default="false" description="also start RViz2 with launch/dept3r.rviz"/>
   <node pkg="dept3r" exec="dept3r_node" name="dept3r" namespace="$(var namespace)" output="screen">
     <param from="$(var params)"/>
     <remap from="image" to="$(var image)"/>
     <remap from="camera_info" to="$(var camera_info)"/>
   </node>
+  <node pkg="rviz2" exec="rviz2" name="rviz2" args="-d $(find-pkg-share dept3r)/launch/dept3r.rviz" if="$(var rviz)"/>
 </launch>

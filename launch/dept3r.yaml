@@ -21,7 +21,7 @@
     queue_size: 2          # paired frames waiting for inference; oldest dropped when full
     subscribe_compressed: false
     output_qos:
-      reliability: best_effort   # best_effort | reliable (for RViz's default reliable displays)
+      reliability: best_effort   # best_effort | reliable: points, motion, depth (the rest is always reliable)
       depth: 2
     publish_tf: true
     publish_points: true

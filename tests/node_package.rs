@@ -1,8 +1,9 @@
 //! Issue 5: ROS packaging. Runs `cargo ament-build` (crates.io cargo-ament-build, installed by
 //! .ci/run) into a temporary install base and checks the layout `ros2 run` and `ros2 launch`
 //! rely on: the ament index marker, `lib/dept3r/dept3r_node` (executable), and share/dept3r/
-//! with package.xml, the launch files and the parameters file. Also checks package.xml and the
-//! parameters file against the node's own declarations. No network.
+//! with package.xml, the launch files, the parameters file and the RViz and Foxglove layouts.
+//! Also checks package.xml and the parameters file against the node's own declarations. No
+//! network.
 #![cfg(feature = "ros")]
 
 use std::path::{Path, PathBuf};
@@ -71,6 +72,8 @@ fn cargo_ament_build_layout() {
         "launch/dept3r.launch.xml",
         "launch/dept3r.launch.py",
         "launch/dept3r.yaml",
+        "launch/dept3r.rviz",
+        "launch/dept3r.foxglove.json",
     ] {
         assert!(share.join(f).is_file(), "share/dept3r/{f} missing");
     }
@@ -126,7 +129,7 @@ fn launch_parameters_are_the_declared_ones() {
     for f in ["launch/dept3r.launch.xml", "launch/dept3r.launch.py"] {
         let t = std::fs::read_to_string(root().join(f)).unwrap();
         assert!(
-            t.contains("dept3r_node") && t.contains("dept3r.yaml"),
+            t.contains("dept3r_node") && t.contains("dept3r.yaml") && t.contains("dept3r.rviz"),
             "{f}"
         );
     }

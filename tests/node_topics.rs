@@ -61,9 +61,10 @@ fn inner_outputs_match_inputs() {
     let points = peer.subscription::<PointCloud2>("/dept3r/points");
     let motion = peer.subscription::<PointCloud2>("/dept3r/motion");
     let depth = peer.subscription::<Image>("/dept3r/depth");
-    let tracks = peer.subscription::<MarkerArray>("/dept3r/track_markers");
-    let track_array = peer.subscription::<TrackArray>("/dept3r/tracks");
-    let window = peer.subscription::<WindowState>("/dept3r/window_state");
+    // The small outputs are reliable by default: a reliable reader (RViz's default) sees them.
+    let tracks = peer.reliable_subscription::<MarkerArray>("/dept3r/track_markers");
+    let track_array = peer.reliable_subscription::<TrackArray>("/dept3r/tracks");
+    let window = peer.reliable_subscription::<WindowState>("/dept3r/window_state");
     let tf = peer.subscription::<TFMessage>("/tf");
     let diag = peer.subscription::<DiagnosticArray>("/diagnostics");
     // The relative-name bug of ros2-client would put outputs on rt//...; nothing may arrive

@@ -250,7 +250,7 @@ pub fn declarations() -> Vec<Decl> {
             name: "output_qos.reliability",
             default: P::String(if d.output_reliable { "reliable" } else { "best_effort" }.into()),
             change: Change::Startup,
-            description: "QoS of the large outputs (points, motion, depth, tracks)",
+            description: "QoS of the large outputs (points, motion, depth); the others are reliable",
             check: |v| one_of(v, &["best_effort", "reliable"]),
         },
         Decl {

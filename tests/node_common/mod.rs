@@ -135,12 +135,28 @@ impl Peer {
         self.node.create_publisher(&t, Some(qos)).unwrap()
     }
 
+    /// A reliable subscription as RViz and `ros2 topic echo` make by default: it matches only
+    /// a reliable writer.
+    pub fn reliable_subscription<M: dept3r::msgs::RosMessage + 'static>(
+        &mut self,
+        topic: &str,
+    ) -> ros2_client::Subscription<M> {
+        self.subscription_with(topic, dept3r::ros::node::reliable_qos(10))
+    }
+
     /// A best-effort subscription (matches both kinds of writer).
     pub fn subscription<M: dept3r::msgs::RosMessage + 'static>(
         &mut self,
         topic: &str,
     ) -> ros2_client::Subscription<M> {
-        let qos = dept3r::ros::node::sensor_qos();
+        self.subscription_with(topic, dept3r::ros::node::sensor_qos())
+    }
+
+    fn subscription_with<M: dept3r::msgs::RosMessage + 'static>(
+        &mut self,
+        topic: &str,
+        qos: ros2_client::QosProfile,
+    ) -> ros2_client::Subscription<M> {
         let t = self
             .node
             .create_topic(

@@ -15,6 +15,7 @@ use crate::msgs::RosMessage;
 use crate::pipeline::image::DecodeError;
 use crate::pipeline::ingest::{ImageMessage, Ingest, Ingested};
 use crate::pipeline::sync::SyncConfig;
+use crate::pipeline::topics::OutputTopic;
 use crate::ros::names::to_client_name;
 use crate::ros::params::Settings;
 use anyhow::{anyhow, Context as _};
@@ -40,7 +41,8 @@ pub fn reliable_qos(depth: usize) -> QosProfile {
         .history(History::KeepLast { depth })
 }
 
-/// QoS of the large outputs.
+/// QoS of the large outputs (`output_qos.*`): best effort by default, since a late cloud is
+/// worth less than the next one and resending megabytes would hold up the worker.
 pub fn large_qos(s: &Settings) -> QosProfile {
     if s.output_reliable {
         reliable_qos(s.output_depth)
@@ -48,6 +50,22 @@ pub fn large_qos(s: &Settings) -> QosProfile {
         QosProfile::subscription_default().history(History::KeepLast {
             depth: s.output_depth,
         })
+    }
+}
+
+/// The QoS the node publishes `topic` with. The large outputs (clouds and depth) follow
+/// `output_qos.*`; the small ones are reliable whatever those say, so that the reliable
+/// subscriptions RViz and `ros2 topic echo` make by default match them (a reliable reader does
+/// not match a best-effort writer).
+pub fn output_qos(topic: OutputTopic, s: &Settings) -> QosProfile {
+    match topic {
+        OutputTopic::Points | OutputTopic::Motion | OutputTopic::Depth => large_qos(s),
+        OutputTopic::Tracks
+        | OutputTopic::TrackMarkers
+        | OutputTopic::WindowState
+        | OutputTopic::Diagnostics => reliable_qos(10),
+        // One transform per run, and a TF buffer wants every one of them.
+        OutputTopic::Tf => reliable_qos(100),
     }
 }
 
@@ -96,13 +114,21 @@ pub(super) struct Outputs {
 impl Outputs {
     pub(super) fn new(node: &mut Node, t: &Topics, s: &Settings) -> anyhow::Result<Self> {
         Ok(Outputs {
-            points: publisher(node, &t.points, large_qos(s))?,
-            motion: publisher(node, &t.motion, large_qos(s))?,
-            tracks: publisher(node, &t.tracks, large_qos(s))?,
-            track_markers: publisher(node, &t.track_markers, reliable_qos(10))?,
-            depth: publisher(node, &t.depth, large_qos(s))?,
-            window_state: publisher(node, &t.window_state, reliable_qos(10))?,
-            tf: publisher(node, &t.tf, reliable_qos(100))?,
+            points: publisher(node, &t.points, output_qos(OutputTopic::Points, s))?,
+            motion: publisher(node, &t.motion, output_qos(OutputTopic::Motion, s))?,
+            tracks: publisher(node, &t.tracks, output_qos(OutputTopic::Tracks, s))?,
+            track_markers: publisher(
+                node,
+                &t.track_markers,
+                output_qos(OutputTopic::TrackMarkers, s),
+            )?,
+            depth: publisher(node, &t.depth, output_qos(OutputTopic::Depth, s))?,
+            window_state: publisher(
+                node,
+                &t.window_state,
+                output_qos(OutputTopic::WindowState, s),
+            )?,
+            tf: publisher(node, &t.tf, output_qos(OutputTopic::Tf, s))?,
         })
     }
 }
@@ -112,7 +138,9 @@ pub(super) fn diagnostics_publisher(
     node: &mut Node,
     t: &Topics,
 ) -> anyhow::Result<Publisher<DiagnosticArray>> {
-    publisher(node, &t.diagnostics, reliable_qos(10))
+    // Its QoS does not depend on the settings.
+    let qos = output_qos(OutputTopic::Diagnostics, &Settings::default());
+    publisher(node, &t.diagnostics, qos)
 }
 
 /// Drop cause of a CameraInfo with a NaN or infinite entry in D, K, R or P.
@@ -346,6 +374,46 @@ mod tests {
         assert_eq!(non_finite(&info).map(|(f, _)| f), Some("p"));
         info.k[0] = f64::NAN;
         assert_eq!(non_finite(&info).map(|(f, _)| f), Some("k"));
+    }
+
+    fn is_reliable(q: &QosProfile) -> bool {
+        matches!(q.reliability, Reliability::Reliable { .. })
+    }
+
+    #[test]
+    fn small_outputs_are_reliable_and_large_ones_follow_the_parameters() {
+        let large = [OutputTopic::Points, OutputTopic::Motion, OutputTopic::Depth];
+        let mut s = Settings::default();
+        assert!(
+            !s.output_reliable,
+            "output_qos.reliability defaults to best_effort"
+        );
+        for t in OutputTopic::ALL {
+            let q = output_qos(t, &s);
+            assert_eq!(is_reliable(&q), !large.contains(&t), "{t:?} by default");
+        }
+        s.output_reliable = true;
+        s.output_depth = 7;
+        for t in large {
+            let q = output_qos(t, &s);
+            assert!(
+                is_reliable(&q),
+                "{t:?} with output_qos.reliability reliable"
+            );
+            assert_eq!(q.history, History::KeepLast { depth: 7 }, "{t:?}");
+        }
+        // The parameters leave the small outputs alone.
+        s.output_reliable = false;
+        s.output_depth = 1;
+        for t in [
+            OutputTopic::Tracks,
+            OutputTopic::TrackMarkers,
+            OutputTopic::WindowState,
+        ] {
+            let q = output_qos(t, &s);
+            assert!(is_reliable(&q), "{t:?}");
+            assert_eq!(q.history, History::KeepLast { depth: 10 }, "{t:?}");
+        }
     }
 
     #[test]

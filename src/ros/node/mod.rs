@@ -17,7 +17,7 @@ mod launch;
 mod worker;
 
 pub use diagnostics::{diagnostics_message, Recent, Stats};
-pub use io::{large_qos, reliable_qos, sensor_qos, type_name};
+pub use io::{large_qos, output_qos, reliable_qos, sensor_qos, type_name};
 pub use launch::{Launch, Topics, DEFAULT_NAME, DEFAULT_NAMESPACE};
 
 use super::dds::DdsEnv;
