@@ -135,8 +135,8 @@ impl Peer {
         self.node.create_publisher(&t, Some(qos)).unwrap()
     }
 
-    /// A reliable subscription as RViz and `ros2 topic echo` make by default: it matches only
-    /// a reliable writer.
+    /// A reliable subscription, as RViz's displays make by default: it matches only a reliable
+    /// writer.
     pub fn reliable_subscription<M: dept3r::msgs::RosMessage + 'static>(
         &mut self,
         topic: &str,

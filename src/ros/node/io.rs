@@ -55,8 +55,8 @@ pub fn large_qos(s: &Settings) -> QosProfile {
 
 /// The QoS the node publishes `topic` with. The large outputs (clouds and depth) follow
 /// `output_qos.*`; the small ones are reliable whatever those say, so that the reliable
-/// subscriptions RViz and `ros2 topic echo` make by default match them (a reliable reader does
-/// not match a best-effort writer).
+/// subscriptions RViz's displays make by default match them (a reliable reader does not match
+/// a best-effort writer).
 pub fn output_qos(topic: OutputTopic, s: &Settings) -> QosProfile {
     match topic {
         OutputTopic::Points | OutputTopic::Motion | OutputTopic::Depth => large_qos(s),
