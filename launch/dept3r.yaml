@@ -27,7 +27,7 @@
     lifecycle: false       # managed node: start unconfigured, `ros2 lifecycle set` drives it
     use_sim_time: false    # report times on /clock (rosgraph_msgs/Clock)
     output_qos:
-      reliability: best_effort   # best_effort | reliable (for RViz's default reliable displays)
+      reliability: best_effort   # best_effort | reliable: points, motion, depth (the rest is always reliable)
       depth: 2
     publish_tf: true
     publish_points: true

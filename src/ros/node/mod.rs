@@ -26,7 +26,7 @@ mod services;
 mod worker;
 
 pub use diagnostics::{diagnostics_message, Recent, Stats};
-pub use io::{large_qos, reliable_qos, sensor_qos, type_name};
+pub use io::{large_qos, output_qos, reliable_qos, sensor_qos, type_name};
 pub use launch::{Launch, Topics, DEFAULT_NAME, DEFAULT_NAMESPACE};
 
 use super::dds::DdsEnv;
