@@ -20,6 +20,7 @@
     sync_slop: 0.02        # s, image/camera_info nearest-stamp match
     queue_size: 2          # paired frames waiting for inference; oldest dropped when full
     subscribe_compressed: false
+    rectify: auto          # auto (undistort when camera_info D is non-zero) | on | off (images already rectified)
     output_qos:
       reliability: best_effort   # best_effort | reliable (for RViz's default reliable displays)
       depth: 2

@@ -256,7 +256,7 @@ fn inner_bad_input() {
         sec += 1;
         pace();
         let mut i = image(140, 112, sec, "cam");
-        i.encoding = "yuv422_yuy2".into();
+        i.encoding = "bgra16".into();
         img_pub.publish(i).unwrap();
         sec += 1;
         pace();

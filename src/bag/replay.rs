@@ -13,6 +13,7 @@ use crate::msgs::{from_cdr, RosMessage};
 use crate::pipeline::engine::{Engine, EngineConfig, OutputSet, Outputs, Step};
 use crate::pipeline::ingest::{Frame, ImageKind, Ingest, Ingested, NO_CAMERA_INFO};
 use crate::pipeline::limits::ImageLimits;
+use crate::pipeline::rectify::RectifyMode;
 use crate::pipeline::sync::SyncConfig;
 use crate::pipeline::topics::{default_node_fqn, OutputTopic};
 use crate::pipeline::WindowModel;
@@ -72,6 +73,8 @@ pub struct ReplayOptions {
     /// messages.
     pub outputs: OutputSet,
     pub sync: SyncConfig,
+    /// Undistortion of the images by their CameraInfo.
+    pub rectify: RectifyMode,
     /// Also publish every output over iceoryx2 shared memory (`crate::ipc`), written in place.
     pub ipc: Option<IpcTarget>,
     /// Any integrity failure of the input (skipped chunk, bad data CRC, truncation) is an
@@ -107,6 +110,7 @@ impl Default for ReplayOptions {
             engine: EngineConfig::default(),
             outputs: OutputSet::ALL,
             sync: SyncConfig::default(),
+            rectify: RectifyMode::default(),
             ipc: None,
             strict: false,
             interrupt: None,
@@ -532,7 +536,9 @@ pub fn replay(
             None => None,
         },
     };
-    let mut ingest: Ingest<Tag> = Ingest::new(opts.sync).with_limits(limits);
+    let mut ingest: Ingest<Tag> = Ingest::new(opts.sync)
+        .with_limits(limits)
+        .with_rectify(opts.rectify);
     let mut topics_seen: BTreeSet<(String, String)> = BTreeSet::new();
     let mut first_log: Option<u64> = None;
     let (start_ns, end_ns) = (

@@ -1,5 +1,5 @@
 //! Camera geometry shared by every module: pose encoding <-> extrinsics/intrinsics, depth
-//! unprojection, the ground-truth normalisation, alignment and the paper's metrics.
+//! unprojection, lens distortion, the ground-truth normalisation, alignment and the paper's metrics.
 //!
 //! Conventions (the whole crate uses them): extrinsics are camera-from-world `[R | t]` in OpenCV
 //! axes (x right, y down, z forward), `X_cam = R X_w + t`; intrinsics are 3x3 with zero skew;
@@ -7,6 +7,7 @@
 
 pub mod align;
 pub mod camera;
+pub mod distortion;
 pub mod metrics;
 pub mod normalize;
 pub mod pose_encoding;

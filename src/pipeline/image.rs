@@ -1,11 +1,14 @@
 //! Decoding `sensor_msgs/Image` and `CompressedImage` into packed RGB8.
 //!
-//! The model wants RGB, so everything is converted once here; bad input (unknown encoding, a
-//! buffer shorter than `step × height`, a size outside the model's [`ImageLimits`]) is an error
+//! The model wants RGB, so everything is converted once here (the raw encodings and their
+//! conversions are in [`super::encoding`]); bad input (unknown encoding, a step shorter than a
+//! row, a buffer shorter than its rows, a size outside the model's [`ImageLimits`]) is an error
 //! naming the value, which the replay and the node count as a dropped frame instead of aborting.
 //! The limits are checked on the header fields before any pixel buffer is allocated.
 
+use super::encoding::{Encoding, SUPPORTED};
 use super::limits::ImageLimits;
+use super::rectify::CameraInfoError;
 use crate::msgs::sensor::{CompressedImage, Image};
 use std::io::Cursor;
 
@@ -33,17 +36,20 @@ pub enum DecodeError {
     /// The serialized message itself is malformed (bad CDR), so not even its header is known.
     #[error("undecodable image message: {0}")]
     Message(String),
-    #[error("unsupported image encoding {0:?} (supported: rgb8, bgr8, rgba8, bgra8, mono8)")]
+    #[error("unsupported image encoding {0:?} (supported: {list})", list = SUPPORTED)]
     UnsupportedEncoding(String),
     #[error("unsupported compressed image format {0:?} (supported: jpeg, png)")]
     UnsupportedFormat(String),
     #[error("empty image ({width}x{height})")]
     Empty { width: u32, height: u32 },
-    #[error("image step {step} is shorter than a row of {width} pixels of {encoding}")]
+    #[error(
+        "image step {step} is shorter than a row of {width} pixels of {encoding} ({row} bytes)"
+    )]
     StepTooShort {
         step: u32,
         width: u32,
         encoding: String,
+        row: u64,
     },
     #[error("image data has {len} bytes, {height} rows of step {step} need {need}")]
     DataTooShort {
@@ -85,6 +91,9 @@ pub enum DecodeError {
         height: u32,
         detail: String,
     },
+    /// The paired CameraInfo cannot describe the image (see [`CameraInfoError`]).
+    #[error(transparent)]
+    Camera(#[from] CameraInfoError),
 }
 
 impl DecodeError {
@@ -102,34 +111,28 @@ impl DecodeError {
             DecodeError::TooLarge { .. } | DecodeError::MessageTooLarge { .. } => "image too large",
             DecodeError::TooSmall { .. } => "image too small",
             DecodeError::AspectRatio { .. } => "image aspect ratio out of range",
+            DecodeError::Camera(e) => e.cause(),
         }
     }
 }
 
-/// Decodes a raw image within `limits`. `is_bigendian` is irrelevant for these 8-bit encodings.
+/// Decodes a raw image within `limits`, in any of the encodings of [`super::encoding`].
 pub fn decode_image(msg: &Image, limits: &ImageLimits) -> Result<RgbFrame, DecodeError> {
-    let (channels, order): (usize, [usize; 3]) = match msg.encoding.as_str() {
-        "rgb8" => (3, [0, 1, 2]),
-        "bgr8" => (3, [2, 1, 0]),
-        "rgba8" => (4, [0, 1, 2]),
-        "bgra8" => (4, [2, 1, 0]),
-        "mono8" | "8UC1" => (1, [0, 0, 0]),
-        other => return Err(DecodeError::UnsupportedEncoding(other.to_string())),
-    };
+    let encoding = Encoding::from_name(&msg.encoding)
+        .ok_or_else(|| DecodeError::UnsupportedEncoding(msg.encoding.clone()))?;
     limits.check(msg.width, msg.height)?;
     limits.check_bytes(msg.data.len())?;
-    let (w, h) = (msg.width as usize, msg.height as usize);
-    let step = msg.step as usize;
-    if (step as u64) < msg.width as u64 * channels as u64 {
+    let row = encoding.row_bytes(msg.width);
+    if (msg.step as u64) < row {
         return Err(DecodeError::StepTooShort {
             step: msg.step,
             width: msg.width,
             encoding: msg.encoding.clone(),
+            row,
         });
     }
     // The last row only needs its pixels, not the full step (some drivers trim the padding).
-    // In u64: step and height are u32, so this cannot overflow, whatever the header claims.
-    let need = msg.step as u64 * (msg.height as u64 - 1) + msg.width as u64 * channels as u64;
+    let need = encoding.data_bytes(msg.width, msg.height, msg.step);
     if (msg.data.len() as u64) < need {
         return Err(DecodeError::DataTooShort {
             len: msg.data.len(),
@@ -138,13 +141,13 @@ pub fn decode_image(msg: &Image, limits: &ImageLimits) -> Result<RgbFrame, Decod
             need: usize::try_from(need).unwrap_or(usize::MAX),
         });
     }
-    let mut data = Vec::with_capacity(w * h * 3);
-    for row in 0..h {
-        let r = &msg.data[row * step..row * step + w * channels];
-        for px in r.chunks_exact(channels) {
-            data.extend_from_slice(&[px[order[0]], px[order[1]], px[order[2]]]);
-        }
-    }
+    let data = encoding.to_rgb(
+        &msg.data,
+        msg.width,
+        msg.height,
+        msg.step,
+        msg.is_bigendian != 0,
+    );
     Ok(RgbFrame {
         width: msg.width,
         height: msg.height,
@@ -265,6 +268,27 @@ mod tests {
         let e = decode_image(&img("rgb8", 2, 2, 5, vec![0; 12]), &ANY).unwrap_err();
         assert!(e.to_string().contains("step 5"), "{e}");
         assert!(decode_image(&img("rgb8", 0, 2, 0, vec![]), &ANY).is_err());
+        // A zero step, and a 4:2:2 row of odd width that lacks its last macropixel.
+        let e = decode_image(&img("mono16", 2, 2, 0, vec![0; 8]), &ANY).unwrap_err();
+        assert_eq!(e.cause(), "image step too short");
+        assert!(
+            e.to_string().contains("step 0") && e.to_string().contains("(4 bytes)"),
+            "{e}"
+        );
+        let e = decode_image(&img("yuv422", 3, 1, 6, vec![0; 8]), &ANY).unwrap_err();
+        assert!(
+            e.to_string().contains("step 6") && e.to_string().contains("(8 bytes)"),
+            "{e}"
+        );
+        // nv21 needs 1.5 planes: 2x2 with step 2 is 6 bytes.
+        let e = decode_image(&img("nv21", 2, 2, 2, vec![0; 5]), &ANY).unwrap_err();
+        assert!(e.to_string().contains("need 6"), "{e}");
+        assert!(decode_image(&img("nv21", 2, 2, 2, vec![0; 6]), &ANY).is_ok());
+        let e = decode_image(&img("bgra16", 1, 1, 8, vec![0; 8]), &ANY).unwrap_err();
+        assert!(
+            e.to_string().contains("\"bgra16\"") && e.to_string().contains("nv24"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -1,13 +1,14 @@
 //! Camera input, from messages to paired frames: the one entry point of the node and the replay.
 //!
 //! An image arrives as a typed message (the node's DDS subscriptions) or as CDR bytes (a bag);
-//! either way it is decoded to RGB here, timed, and paired with a CameraInfo by
-//! [`CameraInfoSync`]. What comes out is an [`Ingested`]: a frame ready for
-//! [`Engine::push`](super::Engine::push), or the reason the image was dropped, whose
-//! [`cause`](Ingested::cause) is the same key on both paths.
+//! either way it is decoded to RGB here, timed, paired with a CameraInfo by
+//! [`CameraInfoSync`], and undistorted by that CameraInfo ([`Rectifier`]). What comes out is an
+//! [`Ingested`]: a frame ready for [`Engine::push`](super::Engine::push), or the reason the
+//! image was dropped, whose [`cause`](Ingested::cause) is the same key on both paths.
 
 use super::image::{decode_compressed, decode_image, DecodeError, RgbFrame};
 use super::limits::ImageLimits;
+use super::rectify::{Rectifier, RectifyMode};
 use super::sync::{CameraInfoSync, Match, Paired, SyncConfig};
 use crate::msgs::sensor::{CameraInfo, CompressedImage, Image};
 use crate::msgs::{from_cdr, Header, RosMessage};
@@ -71,7 +72,9 @@ impl ImageMessage {
     }
 }
 
-/// A decoded image with its CameraInfo.
+/// A decoded (and, as the CameraInfo and the [`RectifyMode`] say, undistorted) image with the
+/// CameraInfo of exactly its pixels: K the rectified intrinsics, D empty, R the identity, no
+/// binning or ROI (see [`super::rectify`]).
 #[derive(Debug)]
 pub struct Frame<T> {
     pub header: Header,
@@ -79,7 +82,7 @@ pub struct Frame<T> {
     /// Boxed: CameraInfo is large.
     pub info: Box<CameraInfo>,
     pub how: Match,
-    /// Time spent deserializing and decoding the image.
+    /// Time spent deserializing, decoding and undistorting the image.
     pub decode_time: Duration,
     /// What the caller passed with the image (a log time, nothing).
     pub tag: T,
@@ -120,18 +123,30 @@ struct Pending<T> {
     tag: T,
 }
 
-fn resolve<T>(p: Paired<Pending<T>>) -> Ingested<T> {
+/// The paired image undistorted by its CameraInfo; a CameraInfo that cannot describe the
+/// image drops it with the [`CameraInfoError`](super::rectify::CameraInfoError)'s cause.
+fn resolve<T>(p: Paired<Pending<T>>, rectifier: &mut Rectifier) -> Ingested<T> {
     match p {
         Paired::Matched {
             image, info, how, ..
-        } => Ingested::Frame(Frame {
-            header: image.header,
-            rgb: image.rgb,
-            info,
-            how,
-            decode_time: image.decode_time,
-            tag: image.tag,
-        }),
+        } => {
+            let start = Instant::now();
+            match rectifier.apply(image.rgb, &info) {
+                Ok((rgb, info)) => Ingested::Frame(Frame {
+                    header: image.header,
+                    rgb,
+                    info: Box::new(info),
+                    how,
+                    decode_time: image.decode_time + start.elapsed(),
+                    tag: image.tag,
+                }),
+                Err(e) => Ingested::Undecodable {
+                    header: Some(image.header),
+                    error: DecodeError::Camera(e),
+                    tag: image.tag,
+                },
+            }
+        }
         Paired::Unpaired { image, .. } => Ingested::Unpaired {
             header: image.header,
             tag: image.tag,
@@ -143,16 +158,26 @@ fn resolve<T>(p: Paired<Pending<T>>) -> Ingested<T> {
 pub struct Ingest<T> {
     sync: CameraInfoSync<Pending<T>>,
     limits: ImageLimits,
+    rectifier: Rectifier,
 }
 
 impl<T> Ingest<T> {
     /// Pairing with `cfg`, images limited to VGGT's input ([`ImageLimits::default`]); a caller
     /// that knows its model gives its limits with [`with_limits`](Self::with_limits).
+    /// Undistortion is [`RectifyMode::Auto`] unless [`with_rectify`](Self::with_rectify) says
+    /// otherwise.
     pub fn new(cfg: SyncConfig) -> Self {
         Ingest {
             sync: CameraInfoSync::new(cfg),
             limits: ImageLimits::default(),
+            rectifier: Rectifier::new(RectifyMode::default()),
         }
+    }
+
+    /// Undistorts as `mode` says (the `rectify` parameter and flag).
+    pub fn with_rectify(mut self, mode: RectifyMode) -> Self {
+        self.rectifier = Rectifier::new(mode);
+        self
     }
 
     /// Refuses images outside `limits` (an [`Ingested::Undecodable`] with the limit's cause).
@@ -167,7 +192,8 @@ impl<T> Ingest<T> {
 
     /// Adds a CameraInfo; returns the waiting image if this is its exact match.
     pub fn push_info(&mut self, info: CameraInfo) -> Option<Ingested<T>> {
-        self.sync.push_info(info).map(resolve)
+        let paired = self.sync.push_info(info)?;
+        Some(resolve(paired, &mut self.rectifier))
     }
 
     /// Decodes an image and pairs it: returns the earlier waiting image if this one resolved it,
@@ -220,16 +246,18 @@ impl<T> Ingest<T> {
             decode_time: start.elapsed(),
             tag,
         };
+        let rectifier = &mut self.rectifier;
         self.sync
             .push_image(stamp, pending)
             .into_iter()
-            .map(resolve)
+            .map(|p| resolve(p, rectifier))
             .collect()
     }
 
     /// Resolves the waiting image with the fallbacks (end of stream).
     pub fn flush(&mut self) -> Option<Ingested<T>> {
-        self.sync.flush().map(resolve)
+        let paired = self.sync.flush()?;
+        Some(resolve(paired, &mut self.rectifier))
     }
 }
 
@@ -325,6 +353,37 @@ mod tests {
         };
         assert_eq!(header.as_ref().unwrap().stamp.sec, 2);
         assert!(error.to_string().contains("height 100000"), "{error}");
+    }
+
+    #[test]
+    fn frames_carry_the_rectified_camera_and_bad_distortion_is_a_drop() {
+        let small = ImageLimits::for_model(28, 518);
+        let mut s = Ingest::new(SyncConfig::default()).with_limits(small);
+        let mut i = info(1);
+        i.p[0] = 0.9; // the rectified camera differs from K
+        s.push_info(i.clone());
+        let out = s.push_image(&ImageMessage::Raw(image("rgb8", 1)), ());
+        let [Ingested::Frame(f)] = out.as_slice() else {
+            panic!("{out:?}");
+        };
+        assert_eq!(f.info.k[0], 0.9, "K is P's left 3x3");
+        i.header.stamp.sec = 2;
+        i.d = vec![0.1, 0.0, 0.0, 0.0, 0.0, 0.0];
+        s.push_info(i.clone());
+        let out = s.push_image(&ImageMessage::Raw(image("rgb8", 2)), ());
+        assert_eq!(out[0].cause(), Some("wrong distortion coefficient count"));
+        let Ingested::Undecodable { error, header, .. } = &out[0] else {
+            panic!("{out:?}");
+        };
+        assert_eq!(header.as_ref().unwrap().stamp.sec, 2);
+        assert!(error.to_string().contains("has 6"), "{error}");
+        // With `off`, D is not read.
+        let mut off = Ingest::new(SyncConfig::default())
+            .with_limits(small)
+            .with_rectify(RectifyMode::Off);
+        off.push_info(i);
+        let out = off.push_image(&ImageMessage::Raw(image("rgb8", 2)), ());
+        assert!(matches!(out.as_slice(), [Ingested::Frame(_)]), "{out:?}");
     }
 
     #[test]

@@ -15,10 +15,10 @@
 //! - **wide**: the scaled height is at least one patch (14 rows), or there is no model input.
 //! - **pixels**: `w·h ≤ 256·W·Hc` (16x downscaling of a full-height model input, both ways).
 //! - **height**: `h ≤ 128·Hc` (the tall rule at the widest width: `16·W · 8·Hc / W`).
-//! - **bytes**: the message data is at most `4·max_pixels + 64·max_height` (the widest
-//!   encoding, RGBA8, plus row padding up to 64 bytes a row).
+//! - **bytes**: the message data is at most `6·max_pixels + 64·max_height` (the widest
+//!   encoding, rgb16, plus row padding up to 64 bytes a row).
 //!
-//! For VGGT (`W = Hc = 518`) that is widths 65..=8288, heights up to 66304, 68.7 Mpx, 275 MB.
+//! For VGGT (`W = Hc = 518`) that is widths 65..=8288, heights up to 66304, 68.7 Mpx, 412 MB.
 //! The memory bound these give for one message is in `docs/architecture.md` ("Input limits").
 
 use super::image::DecodeError;
@@ -32,8 +32,8 @@ pub const MAX_DOWNSCALE: u64 = 16;
 pub const MIN_COVERAGE: u64 = 8;
 /// Row padding allowed per row of a raw image, beyond the pixels of its widest encoding.
 pub const ROW_PADDING: u64 = 64;
-/// Bytes per pixel of the widest raw encoding (rgba8, bgra8).
-pub const MAX_BYTES_PER_PIXEL: u64 = 4;
+/// Bytes per pixel of the widest raw encoding (rgb16, bgr16).
+pub const MAX_BYTES_PER_PIXEL: u64 = 6;
 /// Bytes per pixel of the largest buffer a PNG/JPEG decoder may produce (16-bit RGBA).
 pub const MAX_DECODED_BYTES_PER_PIXEL: u64 = 8;
 
@@ -167,7 +167,7 @@ mod tests {
         assert_eq!(l, ImageLimits::default());
         assert_eq!((l.min_width, l.max_width, l.max_height), (65, 8288, 66304));
         assert_eq!(l.max_pixels, 8288 * 8288);
-        assert_eq!(l.max_bytes, 4 * 8288 * 8288 + 64 * 66304);
+        assert_eq!(l.max_bytes, 6 * 8288 * 8288 + 64 * 66304);
         // A max height that is not a multiple of 14 is rounded down like the crop.
         assert_eq!(ImageLimits::for_model(518, 520).crop_height, 518);
     }

@@ -1,5 +1,5 @@
 //! The perception pipeline shared by the ROS 2 node and the MCAP replay: decode images, pair them
-//! with CameraInfo, preprocess to the model input, keep a sliding window, run the model and turn
+//! with CameraInfo, undistort them, preprocess to the model input, keep a sliding window, run the model and turn
 //! its prediction into ROS messages.
 //!
 //! The model is reached only through [`WindowModel`], a plain-data trait returning the model's
@@ -11,6 +11,7 @@
 //! window frame 0 (OpenCV axes: x right, y down, z forward) at the model's normalised scale, which
 //! is up to an unknown factor. Every output is stamped with the query (newest) frame's stamp.
 
+pub mod encoding;
 pub mod engine;
 pub mod error;
 pub mod image;
@@ -19,6 +20,7 @@ pub mod limits;
 pub mod model;
 pub mod output;
 pub mod preprocess;
+pub mod rectify;
 pub mod sync;
 pub mod test_model;
 pub mod topics;
@@ -30,6 +32,7 @@ pub use image::{decode_compressed, decode_image, DecodeError, RgbFrame};
 pub use ingest::{Frame, ImageKind, ImageMessage, Ingest, Ingested};
 pub use limits::ImageLimits;
 pub use preprocess::{preprocess, Preprocessed};
+pub use rectify::{Rectifier, RectifyMode};
 pub use sync::{CameraInfoSync, SyncConfig};
 pub use window::SlidingWindow;
 

@@ -7,7 +7,7 @@
 //! token and `**` any number (`/**` matches every node). Nested maps flatten to dotted names.
 
 use super::args::RosArgs;
-use crate::pipeline::{EngineConfig, MotionSource, SyncConfig, TrackMode};
+use crate::pipeline::{EngineConfig, MotionSource, RectifyMode, SyncConfig, TrackMode};
 use crate::ranges::{self, Count, Real};
 use anyhow::{anyhow, bail, Context};
 use ros2_client::ParameterValue;
@@ -238,6 +238,13 @@ pub fn declarations() -> Vec<Decl> {
             change: Change::Startup,
             description: "paired frames waiting for the worker (1..=1000); when full the oldest is dropped",
             check: |v| count_in(v, &ranges::QUEUE),
+        },
+        Decl {
+            name: "rectify",
+            default: P::String(value_name(&d.rectify)),
+            change: Change::Startup,
+            description: "undistort by camera_info D/R/P before preprocessing: auto (when D is non-zero), on or off (the images are rectified)",
+            check: one_of_enum::<RectifyMode>,
         },
         Decl {
             name: "subscribe_compressed",
@@ -484,6 +491,8 @@ pub struct Settings {
     pub sync_slop_ns: i64,
     pub queue_size: usize,
     pub subscribe_compressed: bool,
+    /// Undistortion of the input images (`pipeline::rectify`).
+    pub rectify: RectifyMode,
     pub output_reliable: bool,
     pub output_depth: usize,
     pub publish: Publish,
@@ -537,6 +546,7 @@ impl Default for Settings {
             sync_slop_ns: SyncConfig::default().slop_ns,
             queue_size: 2,
             subscribe_compressed: false,
+            rectify: RectifyMode::default(),
             output_reliable: false,
             output_depth: 2,
             publish: Publish::default(),
@@ -594,6 +604,7 @@ impl Settings {
             sync_slop_ns: (f("sync_slop") * 1e9).round() as i64,
             queue_size: i("queue_size").max(1),
             subscribe_compressed: b("subscribe_compressed"),
+            rectify: parse_enum(&s("rectify")).unwrap_or_default(),
             output_reliable: s("output_qos.reliability") == "reliable",
             output_depth: i("output_qos.depth").max(1),
             publish: Publish {

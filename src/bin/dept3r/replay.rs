@@ -12,7 +12,9 @@ use dept3r::bag::{replay, ReplayOptions, DEFAULT_RECORD_LENGTH_LIMIT};
 use dept3r::pipeline::engine::DEFAULT_DEVICE;
 use dept3r::pipeline::model::NetworkModel;
 use dept3r::pipeline::topics::default_node_fqn;
-use dept3r::pipeline::{EngineConfig, MotionSource, SyncConfig, TrackMode, WindowModel};
+use dept3r::pipeline::{
+    EngineConfig, MotionSource, RectifyMode, SyncConfig, TrackMode, WindowModel,
+};
 use dept3r::ranges;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -88,6 +90,10 @@ pub struct Args {
     #[arg(long, default_value_t = SyncConfig::default().slop_ns as f64 / 1e9,
           value_parser = |s: &str| ranges::SYNC_SLOP_S.parse(s))]
     pub sync_slop: f64,
+    /// Undistort each image by its camera_info (D, R, P) before preprocessing: `auto` when D
+    /// has a non-zero coefficient, `on` always, `off` for images that are already rectified.
+    #[arg(long, value_enum, default_value_t = RectifyMode::default())]
+    pub rectify: RectifyMode,
     /// World frame name announced on /tf.
     #[arg(long, default_value_t = EngineConfig::default().world_frame)]
     pub world_frame: String,
@@ -167,6 +173,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             slop_ns: (args.sync_slop * 1e9).round() as i64,
             ..SyncConfig::default()
         },
+        rectify: args.rectify,
         #[cfg(feature = "ipc")]
         ipc: args.ipc.map(|node| IpcTarget {
             prefix: args.ipc_prefix,
@@ -249,7 +256,7 @@ mod tests {
     }
 
     /// The node parameters that `dept3r replay` takes as flags too.
-    const SHARED: [&str; 13] = [
+    const SHARED: [&str; 14] = [
         "model.weights",
         "model.config",
         "model.input_width",
@@ -263,6 +270,7 @@ mod tests {
         "confidence_threshold",
         "world_frame",
         "sync_slop",
+        "rectify",
     ];
 
     #[test]

@@ -115,23 +115,12 @@ pub(super) fn diagnostics_publisher(
     publisher(node, &t.diagnostics, reliable_qos(10))
 }
 
+use crate::pipeline::rectify::non_finite;
 /// Drop cause of a CameraInfo with a NaN or infinite entry in D, K, R or P.
-pub const CAMERA_INFO_NOT_FINITE: &str = "camera_info not finite";
+pub use crate::pipeline::rectify::CAMERA_INFO_NOT_FINITE;
 
 /// Rounds of takes (one message per subscription each) in one [`Reader::drain`].
 const MAX_TAKES: usize = 256;
-
-/// The first CameraInfo matrix with a non-finite entry, by its field name.
-fn non_finite(info: &CameraInfo) -> Option<(&'static str, &[f64])> {
-    [
-        ("d", info.d.as_slice()),
-        ("k", info.k.as_slice()),
-        ("r", info.r.as_slice()),
-        ("p", info.p.as_slice()),
-    ]
-    .into_iter()
-    .find(|(_, v)| v.iter().any(|x| !x.is_finite()))
-}
 
 /// The input subscriptions and the image/CameraInfo pairing state.
 pub(super) struct Reader {
@@ -159,7 +148,8 @@ impl Reader {
             slop_ns: s.sync_slop_ns,
             ..Default::default()
         })
-        .with_limits(limits);
+        .with_limits(limits)
+        .with_rectify(s.rectify);
         Ok(Reader {
             image_sub,
             info_sub,
