@@ -2,13 +2,18 @@
 //! encoding decodes as cv2.cvtColor converts it with cv_bridge's code, and the undistortion of
 //! each distortion model matches cv2.undistort / cv2.fisheye.undistortImage (and
 //! image_geometry's binning and ROI handling) within one grey level on average.
-//! tests/python/camera_reference.py writes the inputs and the references.
+//! tests/python/camera_reference.py writes the inputs and the references. A replay then shows
+//! both on the whole path: a YUYV stream with a distorted camera runs, and CameraInfos that
+//! cannot undistort are counted drops naming the value.
 
 #[path = "python/pyrun.rs"]
 mod pyrun;
 
+use dept3r::bag::{replay, BagWriter, Qos, ReplayOptions};
 use dept3r::msgs::sensor::{CameraInfo, Image, RegionOfInterest};
-use dept3r::pipeline::{decode_image, ImageLimits, Rectifier, RectifyMode, RgbFrame};
+use dept3r::msgs::{Header, Time};
+use dept3r::pipeline::test_model::PlaneModel;
+use dept3r::pipeline::{decode_image, EngineConfig, ImageLimits, Rectifier, RectifyMode, RgbFrame};
 use serde_json::Value;
 use std::path::Path;
 
@@ -179,4 +184,74 @@ fn undistortion_matches_opencv_for_each_model() {
         let input = blob(dir.path(), case, "image");
         assert_ne!(got.data, input, "{name}");
     }
+}
+
+#[test]
+fn a_replay_undistorts_and_counts_the_camera_infos_it_cannot_use() {
+    let (w, h) = (56u32, 42u32);
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("camera.mcap");
+    let mut bag = BagWriter::create(&input).unwrap();
+    let info_topic = bag
+        .add_topic::<CameraInfo>("/cam/camera_info", &Qos::default())
+        .unwrap();
+    let image_topic = bag
+        .add_topic::<Image>("/cam/image_raw", &Qos::default())
+        .unwrap();
+    // Frames 0..4: a barrel-distorted camera; 4 and 5: an unknown model; 6: plumb_bob with
+    // four coefficients.
+    for i in 0..7i64 {
+        let header = Header {
+            stamp: Time::from_nanos(1_000_000_000 + i * 100_000_000),
+            frame_id: "cam".into(),
+        };
+        let mut info = CameraInfo::centred(header.clone(), w, h, 45.0);
+        info.d = vec![-0.2, 0.04, 0.0, 0.0, 0.0];
+        if i >= 4 {
+            info.distortion_model = "kannala_brandt".into();
+        }
+        if i == 6 {
+            info.distortion_model = "plumb_bob".into();
+            info.d.truncate(4);
+        }
+        let t = header.stamp.to_nanos() as u64;
+        bag.write(info_topic, &info, t).unwrap();
+        let image = Image {
+            header,
+            width: w,
+            height: h,
+            encoding: "yuv422_yuy2".into(),
+            step: 2 * w,
+            data: (0..2 * w * h).map(|v| (v * 13 % 251) as u8).collect(),
+            ..Default::default()
+        };
+        bag.write(image_topic, &image, t + 1).unwrap();
+    }
+    bag.finish().unwrap();
+    let run = |rectify| {
+        let opts = ReplayOptions {
+            progress: false,
+            rectify,
+            engine: EngineConfig {
+                window: 2,
+                ..EngineConfig::default()
+            },
+            ..ReplayOptions::default()
+        };
+        let out = dir.path().join(format!("out-{rectify:?}.mcap"));
+        replay(&input, &out, &mut PlaneModel::new(28), &opts).unwrap()
+    };
+    let s = run(RectifyMode::Auto);
+    assert_eq!((s.frames_read, s.frames_used), (7, 4), "{s}");
+    assert_eq!(s.dropped["unknown distortion model"], 2, "{s}");
+    assert!(s.first_drop["unknown distortion model"].contains("\"kannala_brandt\""));
+    assert_eq!(s.dropped["wrong distortion coefficient count"], 1, "{s}");
+    let first = &s.first_drop["wrong distortion coefficient count"];
+    assert!(
+        first.contains("takes 5") && first.contains("image #6"),
+        "{first}"
+    );
+    // `off`: the stream is taken as rectified and D is not read.
+    let s = run(RectifyMode::Off);
+    assert_eq!((s.frames_used, s.dropped.len()), (7, 0), "{s}");
 }

@@ -412,10 +412,13 @@ fn a_replay_without_a_used_frame_is_an_error_with_its_summary() {
         panic!("{err:?}");
     };
     assert_eq!((s.frames_read, s.frames_used), (3, 0));
-    assert_eq!(s.dropped["camera_info without intrinsics"], 3, "{s}");
+    // f = -1 and 0 have no focal length; f = NaN is not finite (named as such, as the node
+    // names it).
+    assert_eq!(s.dropped["camera_info without intrinsics"], 2, "{s}");
+    assert_eq!(s.dropped["camera_info not finite"], 1, "{s}");
     assert!(
         err.to_string()
-            .contains("dropped 3: camera_info without intrinsics"),
+            .contains("dropped 2: camera_info without intrinsics"),
         "{err}"
     );
 }
