@@ -194,9 +194,9 @@ impl Encoding {
                 for y in 0..h {
                     let luma = &data[y * step..];
                     let vu = &chroma[(y / 2) * step..];
-                    for x in 0..w {
+                    for (x, &l) in luma[..w].iter().enumerate() {
                         let c = 2 * (x / 2);
-                        out.extend_from_slice(&yuv_to_rgb(luma[x], vu[c + 1], vu[c]));
+                        out.extend_from_slice(&yuv_to_rgb(l, vu[c + 1], vu[c]));
                     }
                 }
             }
@@ -205,8 +205,8 @@ impl Encoding {
                 for y in 0..h {
                     let luma = &data[y * step..];
                     let uv = &chroma[y * 2 * step..];
-                    for x in 0..w {
-                        out.extend_from_slice(&yuv_to_rgb(luma[x], uv[2 * x], uv[2 * x + 1]));
+                    for (&l, c) in luma[..w].iter().zip(uv.chunks_exact(2)) {
+                        out.extend_from_slice(&yuv_to_rgb(l, c[0], c[1]));
                     }
                 }
             }
