@@ -26,6 +26,7 @@
     subscribe_compressed: false  # deprecated alias of image_transport: compressed
     lifecycle: false       # managed node: start unconfigured, `ros2 lifecycle set` drives it
     use_sim_time: false    # report times on /clock (rosgraph_msgs/Clock)
+    rectify: auto          # auto (undistort when camera_info D is non-zero) | on | off (images already rectified)
     output_qos:
       reliability: best_effort   # best_effort | reliable: points, motion, depth (the rest is always reliable)
       depth: 2

@@ -7,7 +7,9 @@
 //! token and `**` any number (`/**` matches every node). Nested maps flatten to dotted names.
 
 use super::args::RosArgs;
-use crate::pipeline::{EngineConfig, MotionSource, SyncConfig, TrackMode, TrackSource};
+use crate::pipeline::{
+    EngineConfig, MotionSource, RectifyMode, SyncConfig, TrackMode, TrackSource,
+};
 use crate::ranges::{self, Count, Real};
 use anyhow::{anyhow, bail, Context};
 use ros2_client::ParameterValue;
@@ -252,6 +254,13 @@ pub fn declarations() -> Vec<Decl> {
             change: Change::Startup,
             description: "paired frames waiting for the worker (1..=1000); when full the oldest is dropped",
             check: |v| count_in(v, &ranges::QUEUE),
+        },
+        Decl {
+            name: "rectify",
+            default: P::String(value_name(&d.rectify)),
+            change: Change::Startup,
+            description: "undistort by camera_info D/R/P before preprocessing: auto (when D is non-zero), on or off (the images are rectified)",
+            check: one_of_enum::<RectifyMode>,
         },
         Decl {
             name: "info_max_age",
@@ -557,6 +566,8 @@ pub struct Settings {
     pub lifecycle: bool,
     /// Report times on `/clock`.
     pub use_sim_time: bool,
+    /// Undistortion of the input images (`pipeline::rectify`).
+    pub rectify: RectifyMode,
     pub output_reliable: bool,
     pub output_depth: usize,
     pub publish: Publish,
@@ -634,6 +645,7 @@ impl Default for Settings {
             image_transport: ImageTransport::Raw,
             lifecycle: false,
             use_sim_time: false,
+            rectify: RectifyMode::default(),
             output_reliable: false,
             output_depth: 2,
             publish: Publish::default(),
@@ -702,6 +714,7 @@ impl Settings {
             },
             lifecycle: b("lifecycle"),
             use_sim_time: b("use_sim_time"),
+            rectify: parse_enum(&s("rectify")).unwrap_or_default(),
             output_reliable: s("output_qos.reliability") == "reliable",
             output_depth: i("output_qos.depth").max(1),
             publish: Publish {

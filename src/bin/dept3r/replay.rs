@@ -13,7 +13,7 @@ use dept3r::pipeline::engine::DEFAULT_DEVICE;
 use dept3r::pipeline::model::NetworkModel;
 use dept3r::pipeline::topics::default_node_fqn;
 use dept3r::pipeline::{
-    EngineConfig, MotionSource, SyncConfig, TrackMode, TrackSource, WindowModel,
+    EngineConfig, MotionSource, RectifyMode, SyncConfig, TrackMode, TrackSource, WindowModel,
 };
 use dept3r::ranges;
 use std::path::{Path, PathBuf};
@@ -106,6 +106,10 @@ pub struct Args {
     #[arg(long, default_value_t = SyncConfig::default().info_max_age_ns as f64 / 1e9,
           value_parser = |s: &str| ranges::INFO_MAX_AGE_S.parse(s))]
     pub info_max_age: f64,
+    /// Undistort each image by its camera_info (D, R, P) before preprocessing: `auto` when D
+    /// has a non-zero coefficient, `on` always, `off` for images that are already rectified.
+    #[arg(long, value_enum, default_value_t = RectifyMode::default())]
+    pub rectify: RectifyMode,
     /// World frame name announced on /tf.
     #[arg(long, default_value_t = EngineConfig::default().world_frame)]
     pub world_frame: String,
@@ -191,6 +195,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             info_max_age_ns: (args.info_max_age * 1e9).round() as i64,
             ..SyncConfig::default()
         },
+        rectify: args.rectify,
         #[cfg(feature = "ipc")]
         ipc: args.ipc.map(|node| IpcTarget {
             prefix: args.ipc_prefix,
@@ -273,7 +278,7 @@ mod tests {
     }
 
     /// The node parameters that `dept3r replay` takes as flags too.
-    const SHARED: [&str; 15] = [
+    const SHARED: [&str; 16] = [
         "model.weights",
         "model.config",
         "model.input_width",
@@ -289,6 +294,7 @@ mod tests {
         "world_frame",
         "sync_slop",
         "info_max_age",
+        "rectify",
     ];
 
     #[test]
