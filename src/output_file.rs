@@ -5,6 +5,9 @@
 //! is created), the content goes to `.NAME.partial-PID` beside it, and a rename puts it in
 //! place once complete. A partial file whose writer died (`kill -9`, power loss) is left for
 //! `dept3r bag recover` until the next writer of the same target removes it.
+//!
+//! A rosbag2 directory output follows the same rule as a whole: it is built as the directory
+//! `.NAME.partial-PID` and renamed into place when complete ([`check_dir_target`]).
 
 use anyhow::{bail, Context};
 use std::path::{Path, PathBuf};
@@ -44,6 +47,32 @@ pub fn check_target(path: &Path) -> anyhow::Result<()> {
     )
 }
 
+/// Refuses a directory target that exists and is not an empty directory: a rosbag2 output
+/// directory is never merged into or replaced (as `ros2 bag record` refuses an existing one);
+/// an empty one is replaced by the rename.
+pub fn check_dir_target(path: &Path) -> anyhow::Result<()> {
+    match std::fs::metadata(path) {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+        Err(e) => Err(e).with_context(|| format!("cannot inspect output path {}", path.display())),
+        Ok(m) if !m.is_dir() => bail!(
+            "refusing to write the bag directory {}: a file of that name exists (a path ending \
+             in .mcap writes a single file)",
+            path.display()
+        ),
+        Ok(_) => {
+            let mut entries = std::fs::read_dir(path)
+                .with_context(|| format!("cannot list output directory {}", path.display()))?;
+            if entries.next().is_some() {
+                bail!(
+                    "refusing to write the bag directory {}: it exists and is not empty",
+                    path.display()
+                );
+            }
+            Ok(())
+        }
+    }
+}
+
 /// The temporary name of `dst` while process `pid` writes it: `.NAME.partial-PID` beside it.
 pub fn partial_path(dst: &Path, pid: u32) -> anyhow::Result<PathBuf> {
     let name = dst
@@ -76,8 +105,9 @@ pub fn pid_alive(pid: u32) -> bool {
     r == 0 || std::io::Error::last_os_error().raw_os_error() != Some(libc::ESRCH)
 }
 
-/// Removes the partial files of `dst` left by dead writers that belong to the current user;
-/// returns what was removed. A live writer's file, or another user's, is kept.
+/// Removes the partial files (or partial bag directories) of `dst` left by dead writers that
+/// belong to the current user; returns what was removed. A live writer's, or another user's,
+/// is kept.
 pub fn remove_stale_partials(dst: &Path) -> Vec<PathBuf> {
     use std::os::unix::fs::MetadataExt;
     let Some(name) = dst.file_name().map(|n| n.to_string_lossy().into_owned()) else {
@@ -102,10 +132,16 @@ pub fn remove_stale_partials(dst: &Path) -> Vec<PathBuf> {
         let Ok(meta) = std::fs::symlink_metadata(&path) else {
             continue;
         };
-        if !meta.file_type().is_file() || meta.uid() != uid || pid_alive(pid) {
+        let ft = meta.file_type();
+        if !(ft.is_file() || ft.is_dir()) || meta.uid() != uid || pid_alive(pid) {
             continue;
         }
-        match std::fs::remove_file(&path) {
+        let removal = if ft.is_dir() {
+            std::fs::remove_dir_all(&path)
+        } else {
+            std::fs::remove_file(&path)
+        };
+        match removal {
             Ok(()) => {
                 tracing::warn!(
                     "removed stale partial output {} ({} bytes) of process {pid}, which is gone \
@@ -193,6 +229,20 @@ mod tests {
     }
 
     #[test]
+    fn bag_directories_go_only_to_new_or_empty_directories() {
+        let d = tempfile::tempdir().unwrap();
+        check_dir_target(&d.path().join("new")).unwrap();
+        let empty = d.path().join("empty");
+        std::fs::create_dir(&empty).unwrap();
+        check_dir_target(&empty).unwrap();
+        std::fs::write(empty.join("f"), b"x").unwrap();
+        let e = check_dir_target(&empty).unwrap_err().to_string();
+        assert!(e.contains("not empty") && e.contains("empty"), "{e}");
+        let e = check_dir_target(&empty.join("f")).unwrap_err().to_string();
+        assert!(e.contains("a file of that name exists"), "{e}");
+    }
+
+    #[test]
     fn only_dead_writers_partials_are_removed() {
         let d = tempfile::tempdir().unwrap();
         let dst = d.path().join("o.mcap");
@@ -211,6 +261,13 @@ mod tests {
         }
         assert_eq!(remove_stale_partials(&dst), vec![dead_file.clone()]);
         assert!(!dead_file.exists() && live_file.exists() && other.exists());
+        // A dead writer's partial bag directory goes too, with what it holds.
+        let bag = d.path().join("run");
+        let dead_dir = partial_path(&bag, dead).unwrap();
+        std::fs::create_dir(&dead_dir).unwrap();
+        std::fs::write(dead_dir.join("x"), b"x").unwrap();
+        assert_eq!(remove_stale_partials(&bag), vec![dead_dir.clone()]);
+        assert!(!dead_dir.exists());
         assert_eq!(partial_pid(".o.mcap.partial-12", "o.mcap"), Some(12));
         assert_eq!(partial_pid(".o.mcap.partial-", "o.mcap"), None);
         assert_eq!(partial_pid(".o.mcap.partial-1x", "o.mcap"), None);

@@ -16,22 +16,35 @@ pub const DEFAULT_RECORD_LENGTH_LIMIT: usize = 256 << 20;
 
 const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
 
-/// The `.mcap` file of `path`: the path itself, or the single `.mcap` of a rosbag2 directory.
+/// The `.mcap` file of `path`: the path itself, or the single `.mcap` of a directory. A
+/// directory without one but with a single partial `.mcap` (`.NAME.mcap.partial-PID`, what a
+/// killed writer leaves in its partial bag directory) gives that file, for `bag recover`.
 pub fn resolve_mcap(path: &Path) -> anyhow::Result<PathBuf> {
     if !path.is_dir() {
         return Ok(path.to_path_buf());
     }
-    let mut files: Vec<PathBuf> = std::fs::read_dir(path)
+    let entries: Vec<PathBuf> = std::fs::read_dir(path)
         .with_context(|| format!("cannot list bag directory {}", path.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
         .collect();
-    files.sort();
+    let pick = |keep: &dyn Fn(&str) -> bool| -> Vec<PathBuf> {
+        let mut v: Vec<PathBuf> = entries
+            .iter()
+            .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(keep))
+            .cloned()
+            .collect();
+        v.sort();
+        v
+    };
+    let mut files = pick(&|n| n.ends_with(".mcap"));
+    if files.is_empty() {
+        files = pick(&|n| n.starts_with('.') && n.contains(".mcap.partial-"));
+    }
     match files.len() {
         1 => Ok(files.remove(0)),
         0 => bail!("bag directory {} contains no .mcap file", path.display()),
         n => bail!(
-            "bag directory {} holds {n} .mcap files (a split bag); replay one file at a time",
+            "bag directory {} holds {n} .mcap files (a split bag); give one file",
             path.display()
         ),
     }

@@ -1,9 +1,11 @@
-//! Replay: read images and CameraInfo from a bag, run the pipeline, write the outputs to a new
-//! bag. The library function behind `dept3r replay`, taking the model as `&mut dyn WindowModel`
+//! Replay: read images and CameraInfo from a bag (an `.mcap` or `.db3` file, or a rosbag2
+//! directory, split or not), run the pipeline, write the outputs to a new bag (a `.mcap` file,
+//! or a rosbag2 directory with its metadata.yaml, see [`BagWriter::create_output`]). The library function behind `dept3r replay`, taking the model as `&mut dyn WindowModel`
 //! so tests can drive it with the deterministic test model.
 
 use super::error::BagError;
-use super::reader::{BagReader, DataCrc, SkippedChunk, DEFAULT_RECORD_LENGTH_LIMIT};
+use super::reader::{DataCrc, SkippedChunk, DEFAULT_RECORD_LENGTH_LIMIT};
+use super::source::BagSource;
 use super::writer::{BagWriter, Qos};
 use crate::msgs::dept3r::{TrackArray, WindowState};
 use crate::msgs::sensor::{CameraInfo, CompressedImage, Image, PointCloud2};
@@ -80,6 +82,10 @@ pub struct ReplayOptions {
     /// Set (by a signal handler, say) to stop after the current message: the output is
     /// completed with what was written and the summary says `interrupted`.
     pub interrupt: Option<Arc<AtomicBool>>,
+    /// Also write the input images that entered the window (as read, on their own topic) and
+    /// the CameraInfo each was paired with (on the camera_info topic, at the image's log
+    /// time), so a viewer shows the inputs beside the outputs.
+    pub with_inputs: bool,
 }
 
 /// Where a replay publishes its zero-copy outputs: services `<prefix>/<node>/<output>`.
@@ -110,6 +116,7 @@ impl Default for ReplayOptions {
             ipc: None,
             strict: false,
             interrupt: None,
+            with_inputs: false,
         }
     }
 }
@@ -152,6 +159,15 @@ pub struct ReplaySummary {
     /// Damaged input chunks that were skipped (offset and reason).
     pub skipped_chunks: Vec<SkippedChunk>,
     pub data_crc: DataCrc,
+    /// Input messages skipped one by one (sqlite3 rows that cannot be a message: unknown
+    /// topic id, oversized or non-blob data; per-message compression that fails), with the
+    /// first one named.
+    pub skipped_messages: u64,
+    pub first_skipped_message: Option<String>,
+    /// Where the input's metadata.yaml disagrees with its files (message counts).
+    pub metadata_mismatches: Vec<String>,
+    /// Input images and CameraInfo copied to the output ([`ReplayOptions::with_inputs`]).
+    pub inputs_written: u64,
     /// The replay was stopped by [`ReplayOptions::interrupt`]; the outputs cover the part
     /// before.
     pub interrupted: bool,
@@ -245,6 +261,13 @@ impl fmt::Display for ReplaySummary {
             "  windows: {} ({} resets), {} messages written",
             self.windows, self.resets, self.messages_written
         )?;
+        if self.inputs_written > 0 {
+            writeln!(
+                f,
+                "  inputs: {} images and camera_info copied to the output",
+                self.inputs_written
+            )?;
+        }
         for (cause, n) in &self.windows_dropped {
             match self.first_window_drop.get(cause) {
                 Some(d) => writeln!(f, "    windows dropped {n}: {cause} (first: {d})")?,
@@ -282,6 +305,17 @@ impl fmt::Display for ReplaySummary {
             for c in &self.skipped_chunks {
                 writeln!(f, "    skipped chunk at {c}")?;
             }
+        }
+        if self.skipped_messages > 0 {
+            writeln!(
+                f,
+                "  WARNING: {} input message(s) skipped, first: {}",
+                self.skipped_messages,
+                self.first_skipped_message.as_deref().unwrap_or("?")
+            )?;
+        }
+        for m in &self.metadata_mismatches {
+            writeln!(f, "  WARNING: {m}")?;
         }
         if let DataCrc::Bad { .. } = self.data_crc {
             writeln!(f, "  WARNING: input data section CRC {}", self.data_crc)?;
@@ -371,14 +405,62 @@ struct Run<'a, 'm> {
     ipc: Option<OutputPublisher>,
     /// What is written to the bag.
     outputs: OutputSet,
+    /// The input copy's channels ([`ReplayOptions::with_inputs`]).
+    inputs: Option<InputChannels>,
+}
+
+/// Where the input copy goes: the image topic (in its own type) and the camera_info topic,
+/// added when the first frame is used.
+#[derive(Default)]
+struct InputChannels {
+    image: Option<u16>,
+    info: Option<u16>,
+    image_topic: String,
+    info_topic: String,
+}
+
+impl InputChannels {
+    fn write(&mut self, w: &mut BagWriter, tag: &Tag, info: &CameraInfo) -> anyhow::Result<u64> {
+        let Some(raw) = &tag.raw else {
+            return Ok(0);
+        };
+        let q = Qos::default();
+        let image = match self.image {
+            Some(c) => c,
+            None => {
+                let c = match tag.kind {
+                    ImageKind::Raw => w.add_topic::<Image>(&self.image_topic, &q)?,
+                    ImageKind::Compressed => {
+                        w.add_topic::<CompressedImage>(&self.image_topic, &q)?
+                    }
+                };
+                *self.image.insert(c)
+            }
+        };
+        w.write_cdr(image, raw, tag.log_time)?;
+        if self.info_topic.is_empty() {
+            return Ok(1);
+        }
+        let ch = match self.info {
+            Some(c) => c,
+            None => *self
+                .info
+                .insert(w.add_topic::<CameraInfo>(&self.info_topic, &q)?),
+        };
+        w.write(ch, info, tag.log_time)?;
+        Ok(2)
+    }
 }
 
 /// What the replay carries with each image through the pairing: its log time and its index on
-/// the image topic, so a drop names the image a reader of the bag can find.
-#[derive(Debug, Clone, Copy)]
+/// the image topic, so a drop names the image a reader of the bag can find; with
+/// [`ReplayOptions::with_inputs`], the message itself, for the input copy.
+#[derive(Debug, Clone)]
 struct Tag {
     log_time: u64,
     index: u64,
+    kind: ImageKind,
+    raw: Option<Arc<[u8]>>,
 }
 
 impl Run<'_, '_> {
@@ -415,7 +497,15 @@ impl Run<'_, '_> {
                     "image #{} stamped {:?}, log time {}",
                     tag.index, header.stamp, tag.log_time
                 );
-                match self.engine.push(header, &rgb, &info)? {
+                let step = self.engine.push(header, &rgb, &info)?;
+                if !matches!(step, Step::Rejected(_)) {
+                    if let Some(inputs) = &mut self.inputs {
+                        self.summary.inputs_written += inputs
+                            .write(self.writer, &tag, &info)
+                            .map_err(BagError::Write)?;
+                    }
+                }
+                match step {
                     Step::Rejected(r) => {
                         let detail = format!("{} ({at})", r.detail);
                         tracing::debug!("frame dropped: {}: {detail}", r.reason);
@@ -482,7 +572,7 @@ pub fn replay(
             )));
         }
     }
-    let mut reader = BagReader::open(input, opts.record_length_limit).map_err(BagError::Read)?;
+    let mut reader = BagSource::open(input, opts.record_length_limit).map_err(BagError::Read)?;
     if reader.profile() != "ros2" {
         tracing::warn!(
             "{} has MCAP profile {:?}, not \"ros2\"; decoding ROS 2 channels anyway",
@@ -497,7 +587,7 @@ pub fn replay(
         info_topic: opts.info_topic.clone(),
         ..Default::default()
     };
-    let mut writer = BagWriter::create(output).map_err(BagError::Write)?;
+    let mut writer = BagWriter::create_output(output, None).map_err(BagError::Write)?;
     let topics = Topics::add(&mut writer, &opts.namespace)?;
     let bar = if opts.progress && std::io::stderr().is_terminal() {
         let b = indicatif::ProgressBar::new(reader.size());
@@ -525,6 +615,7 @@ pub fn replay(
         writer: &mut writer,
         topics: &topics,
         summary: &mut summary,
+        inputs: opts.with_inputs.then(InputChannels::default),
         ipc: match &opts.ipc {
             Some(t) => Some(
                 OutputPublisher::new(&t.prefix, &t.node).map_err(|e| BagError::Ipc(e.into()))?,
@@ -617,6 +708,11 @@ pub fn replay(
                     expected: CameraInfo::type_name().to_string(),
                 });
             }
+            if let Some(inputs) = &mut run.inputs {
+                if inputs.info_topic.is_empty() {
+                    inputs.info_topic = ch.topic.clone();
+                }
+            }
             match from_cdr::<CameraInfo>(&msg.data) {
                 Ok(info) => {
                     if let Some(p) = ingest.push_info(info) {
@@ -657,9 +753,16 @@ pub fn replay(
         {
             break;
         }
+        if let Some(inputs) = &mut run.inputs {
+            if inputs.image_topic.is_empty() {
+                inputs.image_topic = ch.topic.clone();
+            }
+        }
         let tag = Tag {
             log_time: msg.log_time,
             index: run.summary.frames_read,
+            kind,
+            raw: run.inputs.is_some().then(|| Arc::from(&msg.data[..])),
         };
         run.summary.frames_read += 1;
         for p in ingest.push_cdr(kind, &msg.data, tag) {
@@ -682,9 +785,19 @@ pub fn replay(
     }
     drop(run);
     bar.finish_and_clear();
-    summary.truncated = reader.truncated().map(str::to_string);
-    summary.skipped_chunks = reader.stats().skipped.clone();
-    summary.data_crc = reader.stats().data_crc;
+    summary.truncated = reader.truncated();
+    summary.skipped_chunks = reader.skipped_chunks();
+    summary.data_crc = reader.data_crc();
+    (summary.skipped_messages, summary.first_skipped_message) = reader.skipped_messages();
+    summary.metadata_mismatches = reader.metadata_mismatches();
+    for m in &summary.metadata_mismatches {
+        tracing::warn!("{}: {m}", summary.input.display());
+    }
+    if opts.strict {
+        if let Some(p) = reader.integrity_problem() {
+            return Err(BagError::Integrity(p));
+        }
+    }
     summary.image_topic = image_topic;
     summary.info_topic = info_topic;
     let seen = || {
@@ -716,7 +829,7 @@ pub fn replay(
         return Err(BagError::NoFramesUsed(Box::new(summary)));
     }
     summary.messages_written = writer.messages();
-    writer
+    summary.output = writer
         .finish()
         .with_context(|| format!("cannot complete output {}", output.display()))
         .map_err(BagError::Write)?;

@@ -2,10 +2,13 @@
 (decodes from the embedded schema text) and rosbags (AnyReader with the embedded msgdefs, QoS
 metadata parsed, every message re-serialized and compared byte for byte with what Rust wrote).
 
-usage: check_output.py OUT.mcap EXPECT.json
+usage: check_output.py OUT EXPECT.json
+OUT: a .mcap file, or a rosbag2 directory (its .mcap is decoded by mcap-ros2-support; rosbags reads
+     the directory through its metadata.yaml, checked by check_rosbag2_dir.py)
 EXPECT: {"stamps": [[sec, nsec], ..], "log_times": [..], "frame_id": .., "world_frame": ..,
          "namespace": .., "height": H, "width": W, "window": N, "has_motion": bool,
-         "motion_steps": frames from the motion source to the query, "track_len": positions per track}
+         "motion_steps": frames from the motion source to the query, "track_len": positions per track,
+         "inputs": {topic: [type, count], ..} (optional: the input copy of --with-inputs)}
 """
 
 import json
@@ -41,12 +44,16 @@ def main():
         types[ns + "/motion"] = "sensor_msgs/msg/PointCloud2"
     stamps = [tuple(s) for s in exp["stamps"]]
     n = len(stamps)
+    inputs = exp.get("inputs", {})
+    mcap_file = out
+    if out.is_dir():
+        (mcap_file,) = sorted(out.glob("*.mcap"))
 
     # --- mcap-ros2-support
     from mcap_ros2.reader import read_ros2_messages
 
     by_topic = {}
-    for m in read_ros2_messages(str(out)):
+    for m in read_ros2_messages(str(mcap_file)):
         by_topic.setdefault(m.channel.topic, []).append(m)
         check(m.schema.encoding == "ros2msg", "schema encoding %s" % m.schema.encoding)
         check(m.channel.message_encoding == "cdr", "message encoding")
@@ -62,8 +69,16 @@ def main():
             check((hdr.stamp.sec, hdr.stamp.nanosec) == stamps[i], "%s stamp %s" % (topic, hdr.stamp))
             want_frame = exp["world_frame"] if topic in ("/tf", ns + "/window_state") else exp["frame_id"]
             check(hdr.frame_id == want_frame, "%s frame_id %r" % (topic, hdr.frame_id))
-    extra = set(by_topic) - set(types)
+    extra = set(by_topic) - set(types) - set(inputs)
     check(not extra, "unexpected topics %s" % extra)
+    for topic, (t, count) in inputs.items():
+        msgs = by_topic.get(topic, [])
+        check(len(msgs) == count, "input %s: %d messages, expected %d" % (topic, len(msgs), count))
+        for m in msgs:
+            check(m.schema.name == t, "input %s type %s" % (topic, m.schema.name))
+        # Each input sits at the log time of an output or of a frame that entered the window.
+        if t.endswith("Image") and msgs:
+            check(m.ros_msg.header.frame_id == exp["frame_id"], "input frame_id")
 
     h, w = exp["height"], exp["width"]
     for i, m in enumerate(by_topic.get(ns + "/points", [])):
@@ -124,7 +139,7 @@ def main():
 
     with AnyReader([out]) as r:
         conns = {c.topic: c for c in r.connections}
-        check(set(conns) == set(types), "rosbags topics %s" % sorted(conns))
+        check(set(conns) == set(types) | set(inputs), "rosbags topics %s" % sorted(conns))
         for topic, t in types.items():
             c = conns.get(topic)
             if c is None:
@@ -138,7 +153,8 @@ def main():
             again = bytes(r.typestore.serialize_cdr(msg, c.msgtype))
             check(again == bytes(raw), "%s: rosbags re-serialization differs" % c.topic)
             count += 1
-        check(count == n * len(types), "rosbags read %d messages" % count)
+        want = n * len(types) + sum(c for _, c in inputs.values())
+        check(count == want, "rosbags read %d messages, expected %d" % (count, want))
 
     for f in FAIL[:30]:
         print("FAIL", f)

@@ -2,9 +2,11 @@
 
 usage: make_bag.py {rosbags|mcap} OUT [--kind normal|topicless|empty] [--frames N]
                    [--encodings rgb8,bgr8,...] [--width W] [--height H] [--chunk-size B]
+                   [--storage mcap|sqlite3] [--split K]
 
-rosbags writes a rosbag2 directory (metadata.yaml + uncompressed .mcap, Humble typestore) with
-each CameraInfo after its image; mcap-ros2-support writes a bare zstd .mcap from dicts and schema
+rosbags writes a rosbag2 directory (metadata.yaml + uncompressed .mcap or sqlite3 .db3, Humble
+typestore) with each CameraInfo after its image; with --split K, frames from K on go to a
+second storage file OUT_1 and metadata.yaml lists both (as rosbag2's --max-bag-size does); mcap-ros2-support writes a bare zstd .mcap from dicts and schema
 text, with each CameraInfo before its image. Frame i has stamp 1.7e9 s + i * 0.1 s.
 """
 
@@ -39,6 +41,51 @@ def k_of(w, h):
 
 
 def with_rosbags(args):
+    if args.split is None:
+        return write_rosbags(args, args.out, range(args.frames))
+    split_rosbags(args)
+
+
+def split_rosbags(args):
+    """Two rosbags bags (frames before and from K), joined into one directory whose
+    metadata.yaml lists both files with their counts, as rosbag2 writes a split bag."""
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    from ruamel.yaml import YAML  # rosbags' own YAML library
+
+    yaml = YAML(typ="safe")
+    out = Path(args.out)
+    out.mkdir()
+    merged = None
+    with tempfile.TemporaryDirectory() as tmp:
+        for part, frames_of in enumerate([range(args.split), range(args.split, args.frames)]):
+            d = Path(tmp) / ("p%d" % part)
+            write_rosbags(args, d, frames_of)
+            meta = yaml.load((d / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+            (src,) = meta["relative_file_paths"]
+            name = "%s_%d%s" % (out.name, part, Path(src).suffix)
+            shutil.move(str(d / src), str(out / name))
+            meta["files"][0]["path"] = name
+            if merged is None:
+                merged = meta
+                merged["relative_file_paths"] = [name]
+                continue
+            merged["relative_file_paths"].append(name)
+            merged["files"].append(meta["files"][0])
+            merged["message_count"] += meta["message_count"]
+            end = max(meta["starting_time"]["nanoseconds_since_epoch"] + meta["duration"]["nanoseconds"],
+                      merged["starting_time"]["nanoseconds_since_epoch"] + merged["duration"]["nanoseconds"])
+            merged["duration"]["nanoseconds"] = end - merged["starting_time"]["nanoseconds_since_epoch"]
+            counts = {t["topic_metadata"]["name"]: t for t in merged["topics_with_message_count"]}
+            for t in meta["topics_with_message_count"]:
+                counts[t["topic_metadata"]["name"]]["message_count"] += t["message_count"]
+    with open(out / "metadata.yaml", "w") as f:
+        yaml.dump({"rosbag2_bagfile_information": merged}, f)
+
+
+def write_rosbags(args, out, frames_of):
     from rosbags.rosbag2 import StoragePlugin, Writer
 
     ts = get_typestore(Stores.ROS2_HUMBLE)
@@ -48,7 +95,8 @@ def with_rosbags(args):
     Info = ts.types["sensor_msgs/msg/CameraInfo"]
     Roi = ts.types["sensor_msgs/msg/RegionOfInterest"]
     String = ts.types["std_msgs/msg/String"]
-    with Writer(args.out, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+    plugin = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}[args.storage]
+    with Writer(out, version=9 if args.storage == "mcap" else 8, storage_plugin=plugin) as w:
         if args.kind == "empty":
             w.add_connection("/cam/image_raw", "sensor_msgs/msg/Image", typestore=ts)
             return
@@ -60,6 +108,8 @@ def with_rosbags(args):
         ci = w.add_connection("/cam/image_raw", "sensor_msgs/msg/Image", typestore=ts)
         cc = w.add_connection("/cam/camera_info", "sensor_msgs/msg/CameraInfo", typestore=ts)
         for i, stamp, enc, wd, h, step, data in frames(args):
+            if i not in frames_of:
+                continue
             hdr = Header(stamp=Time(sec=stamp // 10**9, nanosec=stamp % 10**9), frame_id="cam_optical")
             img = Image(header=hdr, height=h, width=wd, encoding=enc, is_bigendian=0, step=step, data=data)
             info = Info(header=hdr, height=h, width=wd, distortion_model="plumb_bob",
@@ -112,6 +162,8 @@ def main():
     ap.add_argument("--width", type=int, default=56)
     ap.add_argument("--height", type=int, default=42)
     ap.add_argument("--chunk-size", type=int, default=1 << 20, help="mcap writer only")
+    ap.add_argument("--storage", default="mcap", choices=["mcap", "sqlite3"], help="rosbags writer only")
+    ap.add_argument("--split", type=int, help="rosbags writer only: frames from K in a second file")
     args = ap.parse_args()
     {"rosbags": with_rosbags, "mcap": with_mcap}[args.writer](args)
     print("wrote", args.out)

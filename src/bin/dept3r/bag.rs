@@ -23,7 +23,9 @@ Salvage a damaged or unfinished bag into a complete one.
 
 A `dept3r replay` writes its output as `.NAME.partial-PID` beside the requested name and renames \
 it when complete; it ends a chunk after every window, so a replay killed with SIGKILL (or a \
-crash, or power loss) leaves a partial file holding every window but the last. `bag recover` \
+crash, or power loss) leaves a partial file holding every window but the last (a rosbag2 \
+directory output leaves the partial directory `.NAME.partial-PID/` holding it; give either). \
+`bag recover` \
 reads such a file (or any cut or damaged MCAP file) up to its last complete chunk, skipping \
 chunks whose CRC or compression is bad, and writes every readable message, with its channel, \
 schema, times and sequence number, to a new bag with a summary and footer, which the mcap \
@@ -36,7 +38,7 @@ Example: dept3r bag recover out/.run.mcap.partial-4242 --out out/run-recovered.m
 
 #[derive(clap::Args, Debug)]
 pub struct RecoverArgs {
-    /// The damaged or partial bag (e.g. `.NAME.partial-PID`).
+    /// The damaged or partial bag (e.g. `.NAME.partial-PID`), or a directory holding it.
     pub input: PathBuf,
     /// The complete bag to write (a new path or a regular file).
     #[arg(long)]

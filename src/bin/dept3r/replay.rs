@@ -1,5 +1,6 @@
-//! `dept3r replay IN.mcap --out OUT.mcap`: run the pipeline over a ROS 2 bag and write its
-//! outputs to a new bag. Argument parsing only; the work is `dept3r::bag::replay`.
+//! `dept3r replay IN --out OUT`: run the pipeline over a ROS 2 bag (an `.mcap` or `.db3`
+//! file, or a rosbag2 directory) and write its outputs to a new bag (`OUT.mcap`, or the rosbag2
+//! directory `OUT`). Argument parsing only; the work is `dept3r::bag::replay`.
 //!
 //! A flag that sets what a `dept3r_node` parameter sets is that parameter's name in kebab case
 //! (dots and underscores become `-`: `model.input_width` is `--model-input-width`), in the
@@ -20,11 +21,18 @@ use std::sync::Arc;
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Input bag: a ROS 2 .mcap file or a rosbag2 directory holding one.
+    /// Input bag: a rosbag2 directory (metadata.yaml with .mcap or sqlite3 .db3 storage, split
+    /// into several files or not), or a single .mcap or .db3 file.
     pub input: PathBuf,
-    /// Output .mcap (written to a temporary name and renamed when complete).
+    /// Output: a path ending in .mcap is that single file; any other path is a rosbag2
+    /// directory (OUT/OUT_0.mcap + OUT/metadata.yaml), which must be new or empty. Either is
+    /// built under a temporary name and renamed when complete.
     #[arg(long)]
     pub out: PathBuf,
+    /// Also write the input images the model used (as read, on their own topic) and the
+    /// CameraInfo each was paired with, so Foxglove or RViz show inputs beside outputs.
+    #[arg(long)]
+    pub with_inputs: bool,
     /// Image topic (sensor_msgs/Image or CompressedImage); default: the first in the bag.
     #[arg(long)]
     pub image_topic: Option<String>,
@@ -180,6 +188,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let signals = Signals::install()?;
     let opts = ReplayOptions {
         strict: args.strict,
+        with_inputs: args.with_inputs,
         interrupt: Some(signals.any.clone()),
         ..opts
     };
