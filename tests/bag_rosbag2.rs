@@ -313,7 +313,7 @@ fn corrupt_db3_files_fail_clearly_or_are_counted() {
 #[test]
 fn metadata_that_lies_about_the_files_fails_clearly_or_is_counted() {
     let dir = tempfile::tempdir().unwrap();
-    let (bag, db) = db3_bag(dir.path());
+    let (bag, _) = db3_bag(dir.path());
     let meta = bag.join("metadata.yaml");
     let text = std::fs::read_to_string(&meta).unwrap();
     let mut model = PlaneModel::new(28);
@@ -367,7 +367,6 @@ fn metadata_that_lies_about_the_files_fails_clearly_or_is_counted() {
         .to_string();
     assert!(e.contains("metadata.yaml"), "{e}");
     assert!(!dir.path().join("o3").exists());
-    let _ = db;
 }
 
 #[test]
