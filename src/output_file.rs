@@ -55,8 +55,8 @@ pub fn check_dir_target(path: &Path) -> anyhow::Result<()> {
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
         Err(e) => Err(e).with_context(|| format!("cannot inspect output path {}", path.display())),
         Ok(m) if !m.is_dir() => bail!(
-            "refusing to write the bag directory {}: a file of that name exists (a path ending \
-             in .mcap writes a single file)",
+            "refusing to write the bag directory {}: it exists and is not a directory (a path \
+             ending in .mcap writes a single file)",
             path.display()
         ),
         Ok(_) => {
@@ -239,7 +239,7 @@ mod tests {
         let e = check_dir_target(&empty).unwrap_err().to_string();
         assert!(e.contains("not empty") && e.contains("empty"), "{e}");
         let e = check_dir_target(&empty.join("f")).unwrap_err().to_string();
-        assert!(e.contains("a file of that name exists"), "{e}");
+        assert!(e.contains("exists and is not a directory"), "{e}");
     }
 
     #[test]

@@ -264,7 +264,7 @@ impl fmt::Display for ReplaySummary {
         if self.inputs_written > 0 {
             writeln!(
                 f,
-                "  inputs: {} images and camera_info copied to the output",
+                "  inputs: {} input messages (images, camera_info) copied to the output",
                 self.inputs_written
             )?;
         }

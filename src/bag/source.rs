@@ -20,7 +20,8 @@ use std::io::Read;
 use std::path::{Path, PathBuf};
 
 enum Storage {
-    Mcap(BagReader),
+    /// Boxed: the MCAP reader's state is several times the sqlite3 reader's.
+    Mcap(Box<BagReader>),
     Db3(Db3Reader),
 }
 
@@ -30,7 +31,7 @@ impl Storage {
         if is_sqlite(path) || path.extension().is_some_and(|e| e == "db3") {
             Ok(Storage::Db3(Db3Reader::open(path, limit)?))
         } else {
-            Ok(Storage::Mcap(BagReader::open(path, limit)?))
+            Ok(Storage::Mcap(Box::new(BagReader::open(path, limit)?)))
         }
     }
 
