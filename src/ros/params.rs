@@ -356,6 +356,7 @@ pub fn bounds(name: &str) -> Option<Bounds> {
         "window_size" => C(&ranges::WINDOW),
         "stride" => C(&ranges::STRIDE),
         "track_step" => C(&ranges::TRACK_STEP),
+        "track_chunk" => C(&ranges::TRACK_CHUNK_PARAM),
         "confidence_threshold" => R(&ranges::CONFIDENCE),
         "sync_slop" => R(&ranges::SYNC_SLOP_S),
         "info_max_age" => R(&ranges::INFO_MAX_AGE_S),

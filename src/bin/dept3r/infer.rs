@@ -68,7 +68,7 @@ pub struct Args {
     track_grid: Option<usize>,
     /// Queries per tracker run. The tracker's space attention mixes the tracks of one run,
     /// so a smaller chunk changes the tracks: they are upstream's exactly when every query
-    /// fits in one chunk. Default: as many as fit a 4 GiB activation budget (about 24k at
+    /// fits in one chunk. Default: as many as fit a 4 GiB activation budget (about 14k at
     /// 10 frames for VGGT-1B).
     #[arg(long, value_parser = |s: &str| dept3r::ranges::TRACK_CHUNK.parse_usize(s))]
     track_chunk: Option<usize>,

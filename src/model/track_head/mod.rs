@@ -19,9 +19,9 @@ use super::dpt::{DptHead, DptSpec};
 use crate::kernels::Backend;
 use tracker::Tracker;
 
-/// Bytes of update-former activations one chunk of queries may take, by default: about
-/// 24k queries at S = 10 with VGGT-1B's head, so the paper's 22.5k-query setting is one exact
-/// chunk.
+/// Bytes of update-former activations one chunk of queries may take, by default, by
+/// [`TrackHead::chunk_for_budget`]'s estimate: for VGGT-1B's head 35,853 queries at S = 4 and
+/// 14,341 at S = 10 (a larger chunk is exact for more queries and costs more memory).
 pub const DEFAULT_CHUNK_BUDGET: usize = 4 << 30;
 
 /// How a forward pass tracks.
