@@ -84,7 +84,7 @@ fn track_head_matches_pytorch() {
     for (name, ours, tol) in &checks {
         let d = max_abs_diff(ours, &golden[*name]);
         report.push(format!("{name}: {d:.2e} (bound {tol:.0e})"));
-        failed |= !(d < *tol);
+        failed |= d.is_nan() || d >= *tol;
     }
     assert!(!failed, "{}", report.join("\n"));
     // The tracks moved off the queries (the comparison is not of constants), and frame 0

@@ -36,7 +36,9 @@ fn frames() -> (Vec<Vec<u8>>, Tensor) {
         let mut hwc = vec![0u8; h * w * 3];
         for c in 0..3 {
             for i in 0..h * w {
-                let v = (chw[(f * 3 + c) * h * w + i] * 255.0).round().clamp(0.0, 255.0) as u8;
+                let v = (chw[(f * 3 + c) * h * w + i] * 255.0)
+                    .round()
+                    .clamp(0.0, 255.0) as u8;
                 hwc[i * 3 + c] = v;
             }
         }
@@ -47,13 +49,20 @@ fn frames() -> (Vec<Vec<u8>>, Tensor) {
         }
         bytes.push(hwc);
     }
-    (bytes, Tensor::from_vec(back, (s, 3, h, w), &Device::Cpu).unwrap())
+    (
+        bytes,
+        Tensor::from_vec(back, (s, 3, h, w), &Device::Cpu).unwrap(),
+    )
 }
 
 fn write_bag(path: &Path, frames: &[Vec<u8>], (w, h): (u32, u32)) {
     let mut bag = BagWriter::create(path).unwrap();
-    let ci = bag.add_topic::<Image>("/cam/image_raw", &Qos::default()).unwrap();
-    let cc = bag.add_topic::<CameraInfo>("/cam/camera_info", &Qos::default()).unwrap();
+    let ci = bag
+        .add_topic::<Image>("/cam/image_raw", &Qos::default())
+        .unwrap();
+    let cc = bag
+        .add_topic::<CameraInfo>("/cam/camera_info", &Qos::default())
+        .unwrap();
     for (i, data) in frames.iter().enumerate() {
         let header = Header {
             stamp: Time::from_nanos(1_000_000_000 + i as i64 * 100_000_000),
@@ -160,7 +169,9 @@ fn replayed_tracker_tracks_equal_infer_on_the_same_frames() {
             let p = &world[(f * n + i) * 3..(f * n + i) * 3 + 3];
             let cam: Vec<f64> = (0..3)
                 .map(|r| {
-                    (0..3).map(|c| q[r * 4 + c] as f64 * p[c] as f64).sum::<f64>()
+                    (0..3)
+                        .map(|c| q[r * 4 + c] as f64 * p[c] as f64)
+                        .sum::<f64>()
                         + q[r * 4 + 3] as f64
                 })
                 .collect();

@@ -132,7 +132,7 @@ mod tests {
         assert_eq!(e[1], 0f32.cos());
         assert_eq!(e[2], (0.5 * 2.0 * step).sin());
         assert_eq!(e[3], (0.5 * 2.0 * step).cos());
-        assert_eq!(e[6], (-1.0 * 2.0 * step).sin());
+        assert_eq!(e[6], (-2.0 * step).sin());
         assert_eq!(e[8], 0.5 / 518.0);
         assert_eq!(e[11], -1.0 / 518.0);
     }
