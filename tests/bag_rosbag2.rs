@@ -6,7 +6,9 @@
 #[path = "python/pyrun.rs"]
 mod pyrun;
 
-use dept3r::bag::{recover, replay, BagError, BagSource, BagWriter, Qos, ReplayOptions};
+use dept3r::bag::{
+    recover, replay, BagError, BagSource, BagWriter, Qos, ReplayOptions, ReplaySummary,
+};
 use dept3r::msgs::Time;
 use dept3r::pipeline::test_model::PlaneModel;
 use dept3r::pipeline::EngineConfig;
@@ -34,6 +36,20 @@ fn opts() -> ReplayOptions {
         },
         ..ReplayOptions::default()
     }
+}
+
+/// Replays `input` into `out` with the plane model, copying the inputs too.
+fn replay_with_inputs(input: &Path, out: &Path) -> ReplaySummary {
+    replay(
+        input,
+        out,
+        &mut PlaneModel::new(28),
+        &ReplayOptions {
+            with_inputs: true,
+            ..opts()
+        },
+    )
+    .unwrap()
 }
 
 /// Every message of a bag as (topic, log time, data), in read order. The window state carries
@@ -71,17 +87,7 @@ fn directory_output_with_inputs_is_read_by_rosbags_and_mcap() {
         &["--frames", "8", "--encodings", "rgb8,bgr8,16UC1,mono8"],
     );
     let out = dir.path().join("run");
-    let mut model = PlaneModel::new(28);
-    let s = replay(
-        &input,
-        &out,
-        &mut model,
-        &ReplayOptions {
-            with_inputs: true,
-            ..opts()
-        },
-    )
-    .unwrap();
+    let s = replay_with_inputs(&input, &out);
     assert_eq!((s.frames_used, s.windows), (6, 4), "{s}");
     assert_eq!(s.inputs_written, 12, "{s}");
     assert_eq!(s.output, out);
@@ -186,17 +192,7 @@ fn rosbags_convert_round_trips_the_output() {
     let input = dir.path().join("in");
     make_bag(&input, &["--frames", "4"]);
     let out = dir.path().join("out");
-    let mut model = PlaneModel::new(28);
-    replay(
-        &input,
-        &out,
-        &mut model,
-        &ReplayOptions {
-            with_inputs: true,
-            ..opts()
-        },
-    )
-    .unwrap();
+    replay_with_inputs(&input, &out);
     let ours = messages(&out);
     let to_db3 = dir.path().join("as_db3");
     let back = dir.path().join("back");

@@ -11,7 +11,7 @@ mod common;
 
 use common::*;
 use std::path::Path;
-use std::process::{Command, Stdio};
+use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
 /// Peak resident memory (VmHWM) the node may reach over the whole run. The tiny model with
@@ -30,12 +30,7 @@ fn skip(reason: &str) {
 
 #[test]
 fn hostile_peer_in_a_private_namespace() {
-    let cyclone = Command::new("python3")
-        .args(["-c", "import cyclonedds"])
-        .stderr(Stdio::null())
-        .status()
-        .is_ok_and(|s| s.success());
-    if !cyclone {
+    if !has_cyclonedds() {
         return skip("python3 with cyclonedds is required (pip install -r tests/requirements.txt)");
     }
     let netns = Command::new("unshare")
@@ -51,34 +46,9 @@ fn hostile_peer_in_a_private_namespace() {
     in_netns("inner_hostile_peer", Duration::from_secs(115));
 }
 
-/// `key: value kB` of /proc/PID/status, in kB.
-fn proc_status_kb(pid: u32, key: &str) -> Option<u64> {
-    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
-    let line = s.lines().find(|l| l.starts_with(key))?;
-    line[key.len()..]
-        .trim()
-        .trim_end_matches("kB")
-        .trim()
-        .parse()
-        .ok()
-}
-
-/// What one node run under one hostile peer gave.
-struct Run {
-    report: serde_json::Value,
-    alive: bool,
-    hwm_kb: Option<u64>,
-    node_log: String,
-    status: std::process::ExitStatus,
-}
-
-/// Starts a node reading `transport` on `domain` and its hostile peer; `finish` waits for both.
-fn start(
-    domain: u16,
-    transport: &str,
-    dir: &Path,
-) -> (std::process::Child, std::process::Child, std::path::PathBuf) {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+/// Starts a node reading `transport` on `domain` and its hostile peer; `finish_peer` waits
+/// for both.
+fn start(domain: u16, transport: &str, dir: &Path) -> (Child, Child, std::path::PathBuf) {
     let log = dir.join(format!("node_{transport}.log"));
     let node = spawn_tiny_node(
         domain,
@@ -92,51 +62,8 @@ fn start(
         ],
         &log,
     );
-    let peer = Command::new("python3")
-        .arg(root.join("tests/python/node_hostile.py"))
-        .args([&domain.to_string(), "90", transport])
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let peer = spawn_peer("node_hostile.py", &[&domain.to_string(), "90", transport]);
     (node, peer, log)
-}
-
-fn finish(mut node: std::process::Child, peer: std::process::Child, log: &Path) -> Run {
-    let pid = node.id();
-    let out = peer.wait_with_output().unwrap();
-    let alive = node.try_wait().unwrap().is_none();
-    let hwm_kb = proc_status_kb(pid, "VmHWM:");
-    let rss_kb = proc_status_kb(pid, "VmRSS:");
-    let _ = Command::new("kill")
-        .args(["-TERM", &pid.to_string()])
-        .status();
-    let status = node.wait().unwrap();
-    let node_log = std::fs::read_to_string(log).unwrap_or_default();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "python peer failed: {}\n{}\nnode log:\n{node_log}",
-        out.status,
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let report: serde_json::Value =
-        serde_json::from_str(stdout.trim().lines().last().unwrap_or(""))
-            .unwrap_or_else(|e| panic!("bad report {stdout:?}: {e}\nnode log:\n{node_log}"));
-    eprintln!(
-        "node VmHWM {:?} kB, VmRSS {:?} kB; peer report:\n{}",
-        hwm_kb,
-        rss_kb,
-        serde_json::to_string_pretty(&report).unwrap()
-    );
-    Run {
-        report,
-        alive,
-        hwm_kb,
-        node_log,
-        status,
-    }
 }
 
 /// The node reads one image transport, so each is attacked by its own peer: a node reading
@@ -149,14 +76,14 @@ fn inner_hostile_peer() {
     let dir = tempfile::tempdir().unwrap();
     let (raw_node, raw_peer, raw_log) = start(43, "raw", dir.path());
     let (comp_node, comp_peer, comp_log) = start(45, "compressed", dir.path());
-    let raw = finish(raw_node, raw_peer, &raw_log);
-    let comp = finish(comp_node, comp_peer, &comp_log);
+    let raw = finish_peer(raw_node, raw_peer, &raw_log);
+    let comp = finish_peer(comp_node, comp_peer, &comp_log);
     judge(&raw, 8);
     judge(&comp, 3);
 }
 
-fn judge(run: &Run, n_cases: usize) {
-    let Run {
+fn judge(run: &PeerRun, n_cases: usize) {
+    let PeerRun {
         report,
         alive,
         hwm_kb,

@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use candle_core::{Device, Tensor};
+use candle_core::{Device, IndexOp, Tensor};
 
 #[path = "support/tensors.rs"]
 mod tensors;
@@ -34,6 +34,15 @@ fn load(path: &Path) -> std::collections::HashMap<String, Tensor> {
     candle_core::safetensors::load(path, &Device::Cpu).unwrap()
 }
 
+/// Writes an `infer --input` file holding only `images` (so queries come from the flags).
+fn save_images(images: Tensor, path: &Path) {
+    candle_core::safetensors::save(
+        &std::collections::HashMap::from([("images".to_string(), images)]),
+        path,
+    )
+    .unwrap();
+}
+
 #[test]
 fn infer_tracks_the_fixture_queries_and_lifts_them() {
     let dir = tempfile::tempdir().unwrap();
@@ -57,26 +66,8 @@ fn infer_tracks_the_fixture_queries_and_lifts_them() {
     let lifted = &ours["track_world"]; // [1, S, N, 3]
     assert_eq!(lifted.dims(), &[1, 4, 24, 3]);
     // Query 0 is pixel (0, 0) of frame 0, which the tracker pins: its lift is that pixel.
-    let p00: Vec<f32> = world
-        .get(0)
-        .unwrap()
-        .get(0)
-        .unwrap()
-        .get(0)
-        .unwrap()
-        .get(0)
-        .unwrap()
-        .to_vec1()
-        .unwrap();
-    let l00: Vec<f32> = lifted
-        .get(0)
-        .unwrap()
-        .get(0)
-        .unwrap()
-        .get(0)
-        .unwrap()
-        .to_vec1()
-        .unwrap();
+    let p00: Vec<f32> = world.i((0, 0, 0, 0)).unwrap().to_vec1().unwrap();
+    let l00: Vec<f32> = lifted.i((0, 0, 0)).unwrap().to_vec1().unwrap();
     for k in 0..3 {
         assert!((p00[k] - l00[k]).abs() < 1e-6, "{p00:?} vs {l00:?}");
     }
@@ -89,12 +80,10 @@ fn infer_tracks_the_fixture_queries_and_lifts_them() {
 fn query_points_file_and_grid_give_queries() {
     let dir = tempfile::tempdir().unwrap();
     let input = dir.path().join("images.safetensors");
-    let images = load(&fixture("input.safetensors"))["images"].clone();
-    candle_core::safetensors::save(
-        &std::collections::HashMap::from([("images".to_string(), images)]),
+    save_images(
+        load(&fixture("input.safetensors"))["images"].clone(),
         &input,
-    )
-    .unwrap();
+    );
     let json = dir.path().join("q.json");
     std::fs::write(&json, "[[10, 20], [100.5, 60.25]]").unwrap();
     let out = dir.path().join("a.safetensors");
@@ -150,12 +139,10 @@ fn bad_queries_are_clear_errors() {
     );
     // Too small an image for seven correlation levels: 70x70 gives 35x35 maps, under 64.
     let small = dir.path().join("small.safetensors");
-    let images = Tensor::rand(0f32, 1.0, (2, 3, 70, 70), &Device::Cpu).unwrap();
-    candle_core::safetensors::save(
-        &std::collections::HashMap::from([("images".to_string(), images)]),
+    save_images(
+        Tensor::rand(0f32, 1.0, (2, 3, 70, 70), &Device::Cpu).unwrap(),
         &small,
-    )
-    .unwrap();
+    );
     let o = infer(&small, &out, &["--track-grid", "20"]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(

@@ -527,8 +527,9 @@ impl DptHead {
         conv2b.forward(&out)
     }
 
-    /// A feature extractor's maps [B, S, C, H/down_ratio, W/down_ratio], `chunk` frames at a
-    /// time.
+    /// The head's raw maps [B, S, C, H', W'], `chunk` frames at a time: a feature extractor's
+    /// features (H/down_ratio x W/down_ratio), or a prediction head's output before its
+    /// activation.
     pub fn forward_features(
         &self,
         levels: &[Option<Tensor>],
@@ -560,28 +561,11 @@ impl DptHead {
         frames: usize,
         chunk: usize,
     ) -> Result<DptOutput> {
-        let chunk = chunk.max(1);
-        let mut raws = Vec::new();
-        let mut start = 0;
-        while start < frames {
-            let len = chunk.min(frames - start);
-            raws.push((
-                start,
-                len,
-                self.forward_frames(levels, patch_start, image_hw, start, len)?,
-            ));
-            start += len;
-        }
-        let b = batch_of(levels)?;
-        // [b*len, C, H, W] -> [b, len, H, W, C], then concatenate along frames.
-        let parts = raws
-            .into_iter()
-            .map(|(_, len, r)| {
-                let (_, c, h, w) = r.dims4()?;
-                r.reshape((b, len, c, h, w))?.permute((0, 1, 3, 4, 2))
-            })
-            .collect::<Result<Vec<_>>>()?;
-        let y = Tensor::cat(&parts, 1)?.contiguous()?;
+        // [B, S, C, H, W] -> [B, S, H, W, C].
+        let y = self
+            .forward_features(levels, patch_start, image_hw, frames, chunk)?
+            .permute((0, 1, 3, 4, 2))?
+            .contiguous()?;
         let c = y.dim(D::Minus1)?;
         let raw_values = y.narrow(D::Minus1, 0, c - 1)?;
         let conf = (y.narrow(D::Minus1, c - 1, 1)?.squeeze(D::Minus1)?.exp()? + 1.0)?;

@@ -207,3 +207,96 @@ pub fn spawn_tiny_node(domain: u16, ros_args: &[&str], log: &Path) -> Child {
         .spawn()
         .unwrap()
 }
+
+/// Whether `python3` can import cyclonedds (PyPI, `tests/requirements.txt`).
+pub fn has_cyclonedds() -> bool {
+    Command::new("python3")
+        .args(["-c", "import cyclonedds"])
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success())
+}
+
+/// Fails unless `python3` can import cyclonedds.
+pub fn require_cyclonedds() {
+    assert!(
+        has_cyclonedds(),
+        "python3 with cyclonedds is required (pip install -r tests/requirements.txt)"
+    );
+}
+
+/// Starts the Python DDS peer `tests/python/<script>` with `args`, its stdout and stderr piped
+/// for [`finish_peer`].
+pub fn spawn_peer(script: &str, args: &[&str]) -> Child {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    Command::new("python3")
+        .arg(root.join("tests/python").join(script))
+        .args(args)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+/// `key: value kB` of /proc/PID/status, in kB.
+pub fn proc_status_kb(pid: u32, key: &str) -> Option<u64> {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let line = s.lines().find(|l| l.starts_with(key))?;
+    line[key.len()..]
+        .trim()
+        .trim_end_matches("kB")
+        .trim()
+        .parse()
+        .ok()
+}
+
+/// A node run against one Python peer, once both are done.
+pub struct PeerRun {
+    /// The JSON report the peer printed as its last stdout line.
+    pub report: serde_json::Value,
+    /// Whether the node was still running when the peer finished.
+    pub alive: bool,
+    /// The node's peak resident memory (VmHWM) at that moment.
+    pub hwm_kb: Option<u64>,
+    /// The node's stderr.
+    pub node_log: String,
+    /// The node's exit status after SIGTERM.
+    pub status: std::process::ExitStatus,
+}
+
+/// Waits for `peer`, stops `node` with SIGTERM and collects both; panics (with the node's log)
+/// if the peer failed or printed no JSON report.
+pub fn finish_peer(mut node: Child, peer: Child, log: &Path) -> PeerRun {
+    let pid = node.id();
+    let out = peer.wait_with_output().unwrap();
+    let alive = node.try_wait().unwrap().is_none();
+    let hwm_kb = proc_status_kb(pid, "VmHWM:");
+    let rss_kb = proc_status_kb(pid, "VmRSS:");
+    let _ = Command::new("kill")
+        .args(["-TERM", &pid.to_string()])
+        .status();
+    let status = node.wait().unwrap();
+    let node_log = std::fs::read_to_string(log).unwrap_or_default();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "python peer failed: {}\n{}\nnode log:\n{node_log}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(stdout.trim().lines().last().unwrap_or(""))
+            .unwrap_or_else(|e| panic!("bad report {stdout:?}: {e}\nnode log:\n{node_log}"));
+    eprintln!(
+        "node VmHWM {hwm_kb:?} kB, VmRSS {rss_kb:?} kB; peer report:\n{}",
+        serde_json::to_string_pretty(&report).unwrap()
+    );
+    PeerRun {
+        report,
+        alive,
+        hwm_kb,
+        node_log,
+        status,
+    }
+}

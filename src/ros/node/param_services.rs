@@ -5,15 +5,11 @@
 //! parameters. Values still live in ros2-client's parameter store (`Node::get_parameter` /
 //! `set_parameter`, which run the node's validator and publish `/parameter_events`).
 
-use crate::ros::names::to_client_name;
 use crate::ros::params::{self, Bounds, Change};
-use anyhow::anyhow;
 use ros2_client::dds::rustdds::mio1;
 use ros2_client::parameters::{raw, Parameter, ParameterValue};
-use ros2_client::qos::{Durability, History, Reliability, WhenFull};
 use ros2_client::rcl_interfaces::*;
-use ros2_client::{Message, Node, QosProfile, Server, ServiceMapping, ServiceTypeName};
-use std::time::Duration;
+use ros2_client::{Message, Node, Server, ServiceTypeName};
 
 /// rcl_interfaces' ParameterType ids.
 fn type_id(v: &ParameterValue) -> u8 {
@@ -105,15 +101,6 @@ pub fn list(names: &[String], prefixes: &[String], depth: u64) -> ListParameters
     }
 }
 
-fn qos() -> QosProfile {
-    QosProfile::subscription_default()
-        .reliability(Reliability::Reliable {
-            when_full: WhenFull::Wait(Duration::from_millis(100)),
-        })
-        .durability(Durability::Volatile)
-        .history(History::KeepLast { depth: 10 })
-}
-
 fn server<Req: Message + Clone + 'static, Resp: Message + 'static>(
     node: &mut Node,
     fqn: &str,
@@ -121,14 +108,7 @@ fn server<Req: Message + Clone + 'static, Resp: Message + 'static>(
     ty: &str,
 ) -> anyhow::Result<Server<Req, Resp>> {
     let full = format!("{}/{name}", fqn.trim_end_matches('/'));
-    node.create_server(
-        ServiceMapping::Enhanced,
-        &to_client_name(&full)?,
-        &ServiceTypeName::new("rcl_interfaces", ty),
-        qos(),
-        qos(),
-    )
-    .map_err(|e| anyhow!("cannot create service {full}: {e:?}"))
+    super::services::server(node, &full, ServiceTypeName::new("rcl_interfaces", ty))
 }
 
 pub(super) struct ParamServices {

@@ -28,7 +28,8 @@ fn service_qos() -> QosProfile {
         .history(History::KeepLast { depth: 10 })
 }
 
-fn server<Req: Message + Clone + 'static, Resp: Message + 'static>(
+/// A service server named `name` (a ROS name), as every service of the node makes it.
+pub(super) fn server<Req: Message + Clone + 'static, Resp: Message + 'static>(
     node: &mut Node,
     name: &str,
     ty: ServiceTypeName,
