@@ -18,7 +18,15 @@
     track_step: 16         # track grid spacing in model-input pixels
     motion_source: oldest  # oldest | previous
     confidence_threshold: 1.5
-    world_frame: dept3r_world
+    world_frame: dept3r_world   # frame of ~/window_state's per-run world (the window's oldest camera)
+    odom_frame: dept3r_odom     # persistent frame of ~/odom, ~/path, ~/map; TF <image frame> -> dept3r_odom
+    base_frame: ""              # e.g. base_link: read base_link -> image frame off /tf_static, publish odom -> base_link
+    path:
+      max_poses: 10000
+    map:
+      voxel_size: 0.02          # odom_frame units
+      max_points: 200000
+      rate: 1.0                 # Hz, at most
     sync_slop: 0.02        # s, image/camera_info nearest-stamp match
     info_max_age: 1.0      # s, furthest latest camera_info an image falls back to; else dropped as stale
     queue_size: 2          # paired frames waiting for inference; oldest dropped when full
@@ -37,5 +45,8 @@
     publish_track_markers: true  # ~/track_markers (visualization_msgs/MarkerArray)
     publish_depth: true
     publish_window_state: true   # ~/window_state (dept3r_msgs/WindowState)
+    publish_odom: true           # ~/odom (nav_msgs/Odometry)
+    publish_path: true           # ~/path (nav_msgs/Path)
+    publish_map: true            # ~/map (sensor_msgs/PointCloud2)
     ipc:
       enable: false        # also publish the dense outputs over iceoryx2 (dept3r/<node>/...)

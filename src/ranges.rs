@@ -314,6 +314,39 @@ pub const BENCH_RUNS: Count = Count::new("run count", 0, 1000, "each run is a fu
 /// Paired frames queued for the node's worker, and the outputs' history depth.
 pub const QUEUE: Count = Count::new("queue size", 1, 1000, "each entry holds a whole image");
 
+/// Poses the odometry path keeps (`path.max_poses`): each is one PoseStamped of ~60 bytes
+/// in every `~/path` message.
+pub const PATH_POSES: Count = Count::new(
+    "path length",
+    1,
+    1_000_000,
+    "every ~/path message carries all of them",
+);
+
+/// Points the accumulated map keeps (`map.max_points`).
+pub const MAP_POINTS: Count = Count::new(
+    "map size",
+    1,
+    10_000_000,
+    "each ~/map message carries all of them, 16 bytes each",
+);
+
+/// Voxel edge of the map in odometry units (`map.voxel_size`).
+pub const MAP_VOXEL: Real = Real::new(
+    "voxel size",
+    1e-6,
+    1e3,
+    "a positive length in odometry units",
+);
+
+/// Largest map publication rate, Hz (`map.rate`).
+pub const MAP_RATE: Real = Real::new(
+    "map rate (Hz)",
+    1e-3,
+    100.0,
+    "at most one map per run, and the node runs far below 100 Hz",
+);
+
 /// Confidence under which points are dropped (VGGT's confidence is `1 + exp(x)`, so >= 1 is
 /// meaningful; the bound only keeps out nonsense).
 pub const CONFIDENCE: Real = Real::new(

@@ -85,7 +85,7 @@ fn replay_and_check(writer: &str, input_name: &str, over_window: bool) {
     std::fs::write(&ej, expect.to_string()).unwrap();
     let out_text = pyrun::run_python("check_output.py", &[out.as_os_str(), ej.as_os_str()]);
     assert!(
-        out_text.contains("checked 7 topics x 4 outputs"),
+        out_text.contains("checked 9 topics x 4 outputs"),
         "{out_text}"
     );
     // No temporary file is left beside the output.

@@ -110,7 +110,7 @@ fn directory_output_with_inputs_is_read_by_rosbags_and_mcap() {
     let ej = dir.path().join("expect.json");
     std::fs::write(&ej, expect.to_string()).unwrap();
     let text = pyrun::run_python("check_output.py", &[out.as_os_str(), ej.as_os_str()]);
-    assert!(text.contains("checked 7 topics x 4 outputs"), "{text}");
+    assert!(text.contains("checked 9 topics x 4 outputs"), "{text}");
     let text = pyrun::run_python("check_rosbag2_dir.py", &[out.as_os_str()]);
     assert!(
         text.contains("rosbag2 dir ok: 40 messages, 9 topics"),

@@ -9,6 +9,7 @@ mod pyrun;
 use dept3r::msgs::dept3r::{Track, TrackArray, WindowState};
 use dept3r::msgs::diagnostic::{DiagnosticArray, DiagnosticStatus, KeyValue};
 use dept3r::msgs::geometry::*;
+use dept3r::msgs::nav::{Odometry, Path};
 use dept3r::msgs::sensor::*;
 use dept3r::msgs::tf2::TFMessage;
 use dept3r::msgs::visualization::{Marker, MarkerArray, MeshFile, UVCoordinate, DISTRO};
@@ -378,8 +379,74 @@ fn cdr_bytes_equal_rosbags_for_every_type() {
             },
             window_index: 9,
             reset: true,
+            // An odd-length string before the Pose shifts its float64 alignment.
+            odom_frame: "odom".into(),
+            odom_from_world: pose(2.0),
+            odom_scale: 0.75,
+            segment: 3,
+            new_segment: true,
+            fit_correspondences: 1234,
+            fit_inliers: 1000,
+            fit_rms: 0.0125,
         },
     );
+    let stamped = PoseStamped {
+        header: header("dept3r_odom"),
+        pose: pose(1.5),
+    };
+    c.add("pose_stamped", &stamped);
+    let twist = Twist {
+        linear: Vector3 {
+            x: 0.5,
+            y: 0.0,
+            z: -0.25,
+        },
+        angular: Vector3 {
+            x: 0.0,
+            y: 0.1,
+            z: 0.0,
+        },
+    };
+    c.add("twist", &twist);
+    let mut cov = Covariance6::default();
+    cov.0.iter_mut().enumerate().for_each(|(i, v)| *v = i as f64 * 0.5 - 3.0);
+    c.add(
+        "pose_with_covariance",
+        &PoseWithCovariance {
+            pose: pose(3.0),
+            covariance: cov,
+        },
+    );
+    c.add(
+        "twist_with_covariance",
+        &TwistWithCovariance {
+            twist,
+            covariance: cov,
+        },
+    );
+    c.add(
+        "odometry",
+        &Odometry {
+            header: header("dept3r_odom"),
+            child_frame_id: "cam".into(),
+            pose: PoseWithCovariance {
+                pose: pose(0.5),
+                covariance: cov,
+            },
+            twist: TwistWithCovariance {
+                twist,
+                covariance: Covariance6::default(),
+            },
+        },
+    );
+    c.add(
+        "path",
+        &Path {
+            header: header("dept3r_odom"),
+            poses: vec![stamped.clone(), stamped],
+        },
+    );
+    c.add("path empty", &Path::default());
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("cases.jsonl");
     let mut f = std::fs::File::create(&path).unwrap();

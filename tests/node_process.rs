@@ -169,8 +169,8 @@ fn inner_remaps_and_params_file() {
     assert_eq!((c[0].width, c[0].height), (70, 56));
     assert_eq!(c[0].header.frame_id, "cam0_optical");
     assert_eq!(d[0].header.frame_id, "cam0_optical");
-    assert_eq!(t[0].transforms[0].header.frame_id, "recon_world");
-    assert_eq!(t[0].transforms[0].child_frame_id, "cam0_optical");
+    assert_eq!(t[0].transforms[0].header.frame_id, "cam0_optical");
+    assert_eq!(t[0].transforms[0].child_frame_id, "dept3r_odom");
     assert_eq!(g.last().unwrap().status[0].hardware_id, "/cam0/recon");
     let text = stop(child, &log);
     assert!(text.contains("node /cam0/recon"), "{text}");

@@ -180,8 +180,9 @@ fn inner_outputs_match_inputs() {
     for m in &f {
         assert_eq!(m.transforms.len(), 1);
         let tr = &m.transforms[0];
-        assert_eq!(tr.header.frame_id, "test_world");
-        assert_eq!(tr.child_frame_id, "cam_optical");
+        // The image frame parents the odometry frame: TF never gives it a second parent.
+        assert_eq!(tr.header.frame_id, "cam_optical");
+        assert_eq!(tr.child_frame_id, "dept3r_odom");
         assert!(in_stamps(&tr.header));
     }
     // The same stamp on every output of one window.

@@ -5,6 +5,7 @@
 #![cfg(feature = "ros")]
 
 use dept3r::pipeline::output::{MOTION_FIELDS, POINT_FIELDS};
+use dept3r::pipeline::world::map::MAP_FIELDS;
 use dept3r::pipeline::topics::{default_node_fqn, OutputTopic};
 use dept3r::ros::params::Settings;
 use ros2_client::qos::Reliability;
@@ -16,10 +17,10 @@ fn read(rel: &str) -> String {
     std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
-/// Topics a layout may show that the node does not publish (yet), with their type: the
-/// odometry path of issue 18. Once `OutputTopic` has it, the entry must go (checked below), so
-/// the layouts are then checked against the node's own name and type.
-const ANNOUNCED: [(&str, &str); 1] = [("/dept3r/path", "nav_msgs/msg/Path")];
+/// Topics a layout may show that the node does not publish (yet), with their type. Once
+/// `OutputTopic` has one, its entry must go (checked below), so the layouts are then checked
+/// against the node's own name and type.
+const ANNOUNCED: [(&str, &str); 0] = [];
 
 /// The default of a launch argument of launch/dept3r.launch.xml (`<arg name="N" default="V"`).
 fn launch_default(name: &str) -> String {
@@ -113,8 +114,8 @@ fn rviz_config_shows_the_node_outputs() {
     let manager = &doc["Visualization Manager"];
     assert_eq!(
         manager["Global Options"]["Fixed Frame"].as_str(),
-        Some(Settings::default().world_frame.as_str()),
-        "the fixed frame is the node's default world_frame"
+        Some(Settings::default().world.odom_frame.as_str()),
+        "the fixed frame is the node's default odom_frame"
     );
     let defaults = Settings::default();
     let mut shown = BTreeSet::new();
@@ -151,6 +152,8 @@ fn rviz_config_shows_the_node_outputs() {
         OutputTopic::Points,
         OutputTopic::Motion,
         OutputTopic::TrackMarkers,
+        OutputTopic::Path,
+        OutputTopic::Map,
     ] {
         let topic = t.resolve(&default_node_fqn());
         assert!(shown.contains(&topic), "no display shows {topic}");
@@ -255,14 +258,15 @@ fn foxglove_layout_shows_the_node_outputs() {
         .expect("a 3D panel");
     assert_eq!(
         three_d["followTf"].as_str(),
-        Some(Settings::default().world_frame.as_str())
+        Some(Settings::default().world.odom_frame.as_str())
     );
     let node = default_node_fqn();
     for topic in [
         OutputTopic::Points.resolve(&node),
         OutputTopic::Motion.resolve(&node),
         OutputTopic::TrackMarkers.resolve(&node),
-        "/dept3r/path".to_string(),
+        OutputTopic::Path.resolve(&node),
+        OutputTopic::Map.resolve(&node),
     ] {
         assert_eq!(
             three_d["topics"][&topic]["visible"].as_bool(),
@@ -272,6 +276,7 @@ fn foxglove_layout_shows_the_node_outputs() {
     }
     for (topic, fields) in [
         (OutputTopic::Points.resolve(&node), &POINT_FIELDS[..]),
+        (OutputTopic::Map.resolve(&node), &MAP_FIELDS[..]),
         (OutputTopic::Motion.resolve(&node), &MOTION_FIELDS[..]),
     ] {
         let field = three_d["topics"][&topic]["colorField"].as_str().unwrap();

@@ -156,6 +156,8 @@ pub struct ReplaySummary {
     /// Model runs (one per output set).
     pub windows: u64,
     pub resets: u64,
+    /// Segments of the odometry chain ([`crate::pipeline::world`]).
+    pub segments: u64,
     pub latencies: Vec<Duration>,
     pub messages_written: u64,
     /// Output sets published over iceoryx2 (with `ReplayOptions::ipc`).
@@ -267,6 +269,9 @@ impl fmt::Display for ReplaySummary {
             "  windows: {} ({} resets), {} messages written",
             self.windows, self.resets, self.messages_written
         )?;
+        if self.windows > 0 {
+            writeln!(f, "  odometry: {} segments", self.segments)?;
+        }
         if self.inputs_written > 0 {
             writeln!(
                 f,
@@ -345,6 +350,9 @@ struct Topics {
     depth: u16,
     tf: u16,
     state: u16,
+    odom: u16,
+    path: u16,
+    map: u16,
 }
 
 impl Topics {
@@ -369,6 +377,9 @@ impl Topics {
                 },
             )?,
             state: w.add_topic::<WindowState>(&t(OutputTopic::WindowState), &q)?,
+            odom: w.add_topic::<crate::msgs::nav::Odometry>(&t(OutputTopic::Odom), &q)?,
+            path: w.add_topic::<crate::msgs::nav::Path>(&t(OutputTopic::Path), &q)?,
+            map: w.add_topic::<PointCloud2>(&t(OutputTopic::Map), &q)?,
         })
     }
 
@@ -399,7 +410,10 @@ impl Topics {
         put(w, self.tracks, on.tracks, &o.tracks, log_time)?;
         put(w, self.depth, on.depth, &o.depth, log_time)?;
         put(w, self.tf, on.tf, &o.tf, log_time)?;
-        put(w, self.state, on.state, &o.state, log_time)
+        put(w, self.state, on.state, &o.state, log_time)?;
+        put(w, self.odom, on.odom, &o.odom, log_time)?;
+        put(w, self.path, on.path, &o.path, log_time)?;
+        put(w, self.map, on.map, &o.map, log_time)
     }
 }
 
@@ -542,6 +556,7 @@ impl Run<'_, '_> {
                     Step::Ran(o) => {
                         self.summary.frames_used += 1;
                         self.summary.windows += 1;
+                        self.summary.segments += u64::from(o.link.new_segment);
                         self.summary.latencies.push(o.latency);
                         self.topics
                             .write(self.writer, &o, self.outputs, tag.log_time)

@@ -1,6 +1,6 @@
 //! Scale and similarity alignment of predictions to ground truth.
 
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::{Isometry3, Matrix3, Rotation3, UnitQuaternion, Vector3};
 
 /// The median with numpy's convention (mean of the two middle values for an even count).
 /// `None` for an empty input. NaNs must be filtered by the caller.
@@ -43,8 +43,45 @@ pub struct Sim3 {
 }
 
 impl Sim3 {
+    pub fn identity() -> Self {
+        Sim3 {
+            scale: 1.0,
+            rotation: Matrix3::identity(),
+            translation: Vector3::zeros(),
+        }
+    }
+
     pub fn apply(&self, p: &Vector3<f64>) -> Vector3<f64> {
         self.rotation * p * self.scale + self.translation
+    }
+
+    /// `self ∘ other`: apply `other`, then `self`.
+    pub fn compose(&self, other: &Sim3) -> Sim3 {
+        Sim3 {
+            scale: self.scale * other.scale,
+            rotation: self.rotation * other.rotation,
+            translation: self.apply(&other.translation),
+        }
+    }
+
+    /// The pose of a frame in this similarity's target frame, given its pose `parent_from_frame`
+    /// in the source frame: the rotations compose and the position is mapped (so scaled), which
+    /// keeps the pose rigid.
+    pub fn map_pose(&self, parent_from_frame: &Isometry3<f64>) -> Isometry3<f64> {
+        let r = self.rotation * parent_from_frame.rotation.to_rotation_matrix().matrix();
+        let t = self.apply(&parent_from_frame.translation.vector);
+        Isometry3::from_parts(
+            t.into(),
+            UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r)),
+        )
+    }
+
+    /// The rotation and translation as an isometry (the scale left out).
+    pub fn rigid_part(&self) -> Isometry3<f64> {
+        Isometry3::from_parts(
+            self.translation.into(),
+            UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(self.rotation)),
+        )
     }
 }
 
@@ -53,6 +90,11 @@ impl Sim3 {
 /// camera centres or point clouds when a metric needs more than median scaling. `None` for
 /// fewer than 3 points or a degenerate (all-equal) source.
 pub fn umeyama_sim3(src: &[Vector3<f64>], dst: &[Vector3<f64>]) -> Option<Sim3> {
+    umeyama(src, dst, false)
+}
+
+/// [`umeyama_sim3`], or with `fix_scale` the rigid (SE(3)) least-squares fit, scale 1.
+pub fn umeyama(src: &[Vector3<f64>], dst: &[Vector3<f64>], fix_scale: bool) -> Option<Sim3> {
     let n = src.len();
     if n < 3 || dst.len() != n {
         return None;
@@ -81,7 +123,7 @@ pub fn umeyama_sim3(src: &[Vector3<f64>], dst: &[Vector3<f64>]) -> Option<Sim3> 
     let rotation = u * sign * vt;
     let d = svd.singular_values;
     let trace = d[0] * sign[(0, 0)] + d[1] * sign[(1, 1)] + d[2] * sign[(2, 2)];
-    let scale = trace / var_s;
+    let scale = if fix_scale { 1.0 } else { trace / var_s };
     let translation = mu_d - rotation * mu_s * scale;
     Some(Sim3 {
         scale,
@@ -135,5 +177,38 @@ mod tests {
         assert!(fit.rotation.determinant() > 0.0);
         assert!(umeyama_sim3(&src[..2], &dst[..2]).is_none());
         assert!(umeyama_sim3(&[src[0]; 5], &dst[..5]).is_none());
+        // With the scale fixed the rotation is still found and the scale stays 1.
+        let rigid = Sim3 {
+            scale: 1.0,
+            ..truth.clone()
+        };
+        let dst1: Vec<_> = src.iter().map(|p| rigid.apply(p)).collect();
+        let fit = umeyama(&src, &dst1, true).unwrap();
+        assert_eq!(fit.scale, 1.0);
+        assert!((fit.rotation - truth.rotation).norm() < 1e-9);
+        assert!((fit.translation - truth.translation).norm() < 1e-9);
+    }
+
+    #[test]
+    fn composition_and_poses() {
+        let rot = Rotation3::from_axis_angle(&Vector3::z_axis(), 0.5);
+        let a = Sim3 {
+            scale: 2.0,
+            rotation: *rot.matrix(),
+            translation: Vector3::new(1.0, 0.0, 0.0),
+        };
+        let b = Sim3 {
+            scale: 0.5,
+            rotation: *rot.inverse().matrix(),
+            translation: Vector3::new(0.0, 3.0, 0.0),
+        };
+        let p = Vector3::new(0.2, -0.4, 1.5);
+        assert!((a.compose(&b).apply(&p) - a.apply(&b.apply(&p))).norm() < 1e-12);
+        let pose = Isometry3::from_parts(Vector3::new(1.0, 2.0, 3.0).into(), rot.into());
+        let mapped = a.map_pose(&pose);
+        assert!((mapped.translation.vector - a.apply(&pose.translation.vector)).norm() < 1e-12);
+        let r = mapped.rotation.to_rotation_matrix();
+        assert!((r.matrix() - a.rotation * rot.matrix()).norm() < 1e-12);
+        assert_eq!(Sim3::identity().apply(&p), p);
     }
 }

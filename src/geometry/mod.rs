@@ -13,6 +13,7 @@ pub mod metrics;
 pub mod normalize;
 pub mod pose_encoding;
 pub mod rigid;
+pub mod robust_fit;
 
 pub use align::{median, median_scale, umeyama_sim3, Sim3};
 pub use camera::{

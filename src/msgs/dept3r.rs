@@ -41,6 +41,14 @@ pub struct WindowState {
     pub inference_latency: Duration,
     pub window_index: u64,
     pub reset: bool,
+    pub odom_frame: String,
+    pub odom_from_world: Pose,
+    pub odom_scale: f64,
+    pub segment: u32,
+    pub new_segment: bool,
+    pub fit_correspondences: u32,
+    pub fit_inliers: u32,
+    pub fit_rms: f64,
 }
 
 impl WindowState {
@@ -101,7 +109,15 @@ mod tests {
                 "scale_convention",
                 "inference_latency",
                 "window_index",
-                "reset"
+                "reset",
+                "odom_frame",
+                "odom_from_world",
+                "odom_scale",
+                "segment",
+                "new_segment",
+                "fit_correspondences",
+                "fit_inliers",
+                "fit_rms"
             ]
         );
         let d = TrackArray::definition();

@@ -183,3 +183,109 @@ impl RosMessage for Transform {
 impl RosMessage for TransformStamped {
     const DESC: &'static MsgDesc = &TRANSFORM_STAMPED;
 }
+
+/// `geometry_msgs/PoseStamped`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct PoseStamped {
+    pub header: Header,
+    pub pose: Pose,
+}
+
+/// `geometry_msgs/Twist`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Twist {
+    pub linear: Vector3,
+    pub angular: Vector3,
+}
+
+/// A row-major 6x6 covariance (`float64[36]`), written as a fixed array (no length), which
+/// serde's own arrays stop short of.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Covariance6(pub [f64; 36]);
+
+impl Default for Covariance6 {
+    fn default() -> Self {
+        Covariance6([0.0; 36])
+    }
+}
+
+impl Serialize for Covariance6 {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeTuple;
+        let mut t = s.serialize_tuple(36)?;
+        for v in &self.0 {
+            t.serialize_element(v)?;
+        }
+        t.end()
+    }
+}
+
+impl<'de> Deserialize<'de> for Covariance6 {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct V;
+        impl<'de> serde::de::Visitor<'de> for V {
+            type Value = Covariance6;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("36 float64 values")
+            }
+            fn visit_seq<A: serde::de::SeqAccess<'de>>(self, mut a: A) -> Result<Covariance6, A::Error> {
+                let mut out = [0.0; 36];
+                for (i, v) in out.iter_mut().enumerate() {
+                    *v = a
+                        .next_element()?
+                        .ok_or_else(|| serde::de::Error::invalid_length(i, &self))?;
+                }
+                Ok(Covariance6(out))
+            }
+        }
+        d.deserialize_tuple(36, V)
+    }
+}
+
+/// `geometry_msgs/PoseWithCovariance`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct PoseWithCovariance {
+    pub pose: Pose,
+    pub covariance: Covariance6,
+}
+
+/// `geometry_msgs/TwistWithCovariance`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct TwistWithCovariance {
+    pub twist: Twist,
+    pub covariance: Covariance6,
+}
+
+pub static POSE_STAMPED: MsgDesc = MsgDesc {
+    name: "geometry_msgs/msg/PoseStamped",
+    text: "std_msgs/Header header\ngeometry_msgs/Pose pose\n",
+    deps: &[&HEADER, &POSE],
+};
+pub static TWIST: MsgDesc = MsgDesc {
+    name: "geometry_msgs/msg/Twist",
+    text: "geometry_msgs/Vector3 linear\ngeometry_msgs/Vector3 angular\n",
+    deps: &[&VECTOR3],
+};
+pub static POSE_WITH_COVARIANCE: MsgDesc = MsgDesc {
+    name: "geometry_msgs/msg/PoseWithCovariance",
+    text: "geometry_msgs/Pose pose\nfloat64[36] covariance\n",
+    deps: &[&POSE],
+};
+pub static TWIST_WITH_COVARIANCE: MsgDesc = MsgDesc {
+    name: "geometry_msgs/msg/TwistWithCovariance",
+    text: "geometry_msgs/Twist twist\nfloat64[36] covariance\n",
+    deps: &[&TWIST],
+};
+
+impl RosMessage for PoseStamped {
+    const DESC: &'static MsgDesc = &POSE_STAMPED;
+}
+impl RosMessage for Twist {
+    const DESC: &'static MsgDesc = &TWIST;
+}
+impl RosMessage for PoseWithCovariance {
+    const DESC: &'static MsgDesc = &POSE_WITH_COVARIANCE;
+}
+impl RosMessage for TwistWithCovariance {
+    const DESC: &'static MsgDesc = &TWIST_WITH_COVARIANCE;
+}

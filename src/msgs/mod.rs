@@ -19,6 +19,7 @@ pub mod builtin;
 pub mod dept3r;
 pub mod diagnostic;
 pub mod geometry;
+pub mod nav;
 pub mod sensor;
 pub mod tf2;
 pub mod visualization;

@@ -2,18 +2,20 @@
 //!
 //! Geometry is published in the query image's optical frame (its `frame_id`), obtained from the
 //! window-frame-0 "world" through the query's predicted extrinsics, because that frame is one a
-//! ROS user can already place. TF announces the same world (the current window's reference
-//! camera, which moves with the window) as `world_frame` → query camera. The scale is the
-//! model's, up to an unknown factor (WindowState says so).
+//! ROS user can already place. Each run is chained into the persistent odometry frame
+//! ([`super::world`]), which odometry, path, map and TF are published in; TF never parents the
+//! image frame. The scale is the model's, up to an unknown factor (WindowState says so).
 
 use super::image::RgbFrame;
 use super::output::{self, DenseSource};
 use super::preprocess::{preprocess, Preprocessed};
 use super::window::SlidingWindow;
+use super::world::{chain, Placement, World, WorldConfig};
 use super::{DensePrediction, PipelineError, WindowInput, WindowModel};
 use crate::geometry::rigid::transform_point;
 use crate::msgs::dept3r::{Track, TrackArray, WindowState};
 use crate::msgs::geometry::Point;
+use crate::msgs::nav::{Odometry, Path};
 use crate::msgs::sensor::{CameraInfo, Image, PointCloud2};
 use crate::msgs::tf2::TFMessage;
 use crate::msgs::visualization::MarkerArray;
@@ -116,6 +118,8 @@ pub struct EngineConfig {
     pub world_frame: String,
     /// Line width of the track markers, in output units.
     pub track_line_width: f64,
+    /// The persistent odometry frame, path and map.
+    pub world: WorldConfig,
 }
 
 impl Default for EngineConfig {
@@ -131,6 +135,7 @@ impl Default for EngineConfig {
             max_height: 518,
             world_frame: "dept3r_world".into(),
             track_line_width: 0.005,
+            world: WorldConfig::default(),
         }
     }
 }
@@ -155,6 +160,10 @@ pub struct OutputSet {
     pub tf: bool,
     /// WindowState.
     pub state: bool,
+    /// Odometry, path and map in the odometry frame.
+    pub odom: bool,
+    pub path: bool,
+    pub map: bool,
 }
 
 impl OutputSet {
@@ -166,6 +175,9 @@ impl OutputSet {
         depth: true,
         tf: true,
         state: true,
+        odom: true,
+        path: true,
+        map: true,
     };
     pub const NONE: OutputSet = OutputSet {
         points: false,
@@ -175,6 +187,9 @@ impl OutputSet {
         depth: false,
         tf: false,
         state: false,
+        odom: false,
+        path: false,
+        map: false,
     };
 }
 
@@ -205,6 +220,12 @@ pub struct Outputs {
     pub depth: Option<Image>,
     pub tf: Option<TFMessage>,
     pub state: Option<WindowState>,
+    pub odom: Option<Odometry>,
+    pub path: Option<Path>,
+    /// The accumulated map, when one is due at `map_rate`.
+    pub map: Option<PointCloud2>,
+    /// How this run was chained into the odometry frame.
+    pub link: chain::Link,
     /// Wall time of the forward pass(es).
     pub latency: std::time::Duration,
     /// The prediction and settings the dense outputs are made from, so a transport with its
@@ -238,6 +259,8 @@ pub const NON_FINITE_PREDICTION: &str = "non-finite model output";
 /// Drop reason of a frame whose stamp is already in the window (the same image delivered
 /// twice, by two transports or a republisher).
 pub const DUPLICATE_STAMP: &str = "stamp already in the window";
+/// Drop reason of an image without a frame_id: its outputs and TF would have no frame.
+pub const EMPTY_FRAME_ID: &str = "image without frame_id";
 /// Drop reason of a frame whose intrinsics are not finite once scaled to the model input.
 pub const NON_FINITE_INTRINSICS: &str = "non-finite intrinsics after scaling";
 
@@ -266,6 +289,7 @@ pub struct Engine<'m> {
     resets: u64,
     reset_pending: bool,
     outputs: OutputSet,
+    world: World,
 }
 
 impl<'m> Engine<'m> {
@@ -290,7 +314,6 @@ impl<'m> Engine<'m> {
         }
         Ok(Engine {
             model,
-            cfg,
             window,
             camera: None,
             seq: 0,
@@ -298,6 +321,8 @@ impl<'m> Engine<'m> {
             resets: 0,
             reset_pending: true,
             outputs: OutputSet::ALL,
+            world: World::new(cfg.world.clone()),
+            cfg,
         })
     }
 
@@ -332,6 +357,27 @@ impl<'m> Engine<'m> {
         self.reset_pending = true;
     }
 
+    /// The persistent world (chain, path, map, base chain).
+    pub fn world(&self) -> &World {
+        &self.world
+    }
+
+    pub fn world_mut(&mut self) -> &mut World {
+        &mut self.world
+    }
+
+    /// Carries the world of an earlier engine (the node rebuilds the engine for new
+    /// settings), so odometry goes on where it was; this engine's world settings apply.
+    pub fn set_world(&mut self, mut world: World) {
+        world.reconfigure(self.cfg.world.clone());
+        self.world = world;
+    }
+
+    /// The world, for the next engine.
+    pub fn into_world(self) -> World {
+        self.world
+    }
+
     /// Frames currently in the window.
     pub fn window_len(&self) -> usize {
         self.window.len()
@@ -358,6 +404,15 @@ impl<'m> Engine<'m> {
                 detail: format!(
                     "stamp {}.{:09} (frame {:?}) is already in the window",
                     header.stamp.sec, header.stamp.nanosec, header.frame_id
+                ),
+            }));
+        }
+        if header.frame_id.is_empty() {
+            return Ok(Step::Rejected(Rejected {
+                reason: EMPTY_FRAME_ID,
+                detail: format!(
+                    "image stamped {}.{:09} has an empty header.frame_id",
+                    header.stamp.sec, header.stamp.nanosec
                 ),
             }));
         }
@@ -484,16 +539,77 @@ impl<'m> Engine<'m> {
         }
         let latency = start.elapsed();
         let reset = std::mem::replace(&mut self.reset_pending, false);
+        let world = place(&mut self.world, frames, &pred, &self.cfg, self.outputs, reset);
         let run = Run {
             cfg: &self.cfg,
             on: self.outputs,
             frames,
             window_index: self.runs,
             reset,
+            world: &world,
         };
         let out = run.assemble(pred, &per_query, latency);
         self.runs += 1;
         Ok(Step::Ran(Box::new(out)))
+    }
+}
+
+/// A run's outputs in the odometry frame.
+struct WorldOutputs {
+    placement: Placement,
+    tf: Option<TFMessage>,
+    odom: Option<Odometry>,
+    path: Option<Path>,
+    map: Option<PointCloud2>,
+}
+
+/// Chains the run into the world and builds what it publishes there.
+fn place(
+    world: &mut World,
+    frames: &std::collections::VecDeque<Frame>,
+    pred: &DensePrediction,
+    cfg: &EngineConfig,
+    on: OutputSet,
+    reset: bool,
+) -> WorldOutputs {
+    let stamps: Vec<Time> = frames.iter().map(|f| f.header.stamp).collect();
+    let world_from_cam: Vec<_> = pred.extrinsics.iter().map(|e| e.inverse()).collect();
+    let g = chain::RunGeometry {
+        stamps: &stamps,
+        world_from_cam: &world_from_cam,
+        points: &pred.world_points,
+        conf: &pred.world_points_conf,
+        motion: pred.motion.as_deref(),
+        height: pred.height,
+        width: pred.width,
+        conf_threshold: cfg.conf_threshold,
+        reset,
+    };
+    let placement = world.place(&g);
+    let query = &frames[frames.len() - 1].header;
+    let (stamp, image_frame) = (query.stamp, query.frame_id.as_str());
+    world.extend_path(&placement, stamp, image_frame);
+    let map = if on.map {
+        world.add_to_map(
+            &placement,
+            chain::static_points(&g, 0, &frames[0].pre.rgb).into_iter(),
+        );
+        world.map_message(stamp)
+    } else {
+        None
+    };
+    WorldOutputs {
+        tf: if on.tf {
+            world.tf(&placement, stamp, image_frame)
+        } else {
+            None
+        },
+        odom: on
+            .odom
+            .then(|| world.odometry(&placement, stamp, image_frame)),
+        path: on.path.then(|| world.path_message(stamp)),
+        map,
+        placement,
     }
 }
 
@@ -604,6 +720,7 @@ struct Run<'a> {
     frames: &'a std::collections::VecDeque<Frame>,
     window_index: u64,
     reset: bool,
+    world: &'a WorldOutputs,
 }
 
 impl Run<'_> {
@@ -623,13 +740,7 @@ impl Run<'_> {
         };
         let cam_from_world = pred.extrinsics[q];
         let on = self.on;
-        let tf = on.tf.then(|| {
-            output::transform(
-                world_header.clone(),
-                &header.frame_id,
-                &cam_from_world.inverse(),
-            )
-        });
+        let tf = self.world.tf.clone();
         let (markers, tracks) = if on.markers || on.tracks {
             let (slots, tracks) = self.tracks(&pred, per_query);
             (
@@ -678,6 +789,10 @@ impl Run<'_> {
             tracks,
             tf,
             state,
+            odom: self.world.odom.clone(),
+            path: self.world.path.clone(),
+            map: self.world.map.clone(),
+            link: self.world.placement.link.clone(),
             latency,
             dense: Arc::new(dense),
         }
@@ -829,6 +944,24 @@ impl Run<'_> {
             inference_latency: latency.into(),
             window_index: self.window_index,
             reset: self.reset,
+            ..self.world_state()
+        }
+    }
+
+    /// WindowState's fields about the odometry frame.
+    fn world_state(&self) -> WindowState {
+        let p = &self.world.placement;
+        let s = &p.odom_from_world;
+        WindowState {
+            odom_frame: self.cfg.world.odom_frame.clone(),
+            odom_from_world: (&s.rigid_part()).into(),
+            odom_scale: s.scale,
+            segment: p.link.segment,
+            new_segment: p.link.new_segment,
+            fit_correspondences: p.link.correspondences,
+            fit_inliers: p.link.inliers,
+            fit_rms: p.link.rms,
+            ..Default::default()
         }
     }
 }
@@ -893,8 +1026,27 @@ mod tests {
         assert_eq!((cloud.width, cloud.height), (28, 14));
         assert_eq!(cloud.header, header(2));
         assert_eq!(o.depth.as_ref().unwrap().header.stamp, o.stamp);
-        assert_eq!(tf.transforms[0].header.frame_id, "dept3r_world");
-        assert_eq!(tf.transforms[0].child_frame_id, "cam");
+        // TF parents the odometry frame to the image frame, never the other way.
+        assert_eq!(tf.transforms[0].header.frame_id, "cam");
+        assert_eq!(tf.transforms[0].child_frame_id, "dept3r_odom");
+        assert_eq!(state.odom_frame, "dept3r_odom");
+        assert!(state.new_segment && state.segment == 1);
+        let odom = o.odom.as_ref().unwrap();
+        assert_eq!(
+            (odom.header.frame_id.as_str(), odom.child_frame_id.as_str()),
+            ("dept3r_odom", "cam")
+        );
+        assert_eq!(o.path.as_ref().unwrap().poses.len(), 1);
+        assert!(o.map.as_ref().is_some_and(|m| m.width > 0));
+        // The plane model's runs are identical: they chain without a new segment, and the
+        // path does not move.
+        let s1 = ran[1].state.as_ref().unwrap();
+        assert!(!s1.new_segment && s1.segment == 1, "{s1:?}");
+        assert!(s1.fit_inliers >= 50, "{s1:?}");
+        let path = ran[2].path.as_ref().unwrap();
+        assert_eq!(path.poses.len(), 3);
+        let (a, b) = (&path.poses[0].pose.position, &path.poses[2].pose.position);
+        assert!((a.x - b.x).abs() + (a.y - b.y).abs() + (a.z - b.z).abs() < 1e-9);
         assert_eq!(state.stamps.len(), 3);
         assert_eq!(state.stamps, o.stamps);
         assert_eq!(state.query_index, 2);

@@ -25,6 +25,7 @@ pub mod sync;
 pub mod test_model;
 pub mod topics;
 pub mod window;
+pub mod world;
 
 pub use engine::{Engine, EngineConfig, MotionSource, OutputSet, Outputs, TrackMode, TrackSource};
 pub use error::PipelineError;

@@ -4,6 +4,7 @@
 
 use crate::msgs::dept3r::{TrackArray, WindowState};
 use crate::msgs::diagnostic::DiagnosticArray;
+use crate::msgs::nav::{Odometry, Path};
 use crate::msgs::sensor::{Image, PointCloud2};
 use crate::msgs::tf2::TFMessage;
 use crate::msgs::visualization::MarkerArray;
@@ -21,19 +22,25 @@ pub enum OutputTopic {
     Tracks,
     TrackMarkers,
     WindowState,
+    Odom,
+    Path,
+    Map,
     Tf,
     Diagnostics,
 }
 
 impl OutputTopic {
     /// Every output topic, in the order the documentation lists them.
-    pub const ALL: [OutputTopic; 8] = [
+    pub const ALL: [OutputTopic; 11] = [
         OutputTopic::Points,
         OutputTopic::Motion,
         OutputTopic::Depth,
         OutputTopic::Tracks,
         OutputTopic::TrackMarkers,
         OutputTopic::WindowState,
+        OutputTopic::Odom,
+        OutputTopic::Path,
+        OutputTopic::Map,
         OutputTopic::Tf,
         OutputTopic::Diagnostics,
     ];
@@ -47,6 +54,9 @@ impl OutputTopic {
             OutputTopic::Tracks => "~/tracks",
             OutputTopic::TrackMarkers => "~/track_markers",
             OutputTopic::WindowState => "~/window_state",
+            OutputTopic::Odom => "~/odom",
+            OutputTopic::Path => "~/path",
+            OutputTopic::Map => "~/map",
             OutputTopic::Tf => "/tf",
             OutputTopic::Diagnostics => "/diagnostics",
         }
@@ -55,7 +65,11 @@ impl OutputTopic {
     /// `pkg/msg/Type` of the messages.
     pub fn type_name(self) -> &'static str {
         match self {
-            OutputTopic::Points | OutputTopic::Motion => PointCloud2::type_name(),
+            OutputTopic::Points | OutputTopic::Motion | OutputTopic::Map => {
+                PointCloud2::type_name()
+            }
+            OutputTopic::Odom => Odometry::type_name(),
+            OutputTopic::Path => Path::type_name(),
             OutputTopic::Depth => Image::type_name(),
             OutputTopic::Tracks => TrackArray::type_name(),
             OutputTopic::TrackMarkers => MarkerArray::type_name(),
@@ -82,7 +96,21 @@ impl OutputTopic {
             OutputTopic::WindowState => {
                 "window fill, frame stamps, camera poses and scale, once per run"
             }
-            OutputTopic::Tf => "world_frame -> query camera, once per run",
+            OutputTopic::Odom => {
+                "pose of the newest camera (base_frame once its chain is known) in odom_frame, \
+                 once per run"
+            }
+            OutputTopic::Path => {
+                "the odometry poses so far (at most path.max_poses) in odom_frame, once per run"
+            }
+            OutputTopic::Map => {
+                "static points gathered in a voxel grid (map.voxel_size, at most \
+                 map.max_points) in odom_frame, at most map.rate Hz"
+            }
+            OutputTopic::Tf => {
+                "<image frame> -> odom_frame (odom_frame -> base_frame with base_frame set), \
+                 once per run"
+            }
             OutputTopic::Diagnostics => "node health and latencies at 1 Hz (node only)",
         }
     }
@@ -101,6 +129,9 @@ impl OutputTopic {
             OutputTopic::Tracks => Some("publish_tracks"),
             OutputTopic::TrackMarkers => Some("publish_track_markers"),
             OutputTopic::WindowState => Some("publish_window_state"),
+            OutputTopic::Odom => Some("publish_odom"),
+            OutputTopic::Path => Some("publish_path"),
+            OutputTopic::Map => Some("publish_map"),
             OutputTopic::Tf => Some("publish_tf"),
             OutputTopic::Diagnostics => None,
         }

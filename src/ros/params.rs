@@ -81,6 +81,13 @@ fn frame_id(v: &ParameterValue) -> Result<(), String> {
     }
 }
 
+fn optional_frame_id(v: &ParameterValue) -> Result<(), String> {
+    match v {
+        ParameterValue::String(s) if s.is_empty() => Ok(()),
+        other => frame_id(other),
+    }
+}
+
 fn device(v: &ParameterValue) -> Result<(), String> {
     match v {
         ParameterValue::String(s)
@@ -238,8 +245,50 @@ pub fn declarations() -> Vec<Decl> {
             name: "world_frame",
             default: P::String(d.world_frame.clone()),
             change: Change::Live,
-            description: "TF parent frame of the camera (the window's reference camera)",
+            description: "frame of ~/window_state's per-run world (the window's oldest camera); not on TF",
             check: frame_id,
+        },
+        Decl {
+            name: "odom_frame",
+            default: P::String(d.world.odom_frame.clone()),
+            change: Change::Live,
+            description: "persistent odometry frame (REP-103 axes at the first camera) of ~/odom, ~/path, ~/map and TF",
+            check: frame_id,
+        },
+        Decl {
+            name: "base_frame",
+            default: P::String(d.world.base_frame.clone()),
+            change: Change::Startup,
+            description: "\"\": TF <image frame> -> odom_frame; a frame (base_link): read base_frame -> image frame off /tf_static and publish odom_frame -> base_frame",
+            check: optional_frame_id,
+        },
+        Decl {
+            name: "path.max_poses",
+            default: int(d.world.path_max_poses),
+            change: Change::Live,
+            description: "poses ~/path keeps, the oldest dropped first (1..=1000000)",
+            check: |v| count_in(v, &ranges::PATH_POSES),
+        },
+        Decl {
+            name: "map.voxel_size",
+            default: P::Double(d.world.map_voxel_size),
+            change: Change::Live,
+            description: "voxel edge of ~/map in odom_frame units (1e-6..=1000)",
+            check: |v| real_in(v, &ranges::MAP_VOXEL),
+        },
+        Decl {
+            name: "map.max_points",
+            default: int(d.world.map_max_points),
+            change: Change::Live,
+            description: "points ~/map keeps, the oldest voxels dropped first (1..=10000000)",
+            check: |v| count_in(v, &ranges::MAP_POINTS),
+        },
+        Decl {
+            name: "map.rate",
+            default: P::Double(d.world.map_rate),
+            change: Change::Live,
+            description: "largest ~/map rate in Hz of image stamps (0.001..=100)",
+            check: |v| real_in(v, &ranges::MAP_RATE),
         },
         Decl {
             name: "sync_slop",
@@ -315,7 +364,7 @@ pub fn declarations() -> Vec<Decl> {
             description: "history depth of the large outputs (1..=1000)",
             check: |v| count_in(v, &ranges::QUEUE),
         },
-        b("publish_tf", d.publish.tf, "publish world_frame -> camera on /tf"),
+        b("publish_tf", d.publish.tf, "publish <image frame> -> odom_frame (odom_frame -> base_frame with base_frame) on /tf"),
         b("publish_points", d.publish.points, "publish ~/points"),
         b("publish_motion", d.publish.motion, "publish ~/motion"),
         b("publish_tracks", d.publish.tracks, "publish ~/tracks (TrackArray)"),
@@ -330,6 +379,9 @@ pub fn declarations() -> Vec<Decl> {
             d.publish.window_state,
             "publish ~/window_state (WindowState)",
         ),
+        b("publish_odom", d.publish.odom, "publish ~/odom (Odometry)"),
+        b("publish_path", d.publish.path, "publish ~/path (Path)"),
+        b("publish_map", d.publish.map, "publish ~/map (PointCloud2)"),
         Decl {
             name: "ipc.enable",
             default: P::Boolean(d.ipc_enable),
@@ -361,6 +413,10 @@ pub fn bounds(name: &str) -> Option<Bounds> {
         "sync_slop" => R(&ranges::SYNC_SLOP_S),
         "info_max_age" => R(&ranges::INFO_MAX_AGE_S),
         "queue_size" | "output_qos.depth" => C(&ranges::QUEUE),
+        "path.max_poses" => C(&ranges::PATH_POSES),
+        "map.max_points" => C(&ranges::MAP_POINTS),
+        "map.voxel_size" => R(&ranges::MAP_VOXEL),
+        "map.rate" => R(&ranges::MAP_RATE),
         _ => return None,
     })
 }
@@ -559,6 +615,8 @@ pub struct Settings {
     pub motion_source: crate::pipeline::MotionSource,
     pub confidence_threshold: f32,
     pub world_frame: String,
+    /// The persistent odometry frame, base frame, path and map.
+    pub world: crate::pipeline::world::WorldConfig,
     pub sync_slop_ns: i64,
     pub info_max_age_ns: i64,
     pub queue_size: usize,
@@ -604,6 +662,9 @@ pub struct Publish {
     pub track_markers: bool,
     pub depth: bool,
     pub window_state: bool,
+    pub odom: bool,
+    pub path: bool,
+    pub map: bool,
 }
 
 impl Default for Publish {
@@ -616,6 +677,9 @@ impl Default for Publish {
             track_markers: true,
             depth: true,
             window_state: true,
+            odom: true,
+            path: true,
+            map: true,
         }
     }
 }
@@ -640,6 +704,7 @@ impl Default for Settings {
             motion_source: e.motion_source,
             confidence_threshold: e.conf_threshold,
             world_frame: e.world_frame,
+            world: e.world,
             sync_slop_ns: SyncConfig::default().slop_ns,
             info_max_age_ns: SyncConfig::default().info_max_age_ns,
             queue_size: 2,
@@ -703,6 +768,15 @@ impl Settings {
             motion_source: parse_enum(&s("motion_source")).unwrap_or_default(),
             confidence_threshold: f("confidence_threshold") as f32,
             world_frame: s("world_frame"),
+            world: crate::pipeline::world::WorldConfig {
+                odom_frame: s("odom_frame"),
+                base_frame: s("base_frame"),
+                path_max_poses: i("path.max_poses").max(1),
+                map_voxel_size: f("map.voxel_size"),
+                map_max_points: i("map.max_points").max(1),
+                map_rate: f("map.rate"),
+                ..Default::default()
+            },
             sync_slop_ns: (f("sync_slop") * 1e9).round() as i64,
             info_max_age_ns: (f("info_max_age") * 1e9).round() as i64,
             queue_size: i("queue_size").max(1),
@@ -726,6 +800,9 @@ impl Settings {
                 track_markers: b("publish_track_markers"),
                 depth: b("publish_depth"),
                 window_state: b("publish_window_state"),
+                odom: b("publish_odom"),
+                path: b("publish_path"),
+                map: b("publish_map"),
             },
             ipc_enable: b("ipc.enable"),
         }
@@ -770,6 +847,11 @@ impl Settings {
         )?;
         count("queue_size", &ranges::QUEUE, self.queue_size)?;
         count("output_qos.depth", &ranges::QUEUE, self.output_depth)?;
+        let w = &self.world;
+        count("path.max_poses", &ranges::PATH_POSES, w.path_max_poses)?;
+        count("map.max_points", &ranges::MAP_POINTS, w.map_max_points)?;
+        real("map.voxel_size", &ranges::MAP_VOXEL, w.map_voxel_size)?;
+        real("map.rate", &ranges::MAP_RATE, w.map_rate)?;
         if self.device.is_empty() {
             return Err("parameter device: empty (cpu, cuda or cuda:N)".into());
         }
@@ -796,6 +878,7 @@ impl Settings {
             track_source: self.track_source,
             track_step: self.track_step,
             world_frame: self.world_frame.clone(),
+            world: self.world.clone(),
             ..Default::default()
         }
     }

@@ -39,7 +39,12 @@ def main():
         ns + "/depth": "sensor_msgs/msg/Image",
         "/tf": "tf2_msgs/msg/TFMessage",
         ns + "/window_state": "dept3r_msgs/msg/WindowState",
+        ns + "/odom": "nav_msgs/msg/Odometry",
+        ns + "/path": "nav_msgs/msg/Path",
     }
+    # The map comes at most map.rate Hz of stamps, so not necessarily once per output.
+    rated = {ns + "/map": "sensor_msgs/msg/PointCloud2"}
+    odom_frame = exp.get("odom_frame", "dept3r_odom")
     if exp["has_motion"]:
         types[ns + "/motion"] = "sensor_msgs/msg/PointCloud2"
     stamps = [tuple(s) for s in exp["stamps"]]
@@ -67,9 +72,10 @@ def main():
             hdr = r.transforms[0].header if topic == "/tf" else (
                 r.markers[-1].header if topic.endswith("markers") else r.header)
             check((hdr.stamp.sec, hdr.stamp.nanosec) == stamps[i], "%s stamp %s" % (topic, hdr.stamp))
-            want_frame = exp["world_frame"] if topic in ("/tf", ns + "/window_state") else exp["frame_id"]
+            want_frame = {ns + "/window_state": exp["world_frame"], ns + "/odom": odom_frame,
+                          ns + "/path": odom_frame}.get(topic, exp["frame_id"])
             check(hdr.frame_id == want_frame, "%s frame_id %r" % (topic, hdr.frame_id))
-    extra = set(by_topic) - set(types) - set(inputs)
+    extra = set(by_topic) - set(types) - set(inputs) - set(rated)
     check(not extra, "unexpected topics %s" % extra)
     for topic, (t, count) in inputs.items():
         msgs = by_topic.get(topic, [])
@@ -107,7 +113,18 @@ def main():
     for m in by_topic.get("/tf", []):
         t = m.ros_msg.transforms[0]
         q = t.transform.rotation
-        check(t.child_frame_id == exp["frame_id"], "tf child %s" % t.child_frame_id)
+        # The odometry frame hangs under the image frame, never the other way round.
+        check(t.child_frame_id == odom_frame, "tf child %s" % t.child_frame_id)
+        check(t.header.frame_id == exp["frame_id"], "tf parent %s" % t.header.frame_id)
+    for m in by_topic.get(ns + "/odom", []):
+        check(m.ros_msg.child_frame_id == exp["frame_id"], "odom child %s" % m.ros_msg.child_frame_id)
+    for i, m in enumerate(by_topic.get(ns + "/path", [])):
+        check(len(m.ros_msg.poses) == i + 1, "path of %d poses at output %d" % (len(m.ros_msg.poses), i))
+    maps = by_topic.get(ns + "/map", [])
+    check(0 < len(maps) <= n, "%d maps for %d outputs" % (len(maps), n))
+    for m in maps:
+        c = m.ros_msg
+        check(c.header.frame_id == odom_frame and c.height == 1 and c.point_step == 16, "map layout")
         check(abs(math.sqrt(q.x**2 + q.y**2 + q.z**2 + q.w**2) - 1) < 1e-9, "tf quaternion norm")
     for i, m in enumerate(by_topic.get(ns + "/window_state", [])[:n]):
         s = m.ros_msg
@@ -139,7 +156,7 @@ def main():
 
     with AnyReader([out]) as r:
         conns = {c.topic: c for c in r.connections}
-        check(set(conns) == set(types) | set(inputs), "rosbags topics %s" % sorted(conns))
+        check(set(conns) == set(types) | set(inputs) | set(rated), "rosbags topics %s" % sorted(conns))
         for topic, t in types.items():
             c = conns.get(topic)
             if c is None:
@@ -153,7 +170,7 @@ def main():
             again = bytes(r.typestore.serialize_cdr(msg, c.msgtype))
             check(again == bytes(raw), "%s: rosbags re-serialization differs" % c.topic)
             count += 1
-        want = n * len(types) + sum(c for _, c in inputs.values())
+        want = n * len(types) + sum(c for _, c in inputs.values()) + len(maps)
         check(count == want, "rosbags read %d messages, expected %d" % (count, want))
 
     for f in FAIL[:30]:

@@ -117,7 +117,7 @@ for m in got["tracks"]:
         err.append("tracks markers")
 for t in got["tf"]:
     tr = t.transforms[0]
-    if tr.header.frame_id != "dept3r_world" or tr.child_frame_id != "cyclone_optical" \
+    if tr.header.frame_id != "cyclone_optical" or tr.child_frame_id != "dept3r_odom" \
             or not stamp_ok(tr.header):
         err.append(f"tf {tr.header} {tr.child_frame_id}")
     q = tr.transform.rotation

@@ -13,6 +13,7 @@ use dept3r::bag::{replay, ReplayOptions, DEFAULT_RECORD_LENGTH_LIMIT};
 use dept3r::pipeline::engine::DEFAULT_DEVICE;
 use dept3r::pipeline::model::NetworkModel;
 use dept3r::pipeline::topics::default_node_fqn;
+use dept3r::pipeline::world::WorldConfig;
 use dept3r::pipeline::{
     EngineConfig, MotionSource, RectifyMode, SyncConfig, TrackMode, TrackSource, WindowModel,
 };
@@ -118,9 +119,29 @@ pub struct Args {
     /// has a non-zero coefficient, `on` always, `off` for images that are already rectified.
     #[arg(long, value_enum, default_value_t = RectifyMode::default())]
     pub rectify: RectifyMode,
-    /// World frame name announced on /tf.
+    /// Frame of /dept3r/window_state's per-run world (the window's oldest camera).
     #[arg(long, default_value_t = EngineConfig::default().world_frame)]
     pub world_frame: String,
+    /// Persistent odometry frame of /dept3r/odom, /dept3r/path, /dept3r/map; /tf holds
+    /// <image frame> -> it.
+    #[arg(long, default_value_t = WorldConfig::default().odom_frame)]
+    pub odom_frame: String,
+    /// Poses /dept3r/path keeps, 1..=1000000.
+    #[arg(long, default_value_t = WorldConfig::default().path_max_poses,
+          value_parser = |s: &str| ranges::PATH_POSES.parse_usize(s))]
+    pub path_max_poses: usize,
+    /// Voxel edge of /dept3r/map in odometry units.
+    #[arg(long, default_value_t = WorldConfig::default().map_voxel_size,
+          value_parser = |s: &str| ranges::MAP_VOXEL.parse(s))]
+    pub map_voxel_size: f64,
+    /// Points /dept3r/map keeps, 1..=10000000.
+    #[arg(long, default_value_t = WorldConfig::default().map_max_points,
+          value_parser = |s: &str| ranges::MAP_POINTS.parse_usize(s))]
+    pub map_max_points: usize,
+    /// Largest /dept3r/map rate, Hz of image stamps.
+    #[arg(long, default_value_t = WorldConfig::default().map_rate,
+          value_parser = |s: &str| ranges::MAP_RATE.parse(s))]
+    pub map_rate: f64,
     /// Node name the output topics are resolved under, as `dept3r_node` would publish them
     /// (`<namespace>/points`, ...).
     #[arg(long, default_value_t = default_node_fqn())]
@@ -195,6 +216,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             track_mode: args.track_mode,
             track_source: args.track_source,
             world_frame: args.world_frame,
+            world: WorldConfig {
+                odom_frame: args.odom_frame,
+                path_max_poses: args.path_max_poses,
+                map_voxel_size: args.map_voxel_size,
+                map_max_points: args.map_max_points,
+                map_rate: args.map_rate,
+                ..WorldConfig::default()
+            },
             track_step: args.track_step,
             ..EngineConfig::default()
         },
@@ -287,7 +316,7 @@ mod tests {
     }
 
     /// The node parameters that `dept3r replay` takes as flags too.
-    const SHARED: [&str; 16] = [
+    const SHARED: [&str; 21] = [
         "model.weights",
         "model.config",
         "model.input_width",
@@ -301,6 +330,11 @@ mod tests {
         "motion_source",
         "confidence_threshold",
         "world_frame",
+        "odom_frame",
+        "path.max_poses",
+        "map.voxel_size",
+        "map.max_points",
+        "map.rate",
         "sync_slop",
         "info_max_age",
         "rectify",

@@ -66,6 +66,20 @@ pub struct Stats {
     pub reset_requests: u64,
     /// When the last stale-camera_info warning was logged (they are throttled).
     pub stale_warned: Option<Instant>,
+    /// Segments of the odometry chain, and why the last one started.
+    pub segments: u64,
+    pub last_segment_reason: Option<String>,
+    /// With a `base_frame`: the static chain's state (`None` until the first image).
+    pub base_chain: Option<BaseChainState>,
+}
+
+/// Where the node is with the static chain from `base_frame` to the image frame.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum BaseChainState {
+    /// Not on `/tf_static` (yet): `odom -> base_frame` is not published.
+    Waiting(String),
+    /// Read: `"base_link -> camera_optical"`.
+    Known(String),
 }
 
 /// Stale-camera_info warnings are logged at most this often.
@@ -90,6 +104,11 @@ impl Stats {
                 STALE_WARN_PERIOD.as_secs()
             );
         }
+    }
+
+    /// Counts a bad input whose warning the caller logged.
+    pub fn count_bad(&mut self, cause: &str) {
+        *self.bad_input.entry(cause.to_string()).or_insert(0) += 1;
     }
 
     /// Counts a bad input; the first of each cause is logged with its detail.
@@ -221,6 +240,17 @@ pub fn diagnostics_message(fqn: &str, st: &Stats, rates: (f64, f64), _seq: u64) 
         kv("reset requests", st.reset_requests.to_string()),
         kv("publish errors", st.publish_errors.to_string()),
     ];
+    values.push(kv("odometry segments", st.segments.to_string()));
+    if let Some(r) = &st.last_segment_reason {
+        values.push(kv("last new segment", r.clone()));
+    }
+    match &st.base_chain {
+        Some(BaseChainState::Waiting(why)) => {
+            values.push(kv("base_frame chain", format!("waiting: {why}")))
+        }
+        Some(BaseChainState::Known(c)) => values.push(kv("base_frame chain", c.clone())),
+        None => {}
+    }
     if !st.lifecycle_state.is_empty() {
         values.push(kv("lifecycle state", st.lifecycle_state.to_string()));
     }
@@ -232,6 +262,11 @@ pub fn diagnostics_message(fqn: &str, st: &Stats, rates: (f64, f64), _seq: u64) 
         (DiagnosticStatus::ERROR, format!("worker stopped: {e}"))
     } else if st.images > 0 && st.camera_infos == 0 {
         (DiagnosticStatus::WARN, "camera_info missing".to_string())
+    } else if let Some(BaseChainState::Waiting(why)) = &st.base_chain {
+        (
+            DiagnosticStatus::WARN,
+            format!("waiting for /tf_static: {why}"),
+        )
     } else if st.model_errors > 0 {
         (
             DiagnosticStatus::WARN,

@@ -8,6 +8,7 @@ use super::worker::{Queue, Work};
 use super::{lock, Shared};
 use crate::msgs::dept3r::{TrackArray, WindowState};
 use crate::msgs::diagnostic::DiagnosticArray;
+use crate::msgs::nav::{Odometry, Path};
 use crate::msgs::sensor::{CameraInfo, CompressedImage, Image, PointCloud2};
 use crate::msgs::tf2::TFMessage;
 use crate::msgs::visualization::MarkerArray;
@@ -15,6 +16,7 @@ use crate::msgs::RosMessage;
 use crate::pipeline::image::DecodeError;
 use crate::pipeline::ingest::{ImageMessage, Ingest, Ingested, STALE_CAMERA_INFO};
 use crate::pipeline::topics::OutputTopic;
+use crate::pipeline::world::static_tf::StaticTree;
 use crate::ros::interfaces::{clock_type, Clock};
 use crate::ros::names::to_client_name;
 use crate::ros::params::{ImageTransport, Settings};
@@ -62,10 +64,26 @@ pub fn output_qos(topic: OutputTopic, s: &Settings) -> QosProfile {
         OutputTopic::Tracks
         | OutputTopic::TrackMarkers
         | OutputTopic::WindowState
+        | OutputTopic::Odom
+        | OutputTopic::Path
         | OutputTopic::Diagnostics => reliable_qos(10),
+        // A cloud like the others, but one that a late subscriber wants at once: its history
+        // follows the large outputs, delivery is reliable (published at most map.rate Hz).
+        OutputTopic::Map => reliable_qos(s.output_depth),
         // One transform per run, and a TF buffer wants every one of them.
         OutputTopic::Tf => reliable_qos(100),
     }
+}
+
+/// `/tf_static` as tf2's static listener reads it: reliable, transient local (so a late
+/// subscriber gets the transforms published before it), keep last 100.
+pub fn tf_static_qos() -> QosProfile {
+    QosProfile::subscription_default()
+        .reliability(Reliability::Reliable {
+            when_full: WhenFull::Wait(Duration::from_millis(100)),
+        })
+        .durability(Durability::TransientLocal)
+        .history(History::KeepLast { depth: 100 })
 }
 
 /// `pkg/msg/Type` as a ros2-client type name.
@@ -108,6 +126,9 @@ pub(super) struct Outputs {
     pub(super) depth: Publisher<Image>,
     pub(super) window_state: Publisher<WindowState>,
     pub(super) tf: Publisher<TFMessage>,
+    pub(super) odom: Publisher<Odometry>,
+    pub(super) path: Publisher<Path>,
+    pub(super) map: Publisher<PointCloud2>,
 }
 
 impl Outputs {
@@ -128,6 +149,9 @@ impl Outputs {
                 output_qos(OutputTopic::WindowState, s),
             )?,
             tf: publisher(node, &t.tf, output_qos(OutputTopic::Tf, s))?,
+            odom: publisher(node, &t.odom, output_qos(OutputTopic::Odom, s))?,
+            path: publisher(node, &t.path, output_qos(OutputTopic::Path, s))?,
+            map: publisher(node, &t.map, output_qos(OutputTopic::Map, s))?,
         })
     }
 }
@@ -179,6 +203,9 @@ pub(super) struct Reader {
     pub(super) info_sub: Subscription<CameraInfo>,
     /// `/clock`, with `use_sim_time`.
     pub(super) clock_sub: Option<Subscription<Clock>>,
+    /// `/tf_static`, with a `base_frame`, and the tree it fills for the worker.
+    pub(super) tf_static_sub: Option<Subscription<TFMessage>>,
+    static_tree: Shared<StaticTree>,
     ingest: Ingest<()>,
 }
 
@@ -188,6 +215,7 @@ impl Reader {
         t: &Topics,
         s: &Settings,
         limits: crate::pipeline::ImageLimits,
+        static_tree: Shared<StaticTree>,
     ) -> anyhow::Result<Self> {
         // One transport, as image_transport's subscriber with a transport hint: never both,
         // so a camera publishing raw and compressed is not read twice.
@@ -210,6 +238,18 @@ impl Reader {
         } else {
             None
         };
+        let tf_static_sub = if s.world.base_frame.is_empty() {
+            None
+        } else {
+            let qos = tf_static_qos();
+            let topic = node
+                .create_topic(&to_client_name(&t.tf_static)?, type_name::<TFMessage>(), &qos)
+                .map_err(|e| anyhow!("cannot create topic {}: {e:?}", t.tf_static))?;
+            Some(
+                node.create_subscription::<TFMessage>(&topic, Some(qos))
+                    .map_err(|e| anyhow!("cannot subscribe to {}: {e:?}", t.tf_static))?,
+            )
+        };
         let ingest = Ingest::new(s.sync())
             .with_limits(limits)
             .with_rectify(s.rectify);
@@ -217,6 +257,8 @@ impl Reader {
             image_sub,
             info_sub,
             clock_sub,
+            tf_static_sub,
+            static_tree,
             ingest,
         })
     }
@@ -230,6 +272,33 @@ impl Reader {
         if let Some(c) = &self.clock_sub {
             while let Ok(Some((m, _))) = c.take() {
                 super::set_sim_time(m.clock.to_nanos());
+            }
+        }
+    }
+
+    /// Takes every waiting `/tf_static` message into the static tree; a transform that would
+    /// give a frame a second parent or close a loop is refused with a warning naming the
+    /// frames, and counted.
+    pub(super) fn follow_tf_static(&mut self, stats: &Shared<Stats>) {
+        let Some(sub) = &self.tf_static_sub else {
+            return;
+        };
+        loop {
+            match sub.take() {
+                Ok(Some((m, _))) => {
+                    let mut tree = lock(&self.static_tree);
+                    for t in &m.transforms {
+                        if let Err(e) = tree.insert(t) {
+                            tracing::warn!("{e}");
+                            lock(stats).count_bad(e.cause());
+                        }
+                    }
+                }
+                Ok(None) => break,
+                Err(e) => {
+                    lock(stats).bad("undecodable tf_static", &format!("{e:?}"));
+                    break;
+                }
             }
         }
     }
@@ -364,7 +433,7 @@ impl Reader {
     }
 }
 
-/// Registers the reader's subscriptions on `poll` (tokens 0..=2).
+/// Registers the reader's subscriptions on `poll` (tokens 0..=3).
 pub(super) fn register(poll: &mio1::Poll, reader: &mut Reader) -> std::io::Result<()> {
     let r = poll.registry();
     match &mut reader.image_sub {
@@ -378,6 +447,9 @@ pub(super) fn register(poll: &mio1::Poll, reader: &mut Reader) -> std::io::Resul
     )?;
     if let Some(c) = reader.clock_sub.as_mut() {
         r.register(c, mio1::Token(2), mio1::Interest::READABLE)?;
+    }
+    if let Some(c) = reader.tf_static_sub.as_mut() {
+        r.register(c, mio1::Token(3), mio1::Interest::READABLE)?;
     }
     Ok(())
 }

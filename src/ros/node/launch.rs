@@ -25,6 +25,11 @@ pub struct Topics {
     pub depth: String,
     pub window_state: String,
     pub tf: String,
+    pub odom: String,
+    pub path: String,
+    pub map: String,
+    /// Read with a `base_frame`.
+    pub tf_static: String,
     pub diagnostics: String,
     /// The `~/reset` service.
     pub reset: String,
@@ -88,6 +93,10 @@ impl Launch {
             depth: r(OutputTopic::Depth.name())?,
             window_state: r(OutputTopic::WindowState.name())?,
             tf: r(OutputTopic::Tf.name())?,
+            odom: r(OutputTopic::Odom.name())?,
+            path: r(OutputTopic::Path.name())?,
+            map: r(OutputTopic::Map.name())?,
+            tf_static: r("/tf_static")?,
             diagnostics: r(OutputTopic::Diagnostics.name())?,
             reset: r("~/reset")?,
             image,
@@ -141,6 +150,9 @@ mod tests {
                     &l.topics.track_markers,
                     &l.topics.depth,
                     &l.topics.window_state,
+                    &l.topics.odom,
+                    &l.topics.path,
+                    &l.topics.map,
                     &l.topics.tf,
                     &l.topics.diagnostics
                 ]

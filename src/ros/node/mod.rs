@@ -165,7 +165,13 @@ pub fn run_with_loader(
 
     let diagnostics = io::diagnostics_publisher(&mut node, t)?;
     // The model's limits replace these at configure, before any image is decoded.
-    let mut reader = io::Reader::new(&mut node, t, &s, Default::default())?;
+    let mut reader = io::Reader::new(
+        &mut node,
+        t,
+        &s,
+        Default::default(),
+        live.static_tree.clone(),
+    )?;
     let mut services = services::Services::new(&mut node, &fqn, &t.reset, s.lifecycle)?;
     let mut param_services = param_services::ParamServices::new(&mut node, &fqn)?;
 
@@ -300,6 +306,7 @@ fn read_until_shutdown(
             }
         }
         reader.follow_clock();
+        reader.follow_tf_static(stats);
         services.serve(control, node);
         param_services.serve(node);
         if let Some(l) = control.take_limits() {

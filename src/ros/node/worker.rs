@@ -9,6 +9,8 @@ use crate::msgs::sensor::CameraInfo;
 use crate::msgs::Header;
 use crate::pipeline::engine::{Engine, Step};
 use crate::pipeline::image::RgbFrame;
+use crate::pipeline::world::static_tf::StaticTree;
+use crate::pipeline::world::{BaseChain, World};
 use crate::pipeline::WindowModel;
 use crate::ros::params::{self, Settings};
 use ros2_client::ParameterValue;
@@ -91,6 +93,8 @@ pub(super) struct Live {
     pub(super) active: AtomicBool,
     /// Set by `~/reset`: the worker empties the window before its next frame.
     pub(super) reset: AtomicBool,
+    /// What `/tf_static` said (with a `base_frame`), filled by the reader.
+    pub(super) static_tree: Shared<StaticTree>,
 }
 
 impl Live {
@@ -100,6 +104,7 @@ impl Live {
             generation: AtomicU64::new(0),
             active: AtomicBool::new(false),
             reset: AtomicBool::new(false),
+            static_tree: Default::default(),
         }
     }
 }
@@ -164,10 +169,17 @@ fn worker(
         }
     });
     let mut seen_gen = live.generation.load(Ordering::SeqCst);
+    // The odometry frame, path and map outlive engines rebuilt for new settings.
+    let mut world: Option<World> = None;
     loop {
         let cfg = s.engine();
         let mut engine = match Engine::new(model.as_mut(), cfg.clone()) {
-            Ok(e) => e,
+            Ok(mut e) => {
+                if let Some(w) = world.take() {
+                    e.set_world(w);
+                }
+                e
+            }
             Err(e) => {
                 tracing::error!("cannot start the engine: {e:#}");
                 lock(&stats).worker_error = Some(format!("{e:#}"));
@@ -201,6 +213,7 @@ fn worker(
                 s = next;
             }
             engine.set_outputs(output_set(s.publish, ipc.is_some()));
+            follow_base_chain(&mut engine, &w.header.frame_id, &live, &stats);
             let t0 = Instant::now();
             let resets_before = engine.resets();
             let step = engine.push(w.header, &w.rgb, &w.info);
@@ -217,6 +230,7 @@ fn worker(
                 }
                 Ok(Step::Ran(o)) => {
                     let forward = o.latency;
+                    let link = o.link.clone();
                     let stamp = o.stamp;
                     let mut ipc_errors = 0;
                     let active = live.active.load(Ordering::SeqCst);
@@ -237,6 +251,10 @@ fn worker(
                     let e2e = (now_ns() - stamp.to_nanos()) as f64 / 1e6;
                     let mut st = lock(&stats);
                     st.windows += u64::from(active);
+                    if link.new_segment {
+                        st.segments += 1;
+                        st.last_segment_reason = link.reason;
+                    }
                     st.publish_errors += errors;
                     st.inference_ms.push(forward.as_secs_f64() * 1e3);
                     st.overhead_ms
@@ -256,6 +274,41 @@ fn worker(
                 break;
             }
         }
+        world = Some(engine.into_world());
+    }
+}
+
+/// With a `base_frame`: hands the engine the static chain from it to `image_frame` as
+/// `/tf_static` has it, or none while it is missing (warned once per distinct reason).
+fn follow_base_chain(engine: &mut Engine, image_frame: &str, live: &Live, stats: &Shared<Stats>) {
+    use super::diagnostics::BaseChainState;
+    let base = engine.config().world.base_frame.clone();
+    if base.is_empty() || image_frame.is_empty() {
+        return;
+    }
+    let chain = lock(&live.static_tree).chain(&base, image_frame);
+    let state = match chain {
+        Ok(iso) => {
+            engine.world_mut().set_base(Some(BaseChain {
+                image_frame: image_frame.to_string(),
+                base_from_camera: iso,
+            }));
+            BaseChainState::Known(format!("{base} -> {image_frame}"))
+        }
+        Err(e) => {
+            engine.world_mut().set_base(None);
+            BaseChainState::Waiting(e.to_string())
+        }
+    };
+    let mut st = lock(stats);
+    if st.base_chain.as_ref() != Some(&state) {
+        match &state {
+            BaseChainState::Waiting(why) => tracing::warn!(
+                "{why}: odom -> {base} is not published until /tf_static gives the chain"
+            ),
+            BaseChainState::Known(c) => tracing::info!("static chain {c} read off /tf_static"),
+        }
+        st.base_chain = Some(state);
     }
 }
 
@@ -270,6 +323,9 @@ fn output_set(on: params::Publish, ipc: bool) -> crate::pipeline::OutputSet {
         depth: on.depth,
         tf: on.tf,
         state: on.window_state,
+        odom: on.odom,
+        path: on.path,
+        map: on.map,
     }
 }
 
@@ -301,6 +357,15 @@ fn publish(out: &Outputs, o: crate::pipeline::Outputs, on: params::Publish) -> u
     }
     if let (true, Some(m)) = (on.tf, o.tf) {
         count(out.tf.publish(m).is_ok());
+    }
+    if let (true, Some(m)) = (on.odom, o.odom) {
+        count(out.odom.publish(m).is_ok());
+    }
+    if let (true, Some(m)) = (on.path, o.path) {
+        count(out.path.publish(m).is_ok());
+    }
+    if let (true, Some(m)) = (on.map, o.map) {
+        count(out.map.publish(m).is_ok());
     }
     if errors > 0 {
         tracing::debug!("{errors} publishes failed");
