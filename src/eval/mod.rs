@@ -5,6 +5,7 @@
 pub mod data;
 pub mod model_predictor;
 pub mod npz;
+pub mod odometry;
 pub mod pointodyssey;
 pub mod predictor;
 pub mod protocol;

@@ -7,6 +7,7 @@ mod eval;
 mod infer;
 #[cfg(feature = "ipc")]
 mod listen;
+mod odometry;
 mod replay;
 mod synth;
 #[cfg(feature = "train")]
@@ -33,6 +34,8 @@ enum Command {
     Bench(bench::Args),
     /// Run the pipeline over a ROS 2 MCAP bag and write the outputs to a new bag.
     Replay(replay::Args),
+    /// The chained odometry of a synthetic bag against its /ground_truth/tf (ATE).
+    Odometry(odometry::Args),
     /// Bag tools: `bag recover` salvages the partial file of a killed replay.
     Bag(bag::Args),
     /// Render a synthetic dynamic sequence with exact ground truth.
@@ -62,6 +65,7 @@ fn main() -> anyhow::Result<()> {
         Command::Infer(a) => infer::run(a),
         Command::Bench(a) => bench::run(a),
         Command::Replay(args) => replay::run(args),
+        Command::Odometry(a) => odometry::run(a),
         Command::Bag(a) => bag::run(a),
         Command::Synth(a) => synth::run(a),
         Command::Eval(a) => eval::run(a),

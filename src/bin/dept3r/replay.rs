@@ -172,7 +172,7 @@ pub struct Args {
 }
 
 /// Loads the DePT3R/VGGT model behind the pipeline's `WindowModel` trait.
-fn load_model(
+pub(crate) fn load_model(
     weights: Option<&Path>,
     config: Option<&str>,
     input_width: Option<usize>,
