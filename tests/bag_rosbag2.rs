@@ -113,7 +113,8 @@ fn directory_output_with_inputs_is_read_by_rosbags_and_mcap() {
     assert!(text.contains("checked 9 topics x 4 outputs"), "{text}");
     let text = pyrun::run_python("check_rosbag2_dir.py", &[out.as_os_str()]);
     assert!(
-        text.contains("rosbag2 dir ok: 40 messages, 9 topics"),
+        // 4 outputs of 9 per-run topics, one map (0.3 s of stamps at 1 Hz), 12 inputs.
+        text.contains("rosbag2 dir ok: 49 messages, 12 topics"),
         "{text}"
     );
     // The input copies are the messages as read, at their log times.
@@ -163,7 +164,8 @@ fn db3_and_split_bags_replay_with_the_same_outputs_as_the_mcap() {
         ["metadata.yaml", "split_db3_0.db3", "split_db3_1.db3"]
     );
     let (_, reference) = &outputs[0];
-    assert_eq!(reference.len(), 5 * 7);
+    // 9 per-run topics, and one map within the 1 s of map.rate.
+    assert_eq!(reference.len(), 5 * 9 + 1);
     for (name, got) in &outputs[1..] {
         assert!(got == reference, "{name}: outputs differ from the .mcap's");
     }
@@ -222,7 +224,7 @@ fn rosbags_convert_round_trips_the_output() {
         v
     };
     let ours = sort(ours);
-    assert_eq!(ours.len(), 2 * 7 + 4 * 2, "outputs and inputs");
+    assert_eq!(ours.len(), 2 * 9 + 1 + 4 * 2, "outputs and inputs");
     assert!(
         sort(messages(&to_db3)) == ours,
         "our output through sqlite3 differs"

@@ -389,8 +389,9 @@ fn a_non_finite_prediction_drops_its_window_and_the_replay_goes_on() {
         text.contains("windows dropped 1: non-finite model output"),
         "{text}"
     );
-    // Four windows' outputs written: 7 topics each, the motion cloud included.
-    assert_eq!(s.messages_written, 4 * 7, "{s}");
+    // Four windows' outputs written: 9 per-run topics each, the motion cloud included, and
+    // one map (the stamps span 0.4 s, the map is due at 1 Hz).
+    assert_eq!(s.messages_written, 4 * 9 + 1, "{s}");
 }
 
 #[test]

@@ -409,7 +409,10 @@ fn cdr_bytes_equal_rosbags_for_every_type() {
     };
     c.add("twist", &twist);
     let mut cov = Covariance6::default();
-    cov.0.iter_mut().enumerate().for_each(|(i, v)| *v = i as f64 * 0.5 - 3.0);
+    cov.0
+        .iter_mut()
+        .enumerate()
+        .for_each(|(i, v)| *v = i as f64 * 0.5 - 3.0);
     c.add(
         "pose_with_covariance",
         &PoseWithCovariance {

@@ -1,7 +1,7 @@
 //! Frame conventions of the outputs with a model whose query camera is rotated and translated:
 //! the cloud, motion and tracks must be in the query camera frame (through the predicted
-//! camera-from-world extrinsics), and TF / WindowState must carry the inverse (the camera's pose
-//! in the window-frame-0 world).
+//! camera-from-world extrinsics), WindowState must carry the inverse (the camera's pose in the
+//! window-frame-0 world), and TF the odometry frame's pose in the camera.
 
 use dept3r::msgs::sensor::{CameraInfo, PointCloud2};
 use dept3r::msgs::{Header, Time};
@@ -98,21 +98,44 @@ fn outputs_are_in_the_query_camera_frame_and_tf_is_the_inverse() {
         d[0].abs() < 1e-6 && (d[1] - 0.01).abs() < 1e-6 && d[2].abs() < 1e-6,
         "{d:?}"
     );
-    // TF: camera pose in the world = inverse of E: R^T, -R^T t.
-    let tf = &o.tf.as_ref().unwrap().transforms[0].transform;
-    assert!((tf.translation.x - 0.25).abs() < 1e-9, "{tf:?}");
-    assert!((tf.translation.y - 0.5).abs() < 1e-9, "{tf:?}");
-    assert!((tf.translation.z + 2.0).abs() < 1e-9, "{tf:?}");
-    // Rotation by -90° about z.
-    let s = std::f64::consts::FRAC_1_SQRT_2;
-    assert!(
-        (tf.rotation.z + s).abs() < 1e-9 && (tf.rotation.w - s).abs() < 1e-9,
-        "{tf:?}"
-    );
+    // WindowState: the camera's pose in the window-frame-0 world = inverse of E: R^T, -R^T t.
     let state = o.state.as_ref().unwrap();
     let pose = state.camera_poses[1];
-    assert_eq!(pose.position.x, tf.translation.x);
-    assert_eq!(pose.orientation, tf.rotation);
+    assert!((pose.position.x - 0.25).abs() < 1e-9, "{pose:?}");
+    assert!((pose.position.y - 0.5).abs() < 1e-9, "{pose:?}");
+    assert!((pose.position.z + 2.0).abs() < 1e-9, "{pose:?}");
+    // Rotation by -90° about z.
+    let s = std::f64::consts::FRAC_1_SQRT_2;
+    let q = pose.orientation;
+    assert!((q.z + s).abs() < 1e-9 && (q.w - s).abs() < 1e-9, "{q:?}");
+    // The first run puts odom at window frame 0 with REP-103 axes (x = optical z, y = -x,
+    // z = -y): the odometry is the same camera centre in those axes.
+    let odom = &o.odom.as_ref().unwrap().pose.pose.position;
+    assert!(
+        (odom.x + 2.0).abs() < 1e-9 && (odom.y + 0.25).abs() < 1e-9 && (odom.z + 0.5).abs() < 1e-9,
+        "{odom:?}"
+    );
+    // TF: the camera parents odom; its transform takes odom coordinates into the camera's, so
+    // a world point in odom axes lands where E puts it.
+    let t = &o.tf.as_ref().unwrap().transforms[0];
+    assert_eq!(
+        (t.header.frame_id.as_str(), t.child_frame_id.as_str()),
+        ("cam", "dept3r_odom")
+    );
+    let r = &t.transform.rotation;
+    let rot =
+        nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(r.w, r.x, r.y, r.z));
+    let tr = &t.transform.translation;
+    let x = [0.3f32, -0.2, 1.5];
+    let in_odom = nalgebra::Vector3::new(x[2] as f64, -x[0] as f64, -x[1] as f64);
+    let got = rot * in_odom + nalgebra::Vector3::new(tr.x, tr.y, tr.z);
+    let want = apply(x);
+    for k in 0..3 {
+        assert!(
+            (got[k] - want[k] as f64).abs() < 1e-6,
+            "{got:?} vs {want:?}"
+        );
+    }
     // Frame 0 is the world itself.
     assert_eq!(state.camera_poses[0].position.z, 0.0);
     assert_eq!(state.camera_poses[0].orientation.w, 1.0);

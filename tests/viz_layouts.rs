@@ -5,8 +5,8 @@
 #![cfg(feature = "ros")]
 
 use dept3r::pipeline::output::{MOTION_FIELDS, POINT_FIELDS};
-use dept3r::pipeline::world::map::MAP_FIELDS;
 use dept3r::pipeline::topics::{default_node_fqn, OutputTopic};
+use dept3r::pipeline::world::map::MAP_FIELDS;
 use dept3r::ros::params::Settings;
 use ros2_client::qos::Reliability;
 use std::collections::BTreeSet;

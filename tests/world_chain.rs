@@ -72,7 +72,10 @@ fn run(input: &Path, out: &Path, model: &mut dyn WindowModel) -> Out {
     assert_eq!(o.tf.len(), 13);
     for tf in &o.tf {
         for t in &tf.transforms {
-            assert_ne!(t.child_frame_id, FRAME, "/tf gives the image frame a parent");
+            assert_ne!(
+                t.child_frame_id, FRAME,
+                "/tf gives the image frame a parent"
+            );
             assert_eq!(
                 (t.header.frame_id.as_str(), t.child_frame_id.as_str()),
                 (FRAME, "dept3r_odom")
@@ -99,7 +102,10 @@ fn assert_continuous(o: &Out) -> f64 {
     for (k, s) in o.states.iter().enumerate() {
         let newest = in_odom(s, s.stamps.len() - 1);
         let p = &o.odom[k].pose.pose.position;
-        assert!((newest - Vector3::new(p.x, p.y, p.z)).norm() < 1e-9, "run {k}");
+        assert!(
+            (newest - Vector3::new(p.x, p.y, p.z)).norm() < 1e-9,
+            "run {k}"
+        );
         assert_eq!(o.paths[k].poses.len(), k + 1);
         extent = extent.max(newest.norm());
         if k == 0 {
@@ -139,7 +145,10 @@ fn the_oracle_chains_into_one_segment_with_an_ate_under_one_percent() {
         "{scales:?}"
     );
     for s in &o.states[1..] {
-        assert!(s.fit_inliers as f64 > 0.9 * s.fit_correspondences as f64, "{s:?}");
+        assert!(
+            s.fit_inliers as f64 > 0.9 * s.fit_correspondences as f64,
+            "{s:?}"
+        );
     }
     let e = trajectory_error(&bag, &out, "/dept3r").unwrap();
     assert_eq!((e.matched, e.segments), (13, 1));

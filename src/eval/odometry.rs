@@ -75,10 +75,7 @@ fn messages<M: crate::msgs::RosMessage>(bag: &Path, topic: &str) -> anyhow::Resu
     let mut out = Vec::new();
     while let Some(m) = r.next_message()? {
         if m.channel.topic == topic {
-            out.push(
-                from_cdr(&m.data)
-                    .with_context(|| format!("{topic} in {}", bag.display()))?,
-            );
+            out.push(from_cdr(&m.data).with_context(|| format!("{topic} in {}", bag.display()))?);
         }
     }
     Ok(out)

@@ -82,6 +82,16 @@ pub enum FitError {
     Degenerate,
 }
 
+/// The upper median (selection, not a sort: it runs once per sample).
+fn upper_median(v: &mut [f64]) -> Option<f64> {
+    if v.is_empty() {
+        return None;
+    }
+    let k = v.len() / 2;
+    let (_, m, _) = v.select_nth_unstable_by(k, |a, b| a.total_cmp(b));
+    Some(*m)
+}
+
 fn residuals(fit: &Sim3, src: &[Vector3<f64>], dst: &[Vector3<f64>]) -> Vec<f64> {
     src.iter()
         .zip(dst)
@@ -117,7 +127,9 @@ pub fn robust_fit(
             continue;
         }
         let mut r2: Vec<f64> = residuals(&fit, src, dst).iter().map(|r| r * r).collect();
-        let Some(med) = median(&mut r2) else { continue };
+        let Some(med) = upper_median(&mut r2) else {
+            continue;
+        };
         if best.as_ref().is_none_or(|(m, _)| med < *m) {
             best = Some((med, fit));
         }
@@ -125,7 +137,7 @@ pub fn robust_fit(
     // The least-squares fit of everything competes too: with clean data it is the best.
     if let Some(all) = umeyama(src, dst, opts.fix_scale) {
         let mut r2: Vec<f64> = residuals(&all, src, dst).iter().map(|r| r * r).collect();
-        if let Some(med) = median(&mut r2) {
+        if let Some(med) = upper_median(&mut r2) {
             if best.as_ref().is_none_or(|(m, _)| med < *m) {
                 best = Some((med, all));
             }
@@ -289,9 +301,18 @@ mod tests {
             .collect();
         let e = robust_fit(&src, &noise, &RobustFitOptions::default()).unwrap_err();
         assert!(
-            matches!(e, FitError::TooFewInliers { correspondences: 400, .. } | FitError::ScaleJump { .. }),
+            matches!(
+                e,
+                FitError::TooFewInliers {
+                    correspondences: 400,
+                    ..
+                } | FitError::ScaleJump { .. }
+            ),
             "{e}"
         );
-        assert!(e.to_string().contains("400") || e.to_string().contains("scale"), "{e}");
+        assert!(
+            e.to_string().contains("400") || e.to_string().contains("scale"),
+            "{e}"
+        );
     }
 }

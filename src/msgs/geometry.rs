@@ -228,7 +228,10 @@ impl<'de> Deserialize<'de> for Covariance6 {
             fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
                 f.write_str("36 float64 values")
             }
-            fn visit_seq<A: serde::de::SeqAccess<'de>>(self, mut a: A) -> Result<Covariance6, A::Error> {
+            fn visit_seq<A: serde::de::SeqAccess<'de>>(
+                self,
+                mut a: A,
+            ) -> Result<Covariance6, A::Error> {
                 let mut out = [0.0; 36];
                 for (i, v) in out.iter_mut().enumerate() {
                     *v = a

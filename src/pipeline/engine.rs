@@ -10,7 +10,7 @@ use super::image::RgbFrame;
 use super::output::{self, DenseSource};
 use super::preprocess::{preprocess, Preprocessed};
 use super::window::SlidingWindow;
-use super::world::{chain, Placement, World, WorldConfig};
+use super::world::{chain, RunOutputs, World, WorldConfig};
 use super::{DensePrediction, PipelineError, WindowInput, WindowModel};
 use crate::geometry::rigid::transform_point;
 use crate::msgs::dept3r::{Track, TrackArray, WindowState};
@@ -539,7 +539,25 @@ impl<'m> Engine<'m> {
         }
         let latency = start.elapsed();
         let reset = std::mem::replace(&mut self.reset_pending, false);
-        let world = place(&mut self.world, frames, &pred, &self.cfg, self.outputs, reset);
+        let world = {
+            let stamps: Vec<Time> = frames.iter().map(|f| f.header.stamp).collect();
+            let world_from_cam: Vec<_> = pred.extrinsics.iter().map(|e| e.inverse()).collect();
+            let g = chain::RunGeometry {
+                stamps: &stamps,
+                world_from_cam: &world_from_cam,
+                points: &pred.world_points,
+                conf: &pred.world_points_conf,
+                motion: pred.motion.as_deref(),
+                height: h,
+                width: w,
+                conf_threshold: self.cfg.conf_threshold,
+                reset,
+            };
+            let on = self.outputs;
+            let (query, oldest) = (&frames[q].header, &frames[0].pre.rgb);
+            self.world
+                .run(&g, query, oldest, [on.tf, on.odom, on.path, on.map])
+        };
         let run = Run {
             cfg: &self.cfg,
             on: self.outputs,
@@ -551,65 +569,6 @@ impl<'m> Engine<'m> {
         let out = run.assemble(pred, &per_query, latency);
         self.runs += 1;
         Ok(Step::Ran(Box::new(out)))
-    }
-}
-
-/// A run's outputs in the odometry frame.
-struct WorldOutputs {
-    placement: Placement,
-    tf: Option<TFMessage>,
-    odom: Option<Odometry>,
-    path: Option<Path>,
-    map: Option<PointCloud2>,
-}
-
-/// Chains the run into the world and builds what it publishes there.
-fn place(
-    world: &mut World,
-    frames: &std::collections::VecDeque<Frame>,
-    pred: &DensePrediction,
-    cfg: &EngineConfig,
-    on: OutputSet,
-    reset: bool,
-) -> WorldOutputs {
-    let stamps: Vec<Time> = frames.iter().map(|f| f.header.stamp).collect();
-    let world_from_cam: Vec<_> = pred.extrinsics.iter().map(|e| e.inverse()).collect();
-    let g = chain::RunGeometry {
-        stamps: &stamps,
-        world_from_cam: &world_from_cam,
-        points: &pred.world_points,
-        conf: &pred.world_points_conf,
-        motion: pred.motion.as_deref(),
-        height: pred.height,
-        width: pred.width,
-        conf_threshold: cfg.conf_threshold,
-        reset,
-    };
-    let placement = world.place(&g);
-    let query = &frames[frames.len() - 1].header;
-    let (stamp, image_frame) = (query.stamp, query.frame_id.as_str());
-    world.extend_path(&placement, stamp, image_frame);
-    let map = if on.map {
-        world.add_to_map(
-            &placement,
-            chain::static_points(&g, 0, &frames[0].pre.rgb).into_iter(),
-        );
-        world.map_message(stamp)
-    } else {
-        None
-    };
-    WorldOutputs {
-        tf: if on.tf {
-            world.tf(&placement, stamp, image_frame)
-        } else {
-            None
-        },
-        odom: on
-            .odom
-            .then(|| world.odometry(&placement, stamp, image_frame)),
-        path: on.path.then(|| world.path_message(stamp)),
-        map,
-        placement,
     }
 }
 
@@ -720,7 +679,7 @@ struct Run<'a> {
     frames: &'a std::collections::VecDeque<Frame>,
     window_index: u64,
     reset: bool,
-    world: &'a WorldOutputs,
+    world: &'a RunOutputs,
 }
 
 impl Run<'_> {

@@ -65,10 +65,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ..EngineConfig::default()
     };
     let e = evaluate_odometry(&args.input, &args.out, model.as_mut(), engine)?;
-    println!(
-        "{}: {e}",
-        if args.oracle { "oracle" } else { "model" }
-    );
+    println!("{}: {e}", if args.oracle { "oracle" } else { "model" });
     Ok(())
 }
 

@@ -207,7 +207,11 @@ fn sample(g: &RunGeometry) -> Vec<Samples> {
         .flat_map(|y| (step / 2..w).step_by(step).map(move |x| y * w + x))
         .collect();
     let v3 = |buf: &[f32], k: usize| {
-        Vector3::new(buf[3 * k] as f64, buf[3 * k + 1] as f64, buf[3 * k + 2] as f64)
+        Vector3::new(
+            buf[3 * k] as f64,
+            buf[3 * k + 1] as f64,
+            buf[3 * k + 2] as f64,
+        )
     };
     g.stamps
         .iter()
@@ -280,7 +284,9 @@ pub fn static_points(g: &RunGeometry, t: usize, rgb: &[u8]) -> Vec<([f32; 3], [u
     (0..hw)
         .filter(|&i| ok(i))
         .filter(|&i| match (motion, limit) {
-            (Some(m), Some(l)) => Vector3::new(m[3 * i], m[3 * i + 1], m[3 * i + 2]).norm() as f64 <= l,
+            (Some(m), Some(l)) => {
+                Vector3::new(m[3 * i], m[3 * i + 1], m[3 * i + 2]).norm() as f64 <= l
+            }
             _ => true,
         })
         .map(|i| {
@@ -310,7 +316,12 @@ mod tests {
             )
         }
 
-        fn run(&self, first: usize, n: usize, scale: f64) -> (Vec<Time>, Vec<Isometry3<f64>>, Vec<f32>) {
+        fn run(
+            &self,
+            first: usize,
+            n: usize,
+            scale: f64,
+        ) -> (Vec<Time>, Vec<Isometry3<f64>>, Vec<f32>) {
             let (h, w) = (self.h, self.w);
             let world_from_first = self.cam(first);
             let first_from_scene = world_from_first.inverse();
@@ -329,7 +340,8 @@ mod tests {
                 for y in 0..h {
                     for x in 0..w {
                         // The camera's ray through (x, y) meets the wall z = 3 + 0.3 sin(x).
-                        let d = Vector3::new(x as f64 / w as f64 - 0.5, y as f64 / h as f64 - 0.5, 1.0);
+                        let d =
+                            Vector3::new(x as f64 / w as f64 - 0.5, y as f64 / h as f64 - 0.5, 1.0);
                         let c = scene_from_cam.translation.vector;
                         let dir = scene_from_cam.rotation * d;
                         let mut s = (3.0 - c.z) / dir.z;
@@ -387,7 +399,10 @@ mod tests {
         let r0 = rep103_from_optical();
         for (k, pose) in newest.iter().enumerate() {
             let truth = r0 * s.cam(7 + 2 * k).translation.vector;
-            assert!((pose.translation.vector - truth).norm() < 1e-6, "{k}: {pose} vs {truth}");
+            assert!(
+                (pose.translation.vector - truth).norm() < 1e-6,
+                "{k}: {pose} vs {truth}"
+            );
         }
         // The first camera looks along odom +x.
         let axis = Rotation3::from_matrix_unchecked(r0) * Vector3::z();
@@ -406,7 +421,10 @@ mod tests {
         let r2 = s.run(8, 8, 1.0);
         let (sim, link) = chain.link(&geometry(&r2, &conf, &s));
         assert!(link.new_segment, "{link:?}");
-        assert_eq!(link.reason.as_deref(), Some("no frame shared with the previous run"));
+        assert_eq!(
+            link.reason.as_deref(),
+            Some("no frame shared with the previous run")
+        );
         assert_eq!((link.segment, link.shared), (2, 0));
         assert!((sim.translation - last.translation.vector).norm() < 1e-12);
         // Shared frames whose points are all unconfident: too few correspondences.
@@ -415,7 +433,10 @@ mod tests {
         let (_, link) = chain.link(&geometry(&r3, &low, &s));
         assert!(link.new_segment);
         let reason = link.reason.unwrap();
-        assert!(reason.contains("6 correspondences, at least 50 needed"), "{reason}");
+        assert!(
+            reason.contains("6 correspondences, at least 50 needed"),
+            "{reason}"
+        );
         let mut g = geometry(&r3, &conf, &s);
         g.reset = true;
         let (_, link) = chain.link(&g);

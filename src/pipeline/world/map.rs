@@ -140,10 +140,16 @@ mod tests {
         m.insert(Vector3::new(f64::NAN, 0.0, 0.0), [0, 0, 0]);
         assert_eq!(m.len(), 2);
         let c = m.cloud(Header::default());
-        assert_eq!((c.width, c.height, c.point_step, c.data.len()), (2, 1, 16, 32));
+        assert_eq!(
+            (c.width, c.height, c.point_step, c.data.len()),
+            (2, 1, 16, 32)
+        );
         let x0 = f32::from_le_bytes(c.data[0..4].try_into().unwrap());
         assert!((x0 - 0.02).abs() < 1e-6, "{x0}");
-        assert_eq!(f32::from_le_bytes(c.data[12..16].try_into().unwrap()), pack_rgb([15, 0, 0]));
+        assert_eq!(
+            f32::from_le_bytes(c.data[12..16].try_into().unwrap()),
+            pack_rgb([15, 0, 0])
+        );
         // A third voxel evicts the first.
         m.insert(Vector3::new(2.0, 0.0, 0.0), [0, 0, 0]);
         let c = m.cloud(Header::default());

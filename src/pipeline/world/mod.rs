@@ -73,6 +73,15 @@ pub struct Placement {
     pub odom_from_camera: Isometry3<f64>,
 }
 
+/// A run's outputs in the odometry frame.
+pub struct RunOutputs {
+    pub placement: Placement,
+    pub tf: Option<TFMessage>,
+    pub odom: Option<Odometry>,
+    pub path: Option<Path>,
+    pub map: Option<PointCloud2>,
+}
+
 /// The world's state across runs (it outlives an engine rebuilt for new settings).
 pub struct World {
     pub cfg: WorldConfig,
@@ -132,10 +141,47 @@ impl World {
         self.map.len()
     }
 
+    /// Chains a run (whose query image has `query`'s stamp and frame, and whose oldest frame
+    /// has the colours `oldest_rgb`) and builds what it publishes in odom: `[tf, odom, path,
+    /// map]` say which. The path and the map grow whether or not they are published.
+    pub fn run(
+        &mut self,
+        g: &RunGeometry,
+        query: &Header,
+        oldest_rgb: &[u8],
+        [tf, odom, path, map]: [bool; 4],
+    ) -> RunOutputs {
+        let placement = self.place(g);
+        let (stamp, image_frame) = (query.stamp, query.frame_id.as_str());
+        self.extend_path(&placement, stamp, image_frame);
+        let map = if map {
+            let points = chain::static_points(g, 0, oldest_rgb);
+            self.add_to_map(&placement, points.into_iter());
+            self.map_message(stamp)
+        } else {
+            None
+        };
+        RunOutputs {
+            tf: if tf {
+                self.tf(&placement, stamp, image_frame)
+            } else {
+                None
+            },
+            odom: odom.then(|| self.odometry(&placement, stamp, image_frame)),
+            path: path.then(|| self.path_message(stamp)),
+            map,
+            placement,
+        }
+    }
+
     /// Chains a run.
     pub fn place(&mut self, g: &RunGeometry) -> Placement {
         let (odom_from_world, link) = self.chain.link(g);
-        let newest = g.world_from_cam.last().copied().unwrap_or_else(Isometry3::identity);
+        let newest = g
+            .world_from_cam
+            .last()
+            .copied()
+            .unwrap_or_else(Isometry3::identity);
         Placement {
             odom_from_camera: odom_from_world.map_pose(&newest),
             odom_from_world,
@@ -278,11 +324,16 @@ mod tests {
         let mut w = World::new(WorldConfig::default());
         let p = placement(&mut w);
         // Optical z forward is odom x forward.
-        assert!((p.odom_from_camera.translation.vector - Vector3::new(1.0, 0.0, 0.0)).norm() < 1e-12);
+        assert!(
+            (p.odom_from_camera.translation.vector - Vector3::new(1.0, 0.0, 0.0)).norm() < 1e-12
+        );
         let stamp = Time { sec: 2, nanosec: 0 };
         let tf = w.tf(&p, stamp, "cam_optical").unwrap();
         let t = &tf.transforms[0];
-        assert_eq!((t.header.frame_id.as_str(), t.child_frame_id.as_str()), ("cam_optical", "dept3r_odom"));
+        assert_eq!(
+            (t.header.frame_id.as_str(), t.child_frame_id.as_str()),
+            ("cam_optical", "dept3r_odom")
+        );
         // With a base frame: nothing until the chain is known, then odom -> base.
         w.reconfigure(WorldConfig {
             base_frame: "base_link".into(),
@@ -298,7 +349,10 @@ mod tests {
         }));
         let tf = w.tf(&p, stamp, "cam_optical").unwrap();
         let t = &tf.transforms[0];
-        assert_eq!((t.header.frame_id.as_str(), t.child_frame_id.as_str()), ("dept3r_odom", "base_link"));
+        assert_eq!(
+            (t.header.frame_id.as_str(), t.child_frame_id.as_str()),
+            ("dept3r_odom", "base_link")
+        );
         // The base is 0.5 behind the camera along its optical z, i.e. odom x 0.5.
         assert!((t.transform.translation.x - 0.5).abs() < 1e-12, "{t:?}");
         let o = w.odometry(&p, stamp, "cam_optical");

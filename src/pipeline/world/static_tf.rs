@@ -22,7 +22,9 @@ pub enum TreeError {
         child: String,
         frames: Vec<String>,
     },
-    #[error("/tf_static: a transform with an empty frame name ({parent:?} -> {child:?}) is ignored")]
+    #[error(
+        "/tf_static: a transform with an empty frame name ({parent:?} -> {child:?}) is ignored"
+    )]
     EmptyName { parent: String, child: String },
     #[error("/tf_static: {parent:?} -> {child:?} is not a finite rigid transform; ignored")]
     NotFinite { parent: String, child: String },
@@ -62,7 +64,10 @@ fn isometry(t: &TransformStamped) -> Option<Isometry3<f64>> {
     let r = &t.transform.rotation;
     let v = &t.transform.translation;
     let q = Quaternion::new(r.w, r.x, r.y, r.z);
-    let ok = [q.w, q.i, q.j, q.k, v.x, v.y, v.z].iter().all(|x| x.is_finite()) && q.norm() > 1e-9;
+    let ok = [q.w, q.i, q.j, q.k, v.x, v.y, v.z]
+        .iter()
+        .all(|x| x.is_finite())
+        && q.norm() > 1e-9;
     ok.then(|| {
         Isometry3::from_parts(
             Translation3::new(v.x, v.y, v.z),
@@ -173,12 +178,17 @@ mod tests {
     fn chains_compose_from_the_frame_up_to_the_base() {
         let mut t = StaticTree::default();
         t.insert(&tf("base_link", "camera_link", 0.5)).unwrap();
-        t.insert(&tf("camera_link", "camera_optical", 0.25)).unwrap();
+        t.insert(&tf("camera_link", "camera_optical", 0.25))
+            .unwrap();
         // Re-sent by a restarted publisher: an update, not a second parent.
-        t.insert(&tf("camera_link", "camera_optical", 0.125)).unwrap();
+        t.insert(&tf("camera_link", "camera_optical", 0.125))
+            .unwrap();
         let c = t.chain("base_link", "camera_optical").unwrap();
         assert!((c.translation.x - 0.625).abs() < 1e-12);
-        assert_eq!(t.chain("camera_optical", "camera_optical").unwrap(), Isometry3::identity());
+        assert_eq!(
+            t.chain("camera_optical", "camera_optical").unwrap(),
+            Isometry3::identity()
+        );
         let e = t.chain("odom", "camera_optical").unwrap_err();
         assert!(e.to_string().contains("\"base_link\""), "{e}");
     }
@@ -192,7 +202,10 @@ mod tests {
         assert!(matches!(e, TreeError::Loop { .. }), "{e}");
         assert!(e.to_string().contains("a -> c -> b -> a"), "{e}");
         let e = t.insert(&tf("x", "c", 1.0)).unwrap_err();
-        assert!(e.to_string().contains("\"c\" already has parent \"b\""), "{e}");
+        assert!(
+            e.to_string().contains("\"c\" already has parent \"b\""),
+            "{e}"
+        );
         assert!(t.insert(&tf("a", "a", 1.0)).is_err());
         assert!(t.insert(&tf("", "q", 1.0)).is_err());
         let mut bad = tf("a", "q", 1.0);

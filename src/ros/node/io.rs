@@ -243,7 +243,11 @@ impl Reader {
         } else {
             let qos = tf_static_qos();
             let topic = node
-                .create_topic(&to_client_name(&t.tf_static)?, type_name::<TFMessage>(), &qos)
+                .create_topic(
+                    &to_client_name(&t.tf_static)?,
+                    type_name::<TFMessage>(),
+                    &qos,
+                )
                 .map_err(|e| anyhow!("cannot create topic {}: {e:?}", t.tf_static))?;
             Some(
                 node.create_subscription::<TFMessage>(&topic, Some(qos))
