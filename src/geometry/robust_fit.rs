@@ -114,7 +114,7 @@ pub fn robust_fit(
     let (src, dst) = (&src[..n], &dst[..n]);
     // Least median of squares over minimal samples (4 points: 3 determine a similarity, the
     // fourth rejects many degenerate draws).
-    let mut rng = ChaCha8Rng::seed_from_u64(0x5eed_0f_c4a1 ^ n as u64);
+    let mut rng = ChaCha8Rng::seed_from_u64(0x005e_ed0f_c4a1 ^ n as u64);
     let mut best: Option<(f64, Sim3)> = None;
     for _ in 0..opts.samples {
         let idx: [usize; 4] = std::array::from_fn(|_| rng.gen_range(0..n));

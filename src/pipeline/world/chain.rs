@@ -416,7 +416,7 @@ mod tests {
         let mut chain = Chain::new(false);
         let r = s.run(0, 8, 1.0);
         chain.link(&geometry(&r, &conf, &s));
-        let last = chain.last.clone().unwrap().0;
+        let last = chain.last.unwrap().0;
         // No stamp in common.
         let r2 = s.run(8, 8, 1.0);
         let (sim, link) = chain.link(&geometry(&r2, &conf, &s));
