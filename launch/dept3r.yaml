@@ -19,6 +19,7 @@
     motion_source: oldest  # oldest | previous
     confidence_threshold: 1.5
     world_frame: dept3r_world
+    depth_topic: ""        # depth image for the metric scale; empty: none
     sync_slop: 0.02        # s, image/camera_info nearest-stamp match
     info_max_age: 1.0      # s, furthest latest camera_info an image falls back to; else dropped as stale
     queue_size: 2          # paired frames waiting for inference; oldest dropped when full

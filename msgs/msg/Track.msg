@@ -1,10 +1,15 @@
-# One dense 3D point track: the scene point seen at pixel (u, v) of its anchor frame, followed
-# through the sliding window. Positions are in the frame_id of the enclosing TrackArray header,
-# at the model's scale (up to an unknown factor unless WindowState says otherwise). Tracks come
-# from the motion head (positions at the anchor and query times) or from the track head
-# (positions at every window time, with visibility).
+# One 3D point track: a scene point followed over time. Within one TrackArray it is the point
+# seen at pixel (u, v) of the window's oldest frame (the anchor), followed through the window.
+# Positions are in the frame_id of the enclosing TrackArray header, at the model's scale (up to
+# an unknown factor unless WindowState says SCALE_METRIC). Tracks come from the motion head
+# (positions at the anchor and query times) or from the track head (positions at every window
+# time, with visibility).
 
-# Stable while the anchor frame stays in the window; a new anchor starts new ids.
+# Unique for the life of the node (never given to another track, also across parameter
+# changes), and kept across runs for as long as the point is followed: the track's pixel in the
+# next window's oldest frame becomes its anchor there. A track ends when that pixel leaves the
+# image, falls under the confidence threshold or is not visible there; grid cells without a
+# live track start new ids.
 uint64 id
 
 # Pixel of the anchor frame (input image pixels, origin at the centre of the top-left pixel).

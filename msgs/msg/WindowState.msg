@@ -23,6 +23,7 @@ uint32 input_height
 uint32 query_index
 
 # SCALE_UP_TO_FACTOR: geometry is at the model's normalised scale, up to an unknown factor.
+# SCALE_METRIC: metres, the run scaled by the depth images of depth_topic.
 uint8 scale_convention
 
 # Wall time of the model forward pass(es) of this run.

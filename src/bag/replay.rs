@@ -12,6 +12,7 @@ use crate::msgs::sensor::{CameraInfo, CompressedImage, Image, PointCloud2};
 use crate::msgs::tf2::TFMessage;
 use crate::msgs::visualization::MarkerArray;
 use crate::msgs::{from_cdr, RosMessage};
+use crate::pipeline::depth_scale::DepthImage;
 use crate::pipeline::engine::{Engine, EngineConfig, OutputSet, Outputs, Step};
 use crate::pipeline::ingest::{
     Frame, ImageKind, Ingest, Ingested, NO_CAMERA_INFO, STALE_CAMERA_INFO,
@@ -59,6 +60,9 @@ pub struct ReplayOptions {
     /// CameraInfo topic; default: the first CameraInfo topic in the bag's namespace of the image
     /// topic, else the first CameraInfo topic.
     pub info_topic: Option<String>,
+    /// Depth topic (sensor_msgs/Image 16UC1 or 32FC1, registered to the image): the outputs
+    /// of the runs it scales are in metres (`pipeline::depth_scale`).
+    pub depth_topic: Option<String>,
     /// Skip images logged earlier than this many seconds after the bag's first message.
     pub start: Option<f64>,
     /// Stop at images logged later than this many seconds after the bag's first message.
@@ -109,6 +113,7 @@ impl Default for ReplayOptions {
         ReplayOptions {
             image_topic: None,
             info_topic: None,
+            depth_topic: None,
             start: None,
             end: None,
             max_frames: None,
@@ -153,6 +158,13 @@ pub struct ReplaySummary {
     pub first_window_drop: BTreeMap<String, String>,
     /// CameraInfo messages that could not be decoded.
     pub bad_camera_infos: u64,
+    /// Depth images read from the depth topic.
+    pub depth_read: u64,
+    /// Depth images dropped, by cause (a `pipeline::depth_scale` reason), and the first of each.
+    pub depth_dropped: BTreeMap<String, u64>,
+    pub first_depth_drop: BTreeMap<String, String>,
+    /// Runs scaled to metres by the depth images.
+    pub metric_windows: u64,
     /// Model runs (one per output set).
     pub windows: u64,
     pub resets: u64,
@@ -202,6 +214,14 @@ impl ReplaySummary {
         self.first_drop
             .entry(cause.to_string())
             .or_insert_with(|| detail.to_string());
+    }
+
+    fn drop_depth(&mut self, r: &crate::pipeline::engine::Rejected) {
+        tracing::debug!("depth dropped: {}: {}", r.reason, r.detail);
+        *self.depth_dropped.entry(r.reason.to_string()).or_insert(0) += 1;
+        self.first_depth_drop
+            .entry(r.reason.to_string())
+            .or_insert_with(|| r.detail.clone());
     }
 
     fn drop_window(&mut self, cause: &str, detail: &str) {
@@ -267,6 +287,21 @@ impl fmt::Display for ReplaySummary {
             "  windows: {} ({} resets), {} messages written",
             self.windows, self.resets, self.messages_written
         )?;
+        if self.depth_read > 0 {
+            writeln!(
+                f,
+                "  depth: {} images read, {} runs in metres",
+                self.depth_read, self.metric_windows
+            )?;
+        }
+        for (cause, n) in &self.depth_dropped {
+            let first = self.first_depth_drop.get(cause).map(String::as_str);
+            writeln!(
+                f,
+                "    depth dropped {n}: {cause} (first: {})",
+                first.unwrap_or("?")
+            )?;
+        }
         if self.inputs_written > 0 {
             writeln!(
                 f,
@@ -470,6 +505,24 @@ struct Tag {
 }
 
 impl Run<'_, '_> {
+    /// A depth image for the engine; an undecodable or bad one is counted.
+    fn push_depth(&mut self, cdr: &[u8], log_time: u64) {
+        self.summary.depth_read += 1;
+        let depth = from_cdr::<Image>(cdr)
+            .map_err(|e| crate::pipeline::engine::Rejected {
+                reason: crate::pipeline::depth_scale::UNDECODABLE_DEPTH,
+                detail: format!("{e} (log time {log_time})"),
+            })
+            .and_then(|m| DepthImage::from_msg(&m));
+        let drops = match depth {
+            Ok(d) => self.engine.push_depth(d),
+            Err(r) => vec![r],
+        };
+        for r in &drops {
+            self.summary.drop_depth(r);
+        }
+    }
+
     /// Outputs are written at the log time of the image that ran them.
     fn handle(&mut self, p: Ingested<Tag>) -> Result<(), BagError> {
         match p {
@@ -542,6 +595,7 @@ impl Run<'_, '_> {
                     Step::Ran(o) => {
                         self.summary.frames_used += 1;
                         self.summary.windows += 1;
+                        self.summary.metric_windows += u64::from(o.scale.is_some());
                         self.summary.latencies.push(o.latency);
                         self.topics
                             .write(self.writer, &o, self.outputs, tag.log_time)
@@ -624,7 +678,13 @@ pub fn replay(
     };
 
     let limits = ImageLimits::for_model(model.input_width(), opts.engine.max_height);
-    let mut engine = Engine::new(model, opts.engine.clone())?;
+    let mut engine = Engine::new(
+        model,
+        EngineConfig {
+            depth_slop_ns: opts.sync.slop_ns,
+            ..opts.engine.clone()
+        },
+    )?;
     // The iceoryx2 tracks service sends the TrackArray, so it is built whenever iceoryx2 is on.
     engine.set_outputs(OutputSet {
         tracks: opts.outputs.tracks || opts.ipc.is_some(),
@@ -747,6 +807,19 @@ pub fn replay(
                     run.summary.bad_camera_infos += 1;
                 }
             }
+            continue;
+        }
+        if Some(ch.topic.as_str()) == opts.depth_topic.as_deref() {
+            if schema != Image::type_name() || ch.message_encoding != "cdr" {
+                return Err(BagError::TopicType {
+                    role: "depth",
+                    topic: ch.topic.clone(),
+                    found: schema.to_string(),
+                    encoding: ch.message_encoding.clone(),
+                    expected: Image::type_name().to_string(),
+                });
+            }
+            run.push_depth(&msg.data, msg.log_time);
             continue;
         }
         if Some(ch.topic.as_str()) != image_topic.as_deref() {

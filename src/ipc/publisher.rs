@@ -205,7 +205,10 @@ impl OutputPublisher {
             window_index: o.window_index,
             width: d.width as u32,
             height: d.height as u32,
-            scale_convention: WindowState::SCALE_UP_TO_FACTOR as u32,
+            scale_convention: match o.scale {
+                Some(_) => WindowState::SCALE_METRIC as u32,
+                None => WindowState::SCALE_UP_TO_FACTOR as u32,
+            },
             flags: if o.reset { FLAG_RESET } else { 0 },
             ref_stamp_sec: o.stamp.sec,
             ref_stamp_nanosec: o.stamp.nanosec,

@@ -4,16 +4,19 @@
 //! window-frame-0 "world" through the query's predicted extrinsics, because that frame is one a
 //! ROS user can already place. TF announces the same world (the current window's reference
 //! camera, which moves with the window) as `world_frame` → query camera. The scale is the
-//! model's, up to an unknown factor (WindowState says so).
+//! model's, up to an unknown factor (WindowState says so), unless depth images come in
+//! ([`Engine::push_depth`], `depth_scale`): then each run is scaled to metres first.
+//! Track ids last across runs (`tracks`).
 
+use super::depth_scale::{self, DepthImage, DepthPairing};
 use super::image::RgbFrame;
 use super::output::{self, DenseSource};
 use super::preprocess::{preprocess, Preprocessed};
+pub use super::tracks::track_grid;
+use super::tracks::{RunTracks, TrackBook, WindowView};
 use super::window::SlidingWindow;
 use super::{DensePrediction, PipelineError, WindowInput, WindowModel};
-use crate::geometry::rigid::transform_point;
-use crate::msgs::dept3r::{Track, TrackArray, WindowState};
-use crate::msgs::geometry::Point;
+use crate::msgs::dept3r::{TrackArray, WindowState};
 use crate::msgs::sensor::{CameraInfo, Image, PointCloud2};
 use crate::msgs::tf2::TFMessage;
 use crate::msgs::visualization::MarkerArray;
@@ -116,6 +119,8 @@ pub struct EngineConfig {
     pub world_frame: String,
     /// Line width of the track markers, in output units.
     pub track_line_width: f64,
+    /// Largest stamp difference of a depth image and its colour frame, in nanoseconds.
+    pub depth_slop_ns: i64,
 }
 
 impl Default for EngineConfig {
@@ -131,6 +136,7 @@ impl Default for EngineConfig {
             max_height: 518,
             world_frame: "dept3r_world".into(),
             track_line_width: 0.005,
+            depth_slop_ns: super::SyncConfig::default().slop_ns,
         }
     }
 }
@@ -207,6 +213,9 @@ pub struct Outputs {
     pub state: Option<WindowState>,
     /// Wall time of the forward pass(es).
     pub latency: std::time::Duration,
+    /// Metres per model unit this run was scaled by (from the depth images); `None`: the
+    /// outputs are at the model's scale, up to a factor.
+    pub scale: Option<f64>,
     /// The prediction and settings the dense outputs are made from, so a transport with its
     /// own memory (the iceoryx2 publisher, `crate::ipc`) can write them in place.
     pub dense: Arc<DenseSource>,
@@ -242,9 +251,10 @@ pub const DUPLICATE_STAMP: &str = "stamp already in the window";
 pub const NON_FINITE_INTRINSICS: &str = "non-finite intrinsics after scaling";
 
 struct Frame {
-    seq: u64,
     header: Header,
     pre: Preprocessed,
+    /// The measured depth at the model-input pixels (`depth_scale`).
+    measured: Option<Vec<f32>>,
 }
 
 /// Camera identity for reset detection: input size and K.
@@ -261,11 +271,12 @@ pub struct Engine<'m> {
     cfg: EngineConfig,
     window: SlidingWindow<Frame>,
     camera: Option<CameraKey>,
-    seq: u64,
     runs: u64,
     resets: u64,
     reset_pending: bool,
     outputs: OutputSet,
+    tracks: TrackBook,
+    depth: DepthPairing,
 }
 
 impl<'m> Engine<'m> {
@@ -293,11 +304,12 @@ impl<'m> Engine<'m> {
             cfg,
             window,
             camera: None,
-            seq: 0,
             runs: 0,
             resets: 0,
             reset_pending: true,
             outputs: OutputSet::ALL,
+            tracks: TrackBook::default(),
+            depth: DepthPairing::default(),
         })
     }
 
@@ -335,6 +347,31 @@ impl<'m> Engine<'m> {
     /// Frames currently in the window.
     pub fn window_len(&self) -> usize {
         self.window.len()
+    }
+
+    /// Adds a measured depth image (registered to the colour image): it joins the window
+    /// frame of its stamp, now or when that frame comes. Returns the depth images dropped
+    /// since the last call, each with its reason (another size, no frame of its stamp).
+    pub fn push_depth(&mut self, depth: DepthImage) -> Vec<Rejected> {
+        let slop = self.cfg.depth_slop_ns;
+        let size = self.camera.as_ref().map(|c| (c.width, c.height));
+        let frame = self.window.frames_mut().iter_mut().find(|f| {
+            f.measured.is_none() && depth_scale::within(f.header.stamp, depth.stamp, slop)
+        });
+        match (frame, size) {
+            (Some(f), Some(size)) => {
+                self.depth.seen = true;
+                match depth.sample(&f.pre, size) {
+                    Ok(m) => f.measured = Some(m),
+                    Err(r) => self.depth.drop_depth(r),
+                }
+            }
+            _ => {
+                let newest = self.window.frames().back().map(|f| f.header.stamp);
+                self.depth.keep(depth, newest, slop);
+            }
+        }
+        self.depth.take_drops()
     }
 
     /// Adds one decoded image with its CameraInfo. Bad CameraInfo (also one whose intrinsics
@@ -427,12 +464,18 @@ impl<'m> Engine<'m> {
             self.reset_pending = true;
             self.camera = Some(key);
         }
+        let measured = match self.depth.take(header.stamp, self.cfg.depth_slop_ns) {
+            Some(d) => d
+                .sample(&pre, (image.width, image.height))
+                .map_err(|r| self.depth.drop_depth(r))
+                .ok(),
+            None => None,
+        };
         let frame = Frame {
-            seq: self.seq,
             header,
             pre,
+            measured,
         };
-        self.seq += 1;
         if !self.window.push(frame) {
             return Ok(Step::Buffered);
         }
@@ -461,8 +504,14 @@ impl<'m> Engine<'m> {
             .cfg
             .track_source
             .uses_tracker(self.model.has_motion(), self.model.has_tracker());
+        if self.reset_pending {
+            self.tracks.end_all();
+        }
+        let seeds = self
+            .tracks
+            .seeds(frames[0].header.stamp, (h, w), self.cfg.track_step);
         if tracker && (self.outputs.tracks || self.outputs.markers) {
-            input.track_queries = Some(track_grid(h, w, self.cfg.track_step));
+            input.track_queries = Some(seeds.pixels().to_vec());
         }
         let start = Instant::now();
         // Over-window mode: one pass per query time t, kept for the track positions.
@@ -478,20 +527,41 @@ impl<'m> Engine<'m> {
             }
             input.query = q;
         }
-        let pred = self.model.predict(&input).map_err(PipelineError::Model)?;
+        let mut pred = self.model.predict(&input).map_err(PipelineError::Model)?;
         if let Some(d) = checked(&pred, (s, h, w), frames)? {
             return Ok(Step::RunDropped(d));
         }
         let latency = start.elapsed();
+        // The scale goes into the prediction before any output is built from it.
+        let measured = frames.iter().enumerate();
+        let measured = measured.filter_map(|(i, f)| f.measured.as_deref().map(|m| (i, m)));
+        let fit = depth_scale::fit_scale(measured, &pred, self.cfg.conf_threshold);
+        self.depth.note_scale(&fit);
+        if let Some(sc) = fit.scale {
+            for p in std::iter::once(&mut pred).chain(per_query.iter_mut()) {
+                depth_scale::apply_scale(p, sc);
+            }
+        }
         let reset = std::mem::replace(&mut self.reset_pending, false);
+        let stamps: Vec<Time> = frames.iter().map(|f| f.header.stamp).collect();
+        let tracks = (self.outputs.tracks || self.outputs.markers).then(|| {
+            let view = WindowView {
+                stamps: &stamps,
+                anchor: &frames[0].pre,
+                conf_threshold: self.cfg.conf_threshold,
+                handoff: (self.cfg.stride < s).then_some(self.cfg.stride),
+            };
+            self.tracks.follow(&view, &pred, &per_query, seeds)
+        });
         let run = Run {
             cfg: &self.cfg,
             on: self.outputs,
             frames,
             window_index: self.runs,
             reset,
+            scale: fit.scale,
         };
-        let out = run.assemble(pred, &per_query, latency);
+        let out = run.assemble(pred, tracks, latency);
         self.runs += 1;
         Ok(Step::Ran(Box::new(out)))
     }
@@ -571,32 +641,6 @@ fn checked(
     Ok(None)
 }
 
-/// The track grid over a `h` x `w` model input: every `step` pixels from `step / 2`, rows
-/// outer, as (x, y).
-pub fn track_grid(h: usize, w: usize, step: usize) -> Vec<[f32; 2]> {
-    let step = step.max(1);
-    (step / 2..h)
-        .step_by(step)
-        .flat_map(|y| {
-            (step / 2..w)
-                .step_by(step)
-                .map(move |x| [x as f32, y as f32])
-        })
-        .collect()
-}
-
-fn vec3(buf: &[f32], i: usize) -> [f32; 3] {
-    [buf[3 * i], buf[3 * i + 1], buf[3 * i + 2]]
-}
-
-fn to_point(p: [f32; 3]) -> Point {
-    Point {
-        x: p[0] as f64,
-        y: p[1] as f64,
-        z: p[2] as f64,
-    }
-}
-
 /// One model run's context for building its outputs.
 struct Run<'a> {
     cfg: &'a EngineConfig,
@@ -604,13 +648,14 @@ struct Run<'a> {
     frames: &'a std::collections::VecDeque<Frame>,
     window_index: u64,
     reset: bool,
+    scale: Option<f64>,
 }
 
 impl Run<'_> {
     fn assemble(
         &self,
         pred: DensePrediction,
-        per_query: &[DensePrediction],
+        tracks: Option<RunTracks>,
         latency: std::time::Duration,
     ) -> Outputs {
         let frames = self.frames;
@@ -630,20 +675,18 @@ impl Run<'_> {
                 &cam_from_world.inverse(),
             )
         });
-        let (markers, tracks) = if on.markers || on.tracks {
-            let (slots, tracks) = self.tracks(&pred, per_query);
-            (
+        let (markers, tracks) = match tracks {
+            Some(t) => (
                 on.markers.then(|| {
-                    output::track_markers(&header, &slots, self.reset, self.cfg.track_line_width)
+                    output::track_markers(&header, &t, self.reset, self.cfg.track_line_width)
                 }),
                 on.tracks.then(|| TrackArray {
                     header: header.clone(),
                     anchor_stamp: frames[0].header.stamp,
-                    tracks,
+                    tracks: t.tracks,
                 }),
-            )
-        } else {
-            (None, None)
+            ),
+            None => (None, None),
         };
         let state = on
             .state
@@ -679,127 +722,9 @@ impl Run<'_> {
             tf,
             state,
             latency,
+            scale: self.scale,
             dense: Arc::new(dense),
         }
-    }
-
-    /// Tracks from a grid over the anchor (oldest) frame, in the query camera, and each grid
-    /// slot's positions (`None` for a slot without a confident start) for the markers.
-    #[allow(clippy::type_complexity)]
-    fn tracks(
-        &self,
-        pred: &DensePrediction,
-        per_query: &[DensePrediction],
-    ) -> (Vec<Option<Vec<Point>>>, Vec<Track>) {
-        if let Some(tracked) = &pred.tracks {
-            return self.tracker_tracks(pred, tracked);
-        }
-        let frames = self.frames;
-        let q = frames.len() - 1;
-        let (h, w) = (frames[q].pre.height, frames[q].pre.width);
-        let cam_from_world = pred.extrinsics[q];
-        let anchor = &frames[0];
-        let step = self.cfg.track_step;
-        let thr = self.cfg.conf_threshold;
-        let mut slots: Vec<Option<Vec<Point>>> = Vec::new();
-        let mut tracks = Vec::new();
-        let mut slot = 0u64;
-        for y in (step / 2..h).step_by(step) {
-            for x in (step / 2..w).step_by(step) {
-                let i = y * w + x;
-                let c0 = pred.world_points_conf[i];
-                let p0 = vec3(&pred.world_points, i);
-                if c0 < thr || !p0.iter().all(|v| v.is_finite()) {
-                    slots.push(None);
-                    slot += 1;
-                    continue;
-                }
-                let mut stamps = vec![anchor.header.stamp];
-                let mut positions = vec![to_point(transform_point(&cam_from_world, p0))];
-                let mut confidences = vec![c0];
-                let mut add = |t: usize, p: &DensePrediction| {
-                    if let (Some(m), Some(mc)) = (&p.motion, &p.motion_conf) {
-                        let d = vec3(m, i);
-                        let pt = [p0[0] + d[0], p0[1] + d[1], p0[2] + d[2]];
-                        stamps.push(frames[t].header.stamp);
-                        positions.push(to_point(transform_point(&cam_from_world, pt)));
-                        confidences.push(mc[i]);
-                    }
-                };
-                for (t, p) in per_query.iter().enumerate().skip(1) {
-                    add(t, p);
-                }
-                if q > 0 {
-                    add(q, pred);
-                }
-                let (u, v) = anchor.pre.to_input_pixel(x as f64, y as f64);
-                slots.push(Some(positions.clone()));
-                tracks.push(Track {
-                    id: (anchor.seq << 32) | slot,
-                    u: u as f32,
-                    v: v as f32,
-                    visible: vec![true; positions.len()],
-                    stamps,
-                    positions,
-                    confidences,
-                });
-                slot += 1;
-            }
-        }
-        (slots, tracks)
-    }
-
-    /// Tracks from the track head: each query (a grid pixel of the anchor frame) at every
-    /// window time, lifted through that frame's point map into the query camera. A query
-    /// whose anchor pixel is under the confidence threshold starts no track, as with the
-    /// motion head.
-    #[allow(clippy::type_complexity)]
-    fn tracker_tracks(
-        &self,
-        pred: &DensePrediction,
-        tracked: &crate::model::dense::TrackedPixels,
-    ) -> (Vec<Option<Vec<Point>>>, Vec<Track>) {
-        let frames = self.frames;
-        let s = frames.len();
-        let q = s - 1;
-        let (h, w) = (frames[q].pre.height, frames[q].pre.width);
-        let cam_from_world = pred.extrinsics[q];
-        let anchor = &frames[0];
-        let n = tracked.queries.len();
-        let lifted =
-            crate::geometry::lift_tracks(&pred.world_points, (s, h, w), &tracked.positions);
-        let mut slots = Vec::with_capacity(n);
-        let mut tracks = Vec::new();
-        for (slot, query) in tracked.queries.iter().enumerate() {
-            let (x, y) = (query[0] as usize, query[1] as usize);
-            let i = y * w + x;
-            let c0 = pred.world_points_conf.get(i).copied().unwrap_or(0.0);
-            if c0 < self.cfg.conf_threshold {
-                slots.push(None);
-                continue;
-            }
-            let mut positions = Vec::with_capacity(s);
-            let mut confidences = Vec::with_capacity(s);
-            let mut visible = Vec::with_capacity(s);
-            for t in 0..s {
-                let k = t * n + slot;
-                positions.push(to_point(transform_point(&cam_from_world, lifted[k])));
-                confidences.push(tracked.vis[k] * tracked.conf[k]);
-                visible.push(tracked.vis[k] >= VISIBLE_THRESHOLD);
-            }
-            let (u, v) = anchor.pre.to_input_pixel(query[0] as f64, query[1] as f64);
-            slots.push(Some(positions.clone()));
-            tracks.push(Track {
-                id: (anchor.seq << 32) | slot as u64,
-                u: u as f32,
-                v: v as f32,
-                stamps: frames.iter().map(|f| f.header.stamp).collect(),
-                positions,
-                confidences,
-                visible,
-            });
-        }
-        (slots, tracks)
     }
 
     fn state(
@@ -825,7 +750,10 @@ impl Run<'_> {
             input_width: query.pre.width as u32,
             input_height: query.pre.height as u32,
             query_index: (self.frames.len() - 1) as u32,
-            scale_convention: WindowState::SCALE_UP_TO_FACTOR,
+            scale_convention: match self.scale {
+                Some(_) => WindowState::SCALE_METRIC,
+                None => WindowState::SCALE_UP_TO_FACTOR,
+            },
             inference_latency: latency.into(),
             window_index: self.window_index,
             reset: self.reset,
@@ -1177,6 +1105,111 @@ mod tests {
         };
         // Dropped runs do not count as runs.
         assert_eq!((o.window_index, e.runs()), (1, 2));
+    }
+
+    /// A depth image joins the frame of its stamp (before or after it), scales the run to
+    /// metres (clouds, depth, tracks, TF, WindowState), and bad ones are dropped with a reason.
+    #[test]
+    fn depth_images_scale_the_run_to_metres_and_bad_ones_are_dropped() {
+        use super::depth_scale::{DEPTH_SIZE, DEPTH_UNPAIRED};
+        let depth = |sec: i32, w: u32, h: u32, v: f32| DepthImage {
+            stamp: Time { sec, nanosec: 0 },
+            width: w,
+            height: h,
+            metres: vec![v; (w * h) as usize],
+        };
+        let mut m = PlaneModel::new(28);
+        let cfg = EngineConfig {
+            window: 3,
+            track_step: 7,
+            ..Default::default()
+        };
+        let mut e = Engine::new(&mut m, cfg).unwrap();
+        // Before its frame, at twice the image size.
+        assert!(e.push_depth(depth(0, 112, 56, 2.0)).is_empty());
+        e.push(header(0), &frame(56, 28), &info(56, 28, 50.0))
+            .unwrap();
+        e.push(header(1), &frame(56, 28), &info(56, 28, 50.0))
+            .unwrap();
+        // After its frame; and one of another size, one without a frame.
+        assert!(e.push_depth(depth(1, 56, 28, 2.0)).is_empty());
+        let bad = e.push_depth(depth(0, 50, 28, 2.0));
+        assert_eq!(bad.len(), 1);
+        assert_eq!(bad[0].reason, DEPTH_UNPAIRED, "frame 0 already has one");
+        let Step::Ran(o) = e
+            .push(header(2), &frame(56, 28), &info(56, 28, 50.0))
+            .unwrap()
+        else {
+            panic!("a full window runs");
+        };
+        assert_eq!(o.scale, Some(2.0));
+        let state = o.state.as_ref().unwrap();
+        assert_eq!(state.scale_convention, WindowState::SCALE_METRIC);
+        let c = o.cloud.as_ref().unwrap();
+        let z = |i: usize| f32::from_le_bytes(c.data[i * 20 + 8..i * 20 + 12].try_into().unwrap());
+        assert_eq!(z(28 + 3), 2.0);
+        let d = o.depth.as_ref().unwrap();
+        assert_eq!(&d.data[4 * 40..4 * 41], &2.0f32.to_le_bytes());
+        // Tracks lie on the scaled plane, and their motion is scaled too (0.01 per frame).
+        let t = &o.tracks.as_ref().unwrap().tracks[0];
+        assert!((t.positions[0].z - 2.0).abs() < 1e-6);
+        assert!((t.positions[1].x - t.positions[0].x - 0.04).abs() < 1e-6);
+        let bad = e.push_depth(depth(2, 50, 28, 2.0));
+        assert_eq!(bad[0].reason, DEPTH_SIZE);
+        assert!(bad[0].detail.contains("50x28"), "{}", bad[0].detail);
+        // A run with depth in too few frames... here none: up to a factor again.
+        let mut m = PlaneModel::new(28);
+        let mut e = Engine::new(
+            &mut m,
+            EngineConfig {
+                window: 2,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        e.push(header(0), &frame(56, 28), &info(56, 28, 50.0))
+            .unwrap();
+        let Step::Ran(o) = e
+            .push(header(1), &frame(56, 28), &info(56, 28, 50.0))
+            .unwrap()
+        else {
+            panic!("a full window runs");
+        };
+        assert_eq!(o.scale, None);
+        assert_eq!(
+            o.state.unwrap().scale_convention,
+            WindowState::SCALE_UP_TO_FACTOR
+        );
+    }
+
+    /// Track ids carry from run to run; a reset ends them and new ids start.
+    #[test]
+    fn track_ids_carry_across_runs_until_a_reset() {
+        let mut m = PlaneModel::new(28);
+        let cfg = EngineConfig {
+            window: 3,
+            stride: 1,
+            track_step: 7,
+            ..Default::default()
+        };
+        let mut e = Engine::new(&mut m, cfg).unwrap();
+        let mut ids = Vec::new();
+        for t in 0..7 {
+            if t == 4 {
+                e.reset();
+            }
+            if let Step::Ran(o) = e
+                .push(header(t), &frame(56, 28), &info(56, 28, 50.0))
+                .unwrap()
+            {
+                let set: Vec<u64> = o.tracks.unwrap().tracks.iter().map(|t| t.id).collect();
+                ids.push(set);
+            }
+        }
+        // Runs at 2, 3 (carried), then the reset empties the window: the next run is at 6.
+        assert_eq!(ids.len(), 3);
+        assert_eq!(ids[0], ids[1]);
+        assert!(ids[2].iter().all(|i| !ids[1].contains(i)));
     }
 
     /// The plane model, failing or returning a prediction of the wrong size on request.

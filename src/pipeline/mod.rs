@@ -11,6 +11,7 @@
 //! window frame 0 (OpenCV axes: x right, y down, z forward) at the model's normalised scale, which
 //! is up to an unknown factor. Every output is stamped with the query (newest) frame's stamp.
 
+pub mod depth_scale;
 pub mod encoding;
 pub mod engine;
 pub mod error;
@@ -24,6 +25,7 @@ pub mod rectify;
 pub mod sync;
 pub mod test_model;
 pub mod topics;
+pub mod tracks;
 pub mod window;
 
 pub use engine::{Engine, EngineConfig, MotionSource, OutputSet, Outputs, TrackMode, TrackSource};

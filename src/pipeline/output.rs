@@ -7,7 +7,7 @@
 //! convention for organized clouds with holes.
 
 use crate::geometry::rigid::{rotate_vector, transform_point};
-use crate::msgs::geometry::{Point, TransformStamped, Vector3};
+use crate::msgs::geometry::{TransformStamped, Vector3};
 use crate::msgs::sensor::{Image, PointCloud2, PointField};
 use crate::msgs::tf2::TFMessage;
 use crate::msgs::visualization::{Marker, MarkerArray};
@@ -304,35 +304,41 @@ pub fn track_color(id: i32) -> ColorRGBA {
 /// Marker namespace of the track lines.
 pub const TRACK_NS: &str = "dept3r_tracks";
 
-/// Track markers: one LINE_STRIP per grid slot (`id` = slot, so a slot's marker is replaced on
-/// every run), DELETE for slots without a valid track this run (so no stale line stays), and a
-/// leading DELETEALL after a reset (the grid may have changed size).
+/// Track markers: one LINE_STRIP per track of the run (`id` = the track's
+/// [`marker_id`](super::tracks::marker_id), so a track's line is replaced while it lasts), a
+/// DELETE for each track that ended since the last run, and a leading DELETEALL after a reset.
 pub fn track_markers(
     header: &Header,
-    slots: &[Option<Vec<Point>>],
+    run: &super::tracks::RunTracks,
     delete_all: bool,
     line_width: f64,
 ) -> MarkerArray {
-    let mut markers = Vec::with_capacity(slots.len() + 1);
+    use super::tracks::marker_id;
+    let mut markers = Vec::with_capacity(run.tracks.len() + run.ended.len() + 1);
+    let base = |id: i32| Marker {
+        header: header.clone(),
+        ns: TRACK_NS.into(),
+        id,
+        type_: Marker::LINE_STRIP,
+        ..Default::default()
+    };
     if delete_all {
         markers.push(Marker {
-            header: header.clone(),
-            ns: TRACK_NS.into(),
             action: Marker::DELETEALL,
-            ..Default::default()
+            type_: 0,
+            ..base(0)
         });
     }
-    for (slot, pts) in slots.iter().enumerate() {
-        let id = slot as i32;
-        let base = Marker {
-            header: header.clone(),
-            ns: TRACK_NS.into(),
-            id,
-            type_: Marker::LINE_STRIP,
-            ..Default::default()
-        };
-        markers.push(match pts {
-            Some(points) if points.len() >= 2 => Marker {
+    for &ended in &run.ended {
+        markers.push(Marker {
+            action: Marker::DELETE,
+            ..base(marker_id(ended))
+        });
+    }
+    for t in &run.tracks {
+        let id = marker_id(t.id);
+        markers.push(if t.positions.len() >= 2 {
+            Marker {
                 action: Marker::ADD,
                 scale: Vector3 {
                     x: line_width,
@@ -340,13 +346,14 @@ pub fn track_markers(
                     z: 0.0,
                 },
                 color: track_color(id),
-                points: points.clone(),
-                ..base
-            },
-            _ => Marker {
+                points: t.positions.clone(),
+                ..base(id)
+            }
+        } else {
+            Marker {
                 action: Marker::DELETE,
-                ..base
-            },
+                ..base(id)
+            }
         });
     }
     MarkerArray { markers }
@@ -355,6 +362,7 @@ pub fn track_markers(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::msgs::geometry::Point;
 
     fn f32_at(c: &PointCloud2, point: usize, field: usize) -> f32 {
         let o = point * c.point_step as usize + c.fields[field].offset as usize;
@@ -498,20 +506,32 @@ mod tests {
     }
 
     #[test]
-    fn markers_delete_all_then_add_or_delete_per_slot() {
+    fn markers_follow_the_track_ids() {
+        use crate::msgs::dept3r::Track;
         let p = Point::default();
-        let m = track_markers(&Header::default(), &[Some(vec![p, p]), None], true, 0.01);
+        let track = |id: u64, n: usize| Track {
+            id,
+            positions: vec![p; n],
+            ..Default::default()
+        };
+        let run = crate::pipeline::tracks::RunTracks {
+            tracks: vec![track(7, 2), track(9, 1)],
+            ended: vec![3],
+        };
+        let m = track_markers(&Header::default(), &run, true, 0.01);
         let actions: Vec<(i32, i32)> = m.markers.iter().map(|m| (m.id, m.action)).collect();
         assert_eq!(
             actions,
             [
                 (0, Marker::DELETEALL),
-                (0, Marker::ADD),
-                (1, Marker::DELETE)
+                (3, Marker::DELETE),
+                (7, Marker::ADD),
+                (9, Marker::DELETE)
             ]
         );
-        assert_eq!(m.markers[1].type_, Marker::LINE_STRIP);
-        assert_eq!(m.markers[1].pose.orientation.w, 1.0);
+        assert_eq!(m.markers[2].type_, Marker::LINE_STRIP);
+        assert_eq!(m.markers[2].pose.orientation.w, 1.0);
+        assert_eq!(m.markers[2].color, track_color(7));
         assert_eq!(track_color(5), track_color(5));
         assert_ne!(track_color(5), track_color(6));
     }

@@ -62,6 +62,11 @@ impl<F> SlidingWindow<F> {
         &self.frames
     }
 
+    /// Frames, oldest first, to update in place.
+    pub fn frames_mut(&mut self) -> &mut VecDeque<F> {
+        &mut self.frames
+    }
+
     pub fn len(&self) -> usize {
         self.frames.len()
     }

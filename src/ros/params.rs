@@ -242,6 +242,13 @@ pub fn declarations() -> Vec<Decl> {
             check: frame_id,
         },
         Decl {
+            name: "depth_topic",
+            default: P::String(String::new()),
+            change: Change::Startup,
+            description: "depth image topic (sensor_msgs/Image 16UC1 mm or 32FC1 m, registered to the image): outputs in metres; empty: none, the model's scale",
+            check: any,
+        },
+        Decl {
             name: "sync_slop",
             default: P::Double(d.sync_slop_ns as f64 / 1e9),
             change: Change::Startup,
@@ -559,6 +566,8 @@ pub struct Settings {
     pub motion_source: crate::pipeline::MotionSource,
     pub confidence_threshold: f32,
     pub world_frame: String,
+    /// Depth image topic for the metric scale; empty: none.
+    pub depth_topic: String,
     pub sync_slop_ns: i64,
     pub info_max_age_ns: i64,
     pub queue_size: usize,
@@ -640,7 +649,8 @@ impl Default for Settings {
             motion_source: e.motion_source,
             confidence_threshold: e.conf_threshold,
             world_frame: e.world_frame,
-            sync_slop_ns: SyncConfig::default().slop_ns,
+            depth_topic: String::new(),
+            sync_slop_ns: e.depth_slop_ns,
             info_max_age_ns: SyncConfig::default().info_max_age_ns,
             queue_size: 2,
             image_transport: ImageTransport::Raw,
@@ -703,6 +713,7 @@ impl Settings {
             motion_source: parse_enum(&s("motion_source")).unwrap_or_default(),
             confidence_threshold: f("confidence_threshold") as f32,
             world_frame: s("world_frame"),
+            depth_topic: s("depth_topic"),
             sync_slop_ns: (f("sync_slop") * 1e9).round() as i64,
             info_max_age_ns: (f("info_max_age") * 1e9).round() as i64,
             queue_size: i("queue_size").max(1),
@@ -796,6 +807,7 @@ impl Settings {
             track_source: self.track_source,
             track_step: self.track_step,
             world_frame: self.world_frame.clone(),
+            depth_slop_ns: self.sync_slop_ns,
             ..Default::default()
         }
     }

@@ -41,6 +41,11 @@ pub struct Args {
     /// CameraInfo topic; default: the one beside the image topic, else the first.
     #[arg(long)]
     pub info_topic: Option<String>,
+    /// Depth topic (sensor_msgs/Image 16UC1 in mm or 32FC1 in m, registered to the image, of
+    /// its size or an integer multiple): each run is scaled to metres by the median ratio of
+    /// measured to predicted depth, and WindowState says SCALE_METRIC.
+    #[arg(long)]
+    pub depth_topic: Option<String>,
     /// Window size N (frames per forward pass), 2..=64.
     #[arg(long, default_value_t = EngineConfig::default().window,
           value_parser = |s: &str| ranges::WINDOW.parse_usize(s))]
@@ -181,6 +186,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let opts = ReplayOptions {
         image_topic: args.image_topic,
         info_topic: args.info_topic,
+        depth_topic: args.depth_topic,
         start: args.start,
         end: args.end,
         max_frames: args.max_frames,

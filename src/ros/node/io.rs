@@ -12,6 +12,8 @@ use crate::msgs::sensor::{CameraInfo, CompressedImage, Image, PointCloud2};
 use crate::msgs::tf2::TFMessage;
 use crate::msgs::visualization::MarkerArray;
 use crate::msgs::RosMessage;
+use crate::pipeline::depth_scale::{DepthImage, UNDECODABLE_DEPTH};
+use crate::pipeline::engine::Rejected;
 use crate::pipeline::image::DecodeError;
 use crate::pipeline::ingest::{ImageMessage, Ingest, Ingested, STALE_CAMERA_INFO};
 use crate::pipeline::topics::OutputTopic;
@@ -179,6 +181,8 @@ pub(super) struct Reader {
     pub(super) info_sub: Subscription<CameraInfo>,
     /// `/clock`, with `use_sim_time`.
     pub(super) clock_sub: Option<Subscription<Clock>>,
+    /// The depth images of `depth_topic`.
+    pub(super) depth_sub: Option<Subscription<Image>>,
     ingest: Ingest<()>,
 }
 
@@ -213,10 +217,15 @@ impl Reader {
         let ingest = Ingest::new(s.sync())
             .with_limits(limits)
             .with_rectify(s.rectify);
+        let depth_sub = match &t.depth_input {
+            Some(topic) => Some(subscription::<Image>(node, topic)?),
+            None => None,
+        };
         Ok(Reader {
             image_sub,
             info_sub,
             clock_sub,
+            depth_sub,
             ingest,
         })
     }
@@ -244,6 +253,7 @@ impl Reader {
         let Reader {
             image_sub,
             info_sub,
+            depth_sub,
             ingest,
             ..
         } = self;
@@ -339,6 +349,24 @@ impl Reader {
                     lock(&stats).bad("undecodable camera_info", &format!("{e:?}"));
                 }
             }
+            if let Some(m) = depth_sub.as_ref().and_then(|s| s.take().transpose()) {
+                any = true;
+                let depth = match m {
+                    Ok((m, _)) => DepthImage::from_msg(&m),
+                    Err(e) => Err(Rejected {
+                        reason: UNDECODABLE_DEPTH,
+                        detail: format!("{e:?}"),
+                    }),
+                };
+                let dropped = match (depth, queue) {
+                    (Ok(d), Some(q)) => q.push_depth(d),
+                    (Ok(_), None) => None,
+                    (Err(r), _) => Some(r),
+                };
+                if let Some(r) = dropped {
+                    lock(&stats).bad(r.reason, &r.detail);
+                }
+            }
             if let Some(g) = image_sub.take() {
                 any = true;
                 lock(&stats).images += 1;
@@ -364,7 +392,7 @@ impl Reader {
     }
 }
 
-/// Registers the reader's subscriptions on `poll` (tokens 0..=2).
+/// Registers the reader's subscriptions on `poll` (tokens 0..=3).
 pub(super) fn register(poll: &mio1::Poll, reader: &mut Reader) -> std::io::Result<()> {
     let r = poll.registry();
     match &mut reader.image_sub {
@@ -378,6 +406,9 @@ pub(super) fn register(poll: &mio1::Poll, reader: &mut Reader) -> std::io::Resul
     )?;
     if let Some(c) = reader.clock_sub.as_mut() {
         r.register(c, mio1::Token(2), mio1::Interest::READABLE)?;
+    }
+    if let Some(d) = reader.depth_sub.as_mut() {
+        r.register(d, mio1::Token(3), mio1::Interest::READABLE)?;
     }
     Ok(())
 }

@@ -28,6 +28,8 @@ pub struct Topics {
     pub diagnostics: String,
     /// The `~/reset` service.
     pub reset: String,
+    /// The depth input (`depth_topic`), `None` when it is empty.
+    pub depth_input: Option<String>,
 }
 
 /// Everything decided from the command line before any DDS traffic.
@@ -90,6 +92,10 @@ impl Launch {
             tf: r(OutputTopic::Tf.name())?,
             diagnostics: r(OutputTopic::Diagnostics.name())?,
             reset: r("~/reset")?,
+            depth_input: match settings.depth_topic.as_str() {
+                "" => None,
+                t => Some(r(t)?),
+            },
             image,
             image_compressed,
         };

@@ -7,7 +7,8 @@ use super::io::Outputs;
 use super::{lock, now_ns, Shared};
 use crate::msgs::sensor::CameraInfo;
 use crate::msgs::Header;
-use crate::pipeline::engine::{Engine, Step};
+use crate::pipeline::depth_scale::DepthImage;
+use crate::pipeline::engine::{Engine, Rejected, Step};
 use crate::pipeline::image::RgbFrame;
 use crate::pipeline::WindowModel;
 use crate::ros::params::{self, Settings};
@@ -26,17 +27,26 @@ pub(super) struct Work {
     pub(super) decode: Duration,
 }
 
-/// A bounded queue that drops its oldest entry when full.
+/// A bounded queue that drops its oldest entry when full, with the depth images that came
+/// in beside the frames (taken by the worker before each frame).
 pub(super) struct Queue {
     items: Mutex<(VecDeque<Work>, bool)>,
+    depth: Mutex<VecDeque<DepthImage>>,
     ready: Condvar,
     cap: usize,
 }
+
+/// Depth images waiting for the worker; beyond, the oldest is dropped.
+const DEPTH_WAITING: usize = 16;
+
+/// Drop reason of a depth image the worker did not get to.
+pub(super) const DEPTH_QUEUE_FULL: &str = "depth queue full";
 
 impl Queue {
     pub(super) fn new(cap: usize) -> Self {
         Queue {
             items: Mutex::new((VecDeque::new(), false)),
+            depth: Mutex::new(VecDeque::new()),
             ready: Condvar::new(),
             cap: cap.max(1),
         }
@@ -53,6 +63,24 @@ impl Queue {
         g.0.push_back(w);
         self.ready.notify_one();
         dropped
+    }
+
+    /// Queues a depth image; returns the one dropped to make room.
+    pub(super) fn push_depth(&self, d: DepthImage) -> Option<Rejected> {
+        let mut g = lock(&self.depth);
+        g.push_back(d);
+        (g.len() > DEPTH_WAITING)
+            .then(|| g.pop_front())
+            .flatten()
+            .map(|old| Rejected {
+                reason: DEPTH_QUEUE_FULL,
+                detail: format!("depth stamped {:?} not taken in time", old.stamp),
+            })
+    }
+
+    /// The queued depth images, oldest first.
+    pub(super) fn take_depth(&self) -> Vec<DepthImage> {
+        lock(&self.depth).drain(..).collect()
     }
 
     /// The next entry; `None` once closed (queued work is abandoned).
@@ -201,6 +229,11 @@ fn worker(
                 s = next;
             }
             engine.set_outputs(output_set(s.publish, ipc.is_some()));
+            for d in queue.take_depth() {
+                for r in engine.push_depth(d) {
+                    lock(&stats).bad(r.reason, &r.detail);
+                }
+            }
             let t0 = Instant::now();
             let resets_before = engine.resets();
             let step = engine.push(w.header, &w.rgb, &w.info);
@@ -312,6 +345,50 @@ fn publish(out: &Outputs, o: crate::pipeline::Outputs, on: params::Publish) -> u
 mod tests {
     use super::*;
     use crate::msgs::Time;
+
+    /// A live change of the window settings rebuilds the engine (as the worker loop does, from
+    /// the settings' `engine()`); the new engine's tracks never take an id the old one gave.
+    #[test]
+    fn a_parameter_change_does_not_reuse_track_ids() {
+        use crate::pipeline::test_model::PlaneModel;
+        let ids = |model: &mut PlaneModel, s: &Settings| {
+            let mut engine = Engine::new(model, s.engine()).unwrap();
+            let mut ids = std::collections::BTreeSet::new();
+            for sec in 0..4 {
+                let header = Header {
+                    stamp: Time { sec, nanosec: 0 },
+                    frame_id: "cam".into(),
+                };
+                let rgb = RgbFrame {
+                    width: 28,
+                    height: 28,
+                    data: vec![128; 28 * 28 * 3],
+                };
+                let info = CameraInfo::centred(Default::default(), 28, 28, 20.0);
+                if let Ok(Step::Ran(o)) = engine.push(header, &rgb, &info) {
+                    ids.extend(o.tracks.unwrap().tracks.iter().map(|t| t.id));
+                }
+            }
+            ids
+        };
+        let mut model = PlaneModel::new(28);
+        let before = Settings {
+            window_size: 2,
+            track_step: 7,
+            ..Settings::default()
+        };
+        let a = ids(&mut model, &before);
+        let after = Settings {
+            window_size: 3,
+            ..before.clone()
+        };
+        assert_ne!(after.engine(), before.engine(), "a change that rebuilds");
+        let b = ids(&mut model, &after);
+        assert!(!a.is_empty() && !b.is_empty());
+        assert!(a.is_disjoint(&b), "ids reused: {:?}", a.intersection(&b));
+        // The same settings again (a second rebuild) still give new ids.
+        assert!(ids(&mut model, &before).is_disjoint(&a));
+    }
 
     #[test]
     fn queue_drops_the_oldest() {
