@@ -290,7 +290,8 @@ pub fn tracks_layout(tracks: &TrackArray) -> (usize, usize) {
 }
 
 /// Writes the tracks as `slot u v (x y z confidence)*T`; a track with fewer than T positions is
-/// padded with NaN. `slot` is the grid slot (the low 32 bits of the track id).
+/// padded with NaN. `slot` is the track's id (its low 32 bits as f32: exact below 2^24; the
+/// field keeps the name of the layout).
 pub fn write_tracks(
     tracks: &TrackArray,
     per_track: usize,
