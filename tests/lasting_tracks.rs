@@ -94,6 +94,7 @@ fn track_ids_last_across_runs_and_are_never_reused() {
             "run {r}: an id twice in one run"
         );
         let kept = a.intersection(&b).count();
+        eprintln!("run {r}: {kept} of {} ids carried to the next run", a.len());
         assert!(
             2 * kept >= a.len() && !a.is_empty(),
             "run {r}: {kept} of {} ids carried to the next run",
@@ -238,6 +239,10 @@ fn a_depth_topic_puts_the_clouds_in_metres() {
         ratios.len()
     );
     let median = dept3r::geometry::median(&mut ratios).unwrap();
+    eprintln!(
+        "median cloud z / ground-truth depth over {} pixels: {median}",
+        ratios.len()
+    );
     assert!(
         (median - 1.0).abs() < 0.05,
         "median cloud z / ground-truth depth is {median}"

@@ -876,6 +876,9 @@ pub fn replay(
         }
     }
     run.summary.resets = run.engine.resets();
+    if let (Some(t), 0) = (&opts.depth_topic, run.summary.depth_read) {
+        tracing::warn!("no message on the depth topic {t}: the outputs are at the model's scale");
+    }
     if let (Some(_), Some(t)) = (&run.ipc, &opts.ipc) {
         std::thread::sleep(t.linger);
     }

@@ -29,7 +29,7 @@ fn new_id() -> u64 {
 
 /// A motion-head track is visible at its handoff pixel when its projected depth is within this
 /// fraction of the depth predicted there (further, something else is in front of it).
-pub const DEPTH_TOLERANCE: f32 = 0.1;
+pub const DEPTH_TOLERANCE: f32 = 0.2;
 
 /// At most this many live tracks are kept per grid cell (the oldest), so tracks that crowd
 /// together (the camera moving away) do not grow without bound.
@@ -190,6 +190,8 @@ impl TrackBook {
             .map(|t| crate::geometry::lift_tracks(&pred.world_points, (s, h, w), &t.positions));
         let mut tracks = Vec::new();
         let mut live = Vec::new();
+        // Tracks ending at the handoff: hidden (or projected out of view), outside, low confidence.
+        let mut ends = [0usize; 3];
         for (slot, (id, px)) in ids.into_iter().zip(pixels).enumerate() {
             let p0 = sample_point_map(frame(&pred.world_points, 0, h, w, 3), (h, w), px);
             if conf_at(pred, 0, px) < thr || !p0.iter().all(|v| v.is_finite()) {
@@ -244,16 +246,33 @@ impl TrackBook {
                         .and_then(|k| motion_handoff(view, pred, per_query, px, p0, k))
                 }
             };
-            if let Some((k, p)) = view.handoff.zip(next) {
-                let inside = p.iter().all(|v| v.is_finite())
-                    && (0.0..=(w - 1) as f32).contains(&p[0])
-                    && (0.0..=(h - 1) as f32).contains(&p[1]);
-                if inside && conf_at(pred, k, p) >= thr {
-                    live.push(Live { id, pixel: p });
+            match view.handoff.map(|k| (k, next)) {
+                Some((k, Some(p))) => {
+                    let inside = p.iter().all(|v| v.is_finite())
+                        && (0.0..=(w - 1) as f32).contains(&p[0])
+                        && (0.0..=(h - 1) as f32).contains(&p[1]);
+                    if !inside {
+                        ends[1] += 1;
+                    } else if conf_at(pred, k, p) < thr {
+                        ends[2] += 1;
+                    } else {
+                        live.push(Live { id, pixel: p });
+                    }
                 }
+                Some((_, None)) => ends[0] += 1,
+                None => {}
             }
             tracks.push(track);
         }
+        tracing::debug!(
+            "{} tracks, {} handed on; ended: {} hidden or projected out of view, {} outside the \
+             image, {} under the confidence threshold",
+            tracks.len(),
+            live.len(),
+            ends[0],
+            ends[1],
+            ends[2]
+        );
         self.live = live;
         self.at = view.handoff.map(|k| view.stamps[k]);
         let ids: Vec<u64> = tracks.iter().map(|t| t.id).collect();
