@@ -27,6 +27,7 @@
       voxel_size: 0.02          # odom_frame units
       max_points: 200000
       rate: 1.0                 # Hz, at most
+    depth_topic: ""        # depth image for the metric scale; empty: none
     sync_slop: 0.02        # s, image/camera_info nearest-stamp match
     info_max_age: 1.0      # s, furthest latest camera_info an image falls back to; else dropped as stale
     queue_size: 2          # paired frames waiting for inference; oldest dropped when full

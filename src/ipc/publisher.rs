@@ -205,7 +205,10 @@ impl OutputPublisher {
             window_index: o.window_index,
             width: d.width as u32,
             height: d.height as u32,
-            scale_convention: WindowState::SCALE_UP_TO_FACTOR as u32,
+            scale_convention: match o.scale {
+                Some(_) => WindowState::SCALE_METRIC as u32,
+                None => WindowState::SCALE_UP_TO_FACTOR as u32,
+            },
             flags: if o.reset { FLAG_RESET } else { 0 },
             ref_stamp_sec: o.stamp.sec,
             ref_stamp_nanosec: o.stamp.nanosec,
@@ -287,7 +290,8 @@ pub fn tracks_layout(tracks: &TrackArray) -> (usize, usize) {
 }
 
 /// Writes the tracks as `slot u v (x y z confidence)*T`; a track with fewer than T positions is
-/// padded with NaN. `slot` is the grid slot (the low 32 bits of the track id).
+/// padded with NaN. `slot` is the track's id (its low 32 bits as f32: exact below 2^24; the
+/// field keeps the name of the layout).
 pub fn write_tracks(
     tracks: &TrackArray,
     per_track: usize,

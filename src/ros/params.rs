@@ -289,6 +289,11 @@ pub fn declarations() -> Vec<Decl> {
             change: Change::Live,
             description: "largest ~/map rate in Hz of image stamps (0.001..=100)",
             check: |v| real_in(v, &ranges::MAP_RATE),
+            name: "depth_topic",
+            default: P::String(String::new()),
+            change: Change::Startup,
+            description: "depth image topic (sensor_msgs/Image 16UC1 mm or 32FC1 m, registered to the image): outputs in metres; empty: none, the model's scale",
+            check: any,
         },
         Decl {
             name: "sync_slop",
@@ -617,6 +622,8 @@ pub struct Settings {
     pub world_frame: String,
     /// The persistent odometry frame, base frame, path and map.
     pub world: crate::pipeline::world::WorldConfig,
+    /// Depth image topic for the metric scale; empty: none.
+    pub depth_topic: String,
     pub sync_slop_ns: i64,
     pub info_max_age_ns: i64,
     pub queue_size: usize,
@@ -706,6 +713,7 @@ impl Default for Settings {
             world_frame: e.world_frame,
             world: e.world,
             sync_slop_ns: SyncConfig::default().slop_ns,
+            depth_topic: String::new(),
             info_max_age_ns: SyncConfig::default().info_max_age_ns,
             queue_size: 2,
             image_transport: ImageTransport::Raw,
@@ -777,6 +785,7 @@ impl Settings {
                 map_rate: f("map.rate"),
                 ..Default::default()
             },
+            depth_topic: s("depth_topic"),
             sync_slop_ns: (f("sync_slop") * 1e9).round() as i64,
             info_max_age_ns: (f("info_max_age") * 1e9).round() as i64,
             queue_size: i("queue_size").max(1),
@@ -879,6 +888,7 @@ impl Settings {
             track_step: self.track_step,
             world_frame: self.world_frame.clone(),
             world: self.world.clone(),
+            depth_slop_ns: self.sync_slop_ns,
             ..Default::default()
         }
     }

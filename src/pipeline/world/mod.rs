@@ -141,6 +141,13 @@ impl World {
         self.map.len()
     }
 
+    /// Says whether the next runs are in metres (scaled by measured depth): then the chain fits
+    /// rigid transforms and holds its scale at one, so the metric scale carries along the
+    /// chain instead of drifting; otherwise it fits similarities unless `fix_scale` is set.
+    pub fn set_metric(&mut self, metric: bool) {
+        self.chain.opts.fix_scale = self.cfg.fix_scale || metric;
+    }
+
     /// Chains a run (whose query image has `query`'s stamp and frame, and whose oldest frame
     /// has the colours `oldest_rgb`) and builds what it publishes in odom: `[tf, odom, path,
     /// map]` say which. The path and the map grow whether or not they are published.

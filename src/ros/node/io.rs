@@ -13,6 +13,8 @@ use crate::msgs::sensor::{CameraInfo, CompressedImage, Image, PointCloud2};
 use crate::msgs::tf2::TFMessage;
 use crate::msgs::visualization::MarkerArray;
 use crate::msgs::RosMessage;
+use crate::pipeline::depth_scale::{DepthImage, UNDECODABLE_DEPTH};
+use crate::pipeline::engine::Rejected;
 use crate::pipeline::image::DecodeError;
 use crate::pipeline::ingest::{ImageMessage, Ingest, Ingested, STALE_CAMERA_INFO};
 use crate::pipeline::topics::OutputTopic;
@@ -206,6 +208,8 @@ pub(super) struct Reader {
     /// `/tf_static`, with a `base_frame`, and the tree it fills for the worker.
     pub(super) tf_static_sub: Option<Subscription<TFMessage>>,
     static_tree: Shared<StaticTree>,
+    /// The depth images of `depth_topic`.
+    pub(super) depth_sub: Option<Subscription<Image>>,
     ingest: Ingest<()>,
 }
 
@@ -257,12 +261,17 @@ impl Reader {
         let ingest = Ingest::new(s.sync())
             .with_limits(limits)
             .with_rectify(s.rectify);
+        let depth_sub = match &t.depth_input {
+            Some(topic) => Some(subscription::<Image>(node, topic)?),
+            None => None,
+        };
         Ok(Reader {
             image_sub,
             info_sub,
             clock_sub,
             tf_static_sub,
             static_tree,
+            depth_sub,
             ingest,
         })
     }
@@ -317,6 +326,7 @@ impl Reader {
         let Reader {
             image_sub,
             info_sub,
+            depth_sub,
             ingest,
             ..
         } = self;
@@ -412,6 +422,24 @@ impl Reader {
                     lock(&stats).bad("undecodable camera_info", &format!("{e:?}"));
                 }
             }
+            if let Some(m) = depth_sub.as_ref().and_then(|s| s.take().transpose()) {
+                any = true;
+                let depth = match m {
+                    Ok((m, _)) => DepthImage::from_msg(&m),
+                    Err(e) => Err(Rejected {
+                        reason: UNDECODABLE_DEPTH,
+                        detail: format!("{e:?}"),
+                    }),
+                };
+                let dropped = match (depth, queue) {
+                    (Ok(d), Some(q)) => q.push_depth(d),
+                    (Ok(_), None) => None,
+                    (Err(r), _) => Some(r),
+                };
+                if let Some(r) = dropped {
+                    lock(&stats).bad(r.reason, &r.detail);
+                }
+            }
             if let Some(g) = image_sub.take() {
                 any = true;
                 lock(&stats).images += 1;
@@ -454,6 +482,9 @@ pub(super) fn register(poll: &mio1::Poll, reader: &mut Reader) -> std::io::Resul
     }
     if let Some(c) = reader.tf_static_sub.as_mut() {
         r.register(c, mio1::Token(3), mio1::Interest::READABLE)?;
+    }
+    if let Some(d) = reader.depth_sub.as_mut() {
+        r.register(d, mio1::Token(4), mio1::Interest::READABLE)?;
     }
     Ok(())
 }
