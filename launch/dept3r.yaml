@@ -17,7 +17,7 @@
     track_chunk: 0         # queries per track-head run; 0 = as many as fit 4 GiB
     track_step: 16         # track grid spacing in model-input pixels
     motion_source: oldest  # oldest | previous
-    confidence_threshold: 1.5
+    confidence_threshold: q0.5
     world_frame: dept3r_world
     sync_slop: 0.02        # s, image/camera_info nearest-stamp match
     info_max_age: 1.0      # s, furthest latest camera_info an image falls back to; else dropped as stale

@@ -323,6 +323,14 @@ pub const CONFIDENCE: Real = Real::new(
     "the model's confidence is 1 + exp(x)",
 );
 
+/// The share of each frame's pixels a quantile confidence filter (`q0.5`) drops.
+pub const CONFIDENCE_QUANTILE: Real = Real::new(
+    "confidence quantile",
+    0.0,
+    1.0,
+    "the share of each frame's least confident pixels dropped",
+);
+
 /// Largest stamp difference for pairing an image with a CameraInfo, seconds.
 pub const SYNC_SLOP_S: Real = Real::new(
     "sync slop (s)",

@@ -52,6 +52,25 @@ fn out_of_range_flags_are_rejected_naming_value_and_range() {
             replay(&["--confidence-threshold", "nan"]),
             ["NaN", "finite"],
         ),
+        (replay(&["--conf-threshold", "NaN"]), ["\"NaN\"", "finite"]),
+        (replay(&["--conf-threshold", "q1.5"]), ["\"q1.5\"", "0..=1"]),
+        (
+            replay(&["--conf-threshold", "q-0.1"]),
+            ["\"q-0.1\"", "0..=1"],
+        ),
+        (
+            replay(&["--conf-threshold", "qnan"]),
+            ["\"qnan\"", "finite"],
+        ),
+        (
+            replay(&["--conf-threshold", "abc"]),
+            ["\"abc\"", "quantile"],
+        ),
+        (replay(&["--conf-threshold", ""]), ["\"\"", "empty"]),
+        (
+            vec!["eval", "--data", "synth:1", "--conf-threshold", "q2"],
+            ["\"q2\"", "0..=1"],
+        ),
         (replay(&["--track-step", "0"]), ["track step 0", "1..=1036"]),
         (replay(&["--record-limit-mib", "0"]), ["0", "1..=4096"]),
         (
@@ -143,6 +162,8 @@ fn in_range_values_still_parse() {
         "10",
         "--ipc-linger-ms",
         "60000",
+        "--conf-threshold",
+        "q0.25",
     ]);
     assert_eq!(code, Some(1), "{err}");
     assert!(err.contains("no-such.mcap"), "{err}");

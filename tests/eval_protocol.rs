@@ -185,3 +185,92 @@ fn the_depth_unprojection_route_is_scored_in_frame_0_coordinates() {
     assert!(d.apd > 99.999 && d.epe < 1e-3, "{d:?}");
     assert!((d.scale - 0.5).abs() < 1e-4);
 }
+
+#[test]
+fn the_motion_row_scores_the_oracle_near_zero_and_under_zero_motion() {
+    let s = seq(108, Preset::Busy, 4);
+    for (scale, noise) in [(3.0f32, 0.0f32), (0.5, 0.02)] {
+        let r = evaluate_sequence(&OraclePredictor::new(&s, scale, noise, 1), &s).unwrap();
+        let (m, z) = (r.motion_model.unwrap(), r.motion_zero.unwrap());
+        assert_eq!(m.count, z.count);
+        assert!(m.count > 0);
+        // Noise on the point map only moves the scale a little; the flow itself is exact.
+        let tol = if noise == 0.0 { 1e-4 } else { 0.02 };
+        assert!(m.epe < tol, "scale {scale} noise {noise}: {m:?}");
+        assert!(
+            z.epe > 0.01 && z.epe > 10.0 * m.epe,
+            "the scene must move: {z:?}"
+        );
+    }
+    let r = evaluate_sequence(&OraclePredictor::new(&s, 1.0, 0.0, 0), &s).unwrap();
+    let report = EvalReport::from_sequences(vec![r]);
+    let j = report.to_json();
+    for row in ["model", "zero"] {
+        assert!(j["motion"][row]["epe"].is_number(), "{}", j["motion"]);
+        assert!(j["motion"][row]["points"].as_u64().unwrap() > 0);
+    }
+    let table = report.to_table();
+    assert!(table.contains("model (motion head)") && table.contains("zero motion"));
+}
+
+#[test]
+fn without_a_motion_head_the_motion_section_holds_zero_motion_only() {
+    let s = seq(109, Preset::Busy, 3);
+    let r = evaluate_sequence(&OraclePredictor::new(&s, 1.0, 0.0, 0).without_motion(), &s).unwrap();
+    assert!(r.motion_model.is_none());
+    let z = r.motion_zero.unwrap();
+    assert!(z.epe > 0.0 && z.count > 0);
+    let report = EvalReport::from_sequences(vec![r]);
+    let j = report.to_json();
+    assert!(j["motion"].get("model").is_none(), "{}", j["motion"]);
+    assert!(j["motion"]["zero"]["epe"].is_number());
+    assert!(report.to_table().contains("no model motion row"));
+}
+
+/// The oracle with every even pixel pushed 1 m off and marked unconfident.
+struct HalfWrong(OraclePredictor);
+
+impl Predictor for HalfWrong {
+    fn predict(&self, input: &SequenceInput) -> anyhow::Result<SequencePrediction> {
+        let mut p = self.0.predict(input)?;
+        for (i, c) in p.world_points_conf.iter_mut().enumerate() {
+            if i % 2 == 0 {
+                *c = 1.0;
+                p.world_points[3 * i] += 1.0;
+            } else {
+                *c = 2.0;
+            }
+        }
+        Ok(p)
+    }
+    fn has_motion(&self) -> bool {
+        false
+    }
+}
+
+#[test]
+fn the_confident_row_scores_the_pixels_the_filter_keeps() {
+    use dept3r::eval::evaluate_sequence_with;
+    use dept3r::pipeline::ConfidenceFilter;
+    let s = seq(110, Preset::Default, 2);
+    let p = HalfWrong(OraclePredictor::new(&s, 1.0, 0.0, 0));
+    let r = evaluate_sequence_with(&p, &s, ConfidenceFilter::Quantile(0.5)).unwrap();
+    let (all, conf) = (
+        r.reconstruction_model.unwrap(),
+        r.reconstruction_confident.unwrap(),
+    );
+    assert!(conf.epe < 1e-4 && all.epe > 0.3, "{conf:?} {all:?}");
+    let share = conf.count as f64 / all.count as f64;
+    assert!((0.45..=0.55).contains(&share), "{share}");
+    // An absolute cut under every confidence keeps them all.
+    let r = evaluate_sequence_with(&p, &s, ConfidenceFilter::Absolute(1.0)).unwrap();
+    assert_eq!(
+        r.reconstruction_confident.unwrap().count,
+        r.reconstruction_model.unwrap().count
+    );
+    let j = EvalReport::from_sequences(vec![r])
+        .with_confidence(ConfidenceFilter::Absolute(1.0))
+        .to_json();
+    assert_eq!(j["confidence_filter"], "1");
+    assert!(j["reconstruction"]["model_confident"]["apd"].is_number());
+}

@@ -298,6 +298,32 @@ fn inner_parameter_services() {
     );
     let (ok, reason) = set("model.weights", ParameterValue::String("/x".into()));
     assert!(!ok && reason.contains("start-up"), "{reason}");
+    // The confidence filter takes a double (absolute) or a string (either form), and names a
+    // bad value.
+    for v in [
+        ParameterValue::Double(1.5),
+        ParameterValue::String("q0.3".into()),
+        ParameterValue::Integer(2),
+    ] {
+        let (ok, reason) = set("confidence_threshold", v.clone());
+        assert!(ok, "{v:?}: {reason}");
+    }
+    for (v, shown) in [
+        (ParameterValue::String("q1.5".into()), "\"q1.5\""),
+        (ParameterValue::String("abc".into()), "\"abc\""),
+        (ParameterValue::Double(f64::NAN), "NaN"),
+    ] {
+        let (ok, reason) = set("confidence_threshold", v.clone());
+        assert!(
+            !ok && reason.contains("confidence_threshold") && reason.contains(shown),
+            "{v:?}: {reason}"
+        );
+    }
+    let (ok, reason) = set(
+        "confidence_threshold",
+        ParameterValue::String("q0.5".into()),
+    );
+    assert!(ok, "{reason}");
 
     let qos = ros2_client::QosProfile::publisher_default()
         .history(ros2_client::qos::History::KeepLast { depth: 10 });
@@ -315,7 +341,11 @@ fn inner_parameter_services() {
     let mut described = None;
     while described.is_none() && Instant::now() < deadline {
         let req = DescribeParametersRequest {
-            names: vec!["window_size".into(), "sync_slop".into()],
+            names: vec![
+                "window_size".into(),
+                "sync_slop".into(),
+                "confidence_threshold".into(),
+            ],
         };
         let Ok(id) = describe.send_request(req) else {
             std::thread::sleep(Duration::from_millis(100));
@@ -333,7 +363,7 @@ fn inner_parameter_services() {
         }
     }
     let d = described.expect("no answer from /dept3r/describe_parameters");
-    assert_eq!(d.len(), 2);
+    assert_eq!(d.len(), 3);
     assert!(d[0].description.starts_with("frames per window"), "{d:?}");
     assert!(!d[0].read_only, "window_size is live");
     let w = dept3r::ranges::WINDOW;
@@ -348,6 +378,13 @@ fn inner_parameter_services() {
     assert_eq!(
         d[1].floating_point_range[0].to_value,
         dept3r::ranges::SYNC_SLOP_S.max
+    );
+    // A string parameter that takes a double too: the forms are in the constraints.
+    assert!(!d[2].read_only && d[2].r#type == 4, "{:?}", d[2]);
+    assert!(
+        d[2].additional_constraints.contains("per-frame quantile"),
+        "{}",
+        d[2].additional_constraints
     );
 
     // Stream until windows of 3 arrive, switch to 4, and expect windows of 4 afterwards.

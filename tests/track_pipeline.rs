@@ -126,7 +126,7 @@ fn replayed_tracker_tracks_equal_infer_on_the_same_frames() {
             stride: 4,
             track_step: step,
             track_source: TrackSource::Tracker,
-            conf_threshold: 0.0,
+            conf_threshold: dept3r::pipeline::ConfidenceFilter::Absolute(0.0),
             ..EngineConfig::default()
         },
         ..ReplayOptions::default()

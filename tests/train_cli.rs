@@ -61,6 +61,64 @@ fn train_writes_weights_checkpoint_and_plot_then_resumes() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let text = String::from_utf8_lossy(&o.stderr).to_string();
     assert!(text.contains("from step 2"), "{text}");
+    // Resuming with the flags left out continues the same run.
+    let o = dept3r(&[
+        "train",
+        "--steps",
+        "3",
+        "--resume",
+        ckpt.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Another data spec or model config is refused before any step, naming what differs.
+    let mut other = c.clone();
+    other.query_embed = false;
+    let other_cfg = dir.path().join("other.json");
+    std::fs::write(&other_cfg, other.to_json()).unwrap();
+    for (extra, wants) in [
+        (
+            vec!["--data", "synth:4"],
+            vec!["data_seed: 3 in the checkpoint, 4 asked"],
+        ),
+        (
+            vec!["--frames", "2-3", "--size", "70x42"],
+            vec![
+                "sample.max_frames: 2 in the checkpoint, 3 asked",
+                "sample.width: 56 in the checkpoint, 70 asked",
+            ],
+        ),
+        (
+            vec!["--lr2", "0.5"],
+            vec!["lr2: 0.0001 in the checkpoint, 0.5 asked"],
+        ),
+        (
+            vec!["--config", other_cfg.to_str().unwrap()],
+            vec![
+                "model config differs",
+                "query_embed: true in the checkpoint, false asked",
+            ],
+        ),
+    ] {
+        let mut args = vec![
+            "train",
+            "--steps",
+            "5",
+            "--resume",
+            ckpt.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend(&extra);
+        let o = dept3r(&args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{extra:?} resumed: {err}");
+        for w in wants {
+            assert!(err.contains(w), "{extra:?}: {w:?} not in {err}");
+        }
+        assert!(!err.contains("from step"), "{extra:?} trained: {err}");
+    }
     // Bad arguments are named.
     let o = dept3r(&[
         "train",

@@ -15,5 +15,5 @@ pub mod tum;
 
 pub use data::{DensePoints, EvalSequence, GtTracks};
 pub use predictor::{OraclePredictor, Predictor, SequenceInput, SequencePrediction};
-pub use protocol::{evaluate_sequence, EvalReport, Row, SequenceReport};
+pub use protocol::{evaluate_sequence, evaluate_sequence_with, EvalReport, Row, SequenceReport};
 pub use spec::{DataSpec, LoadOptions};

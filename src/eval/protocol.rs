@@ -10,13 +10,24 @@
 //!   the *ground-truth* frame-0 positions fixed: it measures how much the scene moves.
 //! * **Reconstruction**: the point maps `P_t` of every frame (the `q = 0` pass) against the
 //!   valid ground-truth points, global median scaling; the depth-unprojection route too when
-//!   the predictor returns depth and cameras.
+//!   the predictor returns depth and cameras. Beside it, the same at the pixels the confidence
+//!   filter keeps (the rule the published clouds use, [`ConfidenceFilter`], per frame).
+//! * **Motion**: the motion head alone. The scene flow `M_{0->q}` of each pass `q >= 1`, read
+//!   at the tracks' frame-0 pixels that are visible in frame 0 and in frame `q`, against the
+//!   ground-truth flow (the track's position at `q` minus at 0), EPE after one scale per
+//!   sequence: the global median scale of the `q = 0` pass's frame-0 point map against the
+//!   tracks' frame-0 positions. Reconstruction errors of the point map do not enter; the
+//!   scale does. Beside it the zero-motion baseline (the mean ground-truth flow).
 //!
 //! Per-sequence APD/EPE are averaged over sequences (each sequence weighs the same).
 
 use super::data::EvalSequence;
 use super::predictor::{Predictor, SequenceInput, SequencePrediction};
-use crate::geometry::{global_median_scores, per_trajectory_scores, unproject_depth, Scores};
+use crate::geometry::{
+    global_median_scores, median_scale, per_trajectory_scores, scores_with_scale, unproject_depth,
+    Scores,
+};
+use crate::pipeline::ConfidenceFilter;
 use anyhow::Context;
 
 /// Scores of one sequence; `None` where the data or the model cannot give the row.
@@ -29,6 +40,12 @@ pub struct SequenceReport {
     pub tracking_static_gt: Option<Scores>,
     pub reconstruction_model: Option<Scores>,
     pub reconstruction_depth: Option<Scores>,
+    /// The point maps at the pixels the confidence filter keeps.
+    pub reconstruction_confident: Option<Scores>,
+    /// Scene-flow EPE of the motion head (`None` without one).
+    pub motion_model: Option<Scores>,
+    /// Scene-flow EPE of zero motion at the same points.
+    pub motion_zero: Option<Scores>,
 }
 
 fn input(seq: &EvalSequence, query: usize) -> SequenceInput {
@@ -99,10 +116,38 @@ fn depth_points(seq: &EvalSequence, p: &SequencePrediction) -> Option<Vec<[f32; 
     Some(out)
 }
 
-/// Runs the protocol on one sequence.
+/// Runs the protocol on one sequence, the confident row with [`ConfidenceFilter::DEFAULT`].
 pub fn evaluate_sequence(
     predictor: &dyn Predictor,
     seq: &EvalSequence,
+) -> anyhow::Result<SequenceReport> {
+    evaluate_sequence_with(predictor, seq, ConfidenceFilter::DEFAULT)
+}
+
+/// The keep-mask of every frame's point confidences, `None` when the prediction has none of
+/// the right size.
+fn confident_mask(
+    seq: &EvalSequence,
+    p: &SequencePrediction,
+    f: ConfidenceFilter,
+) -> Option<Vec<bool>> {
+    let hw = seq.height * seq.width;
+    if p.world_points_conf.len() != seq.frames * hw {
+        return None;
+    }
+    Some(
+        p.world_points_conf
+            .chunks(hw)
+            .flat_map(|c| f.mask(c))
+            .collect(),
+    )
+}
+
+/// Runs the protocol on one sequence; `confidence` selects the confident reconstruction row.
+pub fn evaluate_sequence_with(
+    predictor: &dyn Predictor,
+    seq: &EvalSequence,
+    confidence: ConfidenceFilter,
 ) -> anyhow::Result<SequenceReport> {
     seq.check()?;
     let mut report = SequenceReport {
@@ -122,6 +167,12 @@ pub fn evaluate_sequence(
         if let Some(dp) = depth_points(seq, &first) {
             let p: Vec<[f32; 3]> = sel.iter().map(|&i| dp[i]).collect();
             report.reconstruction_depth = global_median_scores(&p, &g);
+        }
+        if let Some(keep) = confident_mask(seq, &first, confidence) {
+            let sel: Vec<usize> = sel.into_iter().filter(|&i| keep[i]).collect();
+            let g: Vec<[f32; 3]> = sel.iter().map(|&i| gt.points[i]).collect();
+            let p: Vec<[f32; 3]> = sel.iter().map(|&i| at(&first.world_points, i)).collect();
+            report.reconstruction_confident = global_median_scores(&p, &g);
         }
     }
 
@@ -155,8 +206,37 @@ pub fn evaluate_sequence(
     let sg_truth: Vec<[f32; 3]> = static_gt_sel.iter().map(|&k| tracks.positions[k]).collect();
     report.tracking_static_gt = global_median_scores(&sg, &sg_truth);
 
+    // The motion rows' points: (track, time q >= 1) seen in frame 0 and in frame q.
+    let seen = |k: usize| tracks.valid[k] && tracks.visible[k];
+    let flow_sel: Vec<usize> = (n..seq.frames * n)
+        .filter(|&k| idx[k % n].is_some() && seen(k) && seen(k % n))
+        .collect();
+    let flow_gt: Vec<[f32; 3]> = flow_sel
+        .iter()
+        .map(|&k| {
+            let (a, b) = (tracks.positions[k % n], tracks.positions[k]);
+            [b[0] - a[0], b[1] - a[1], b[2] - a[2]]
+        })
+        .collect();
+    report.motion_zero = scores_with_scale(&vec![[0.0; 3]; flow_gt.len()], &flow_gt, 1.0);
+    // The sequence's scale: the frame-0 point map against the tracks' frame-0 positions.
+    let frame0: Vec<usize> = (0..n)
+        .filter(|&i| idx[i].is_some() && tracks.valid[i])
+        .collect();
+    let flow_scale = median_scale(
+        &frame0
+            .iter()
+            .map(|&i| at(&first.world_points, pixel_of(i)))
+            .collect::<Vec<_>>(),
+        &frame0
+            .iter()
+            .map(|&i| tracks.positions[i])
+            .collect::<Vec<_>>(),
+    );
+
     if predictor.has_motion() {
         let mut full = vec![[0.0f32; 3]; seq.frames * n];
+        let mut flow = vec![[0.0f32; 3]; seq.frames * n];
         for q in 0..seq.frames {
             let pass = if q == 0 {
                 first.clone()
@@ -173,6 +253,7 @@ pub fn evaluate_sequence(
                 if let Some(px) = idx[i] {
                     let (p, m) = (at(&pass.world_points, px), at(motion, px));
                     full[q * n + i] = [p[0] + m[0], p[1] + m[1], p[2] + m[2]];
+                    flow[q * n + i] = m;
                 }
             }
         }
@@ -180,6 +261,10 @@ pub fn evaluate_sequence(
         report.tracking_model = global_median_scores(&pred, &gt);
         let gt_full: Vec<[f32; 3]> = tracks.positions.clone();
         report.tracking_model_per_trajectory = per_trajectory_scores(&full, &gt_full, &mask, n);
+        if let Some(scale) = flow_scale {
+            let pred: Vec<[f32; 3]> = flow_sel.iter().map(|&k| flow[k]).collect();
+            report.motion_model = scores_with_scale(&pred, &flow_gt, scale);
+        }
     }
     Ok(report)
 }
@@ -219,6 +304,11 @@ pub struct EvalReport {
     pub tracking_static_gt: Option<Row>,
     pub reconstruction_model: Option<Row>,
     pub reconstruction_depth: Option<Row>,
+    pub reconstruction_confident: Option<Row>,
+    pub motion_model: Option<Row>,
+    pub motion_zero: Option<Row>,
+    /// The filter of the confident row, as spelled on the command line.
+    pub confidence: String,
     pub per_sequence: Vec<SequenceReport>,
 }
 
@@ -235,8 +325,20 @@ impl EvalReport {
             tracking_static_gt: mean_row(r.iter().map(|s| s.tracking_static_gt.as_ref())),
             reconstruction_model: mean_row(r.iter().map(|s| s.reconstruction_model.as_ref())),
             reconstruction_depth: mean_row(r.iter().map(|s| s.reconstruction_depth.as_ref())),
+            reconstruction_confident: mean_row(
+                r.iter().map(|s| s.reconstruction_confident.as_ref()),
+            ),
+            motion_model: mean_row(r.iter().map(|s| s.motion_model.as_ref())),
+            motion_zero: mean_row(r.iter().map(|s| s.motion_zero.as_ref())),
+            confidence: ConfidenceFilter::DEFAULT.to_string(),
             per_sequence,
         }
+    }
+
+    /// Names the filter the sequences' confident rows used.
+    pub fn with_confidence(mut self, f: ConfidenceFilter) -> Self {
+        self.confidence = f.to_string();
+        self
     }
 
     /// `{"sequences": N, "tracking": {"model": {"apd", "epe"}, "static": ..}, "reconstruction":
@@ -264,9 +366,24 @@ impl EvalReport {
         for (k, v) in [
             ("model", row(&self.reconstruction_model)),
             ("depth_unprojection", row(&self.reconstruction_depth)),
+            ("model_confident", row(&self.reconstruction_confident)),
         ] {
             if let Some(v) = v {
                 recon.insert(k.into(), v);
+            }
+        }
+        let flow_row = |r: &Option<Row>| {
+            r.as_ref().map(
+                |r| serde_json::json!({"epe": r.epe, "points": r.points, "sequences": r.sequences}),
+            )
+        };
+        let mut motion = serde_json::Map::new();
+        for (k, v) in [
+            ("model", flow_row(&self.motion_model)),
+            ("zero", flow_row(&self.motion_zero)),
+        ] {
+            if let Some(v) = v {
+                motion.insert(k.into(), v);
             }
         }
         serde_json::json!({
@@ -275,6 +392,8 @@ impl EvalReport {
             "thresholds_m": crate::geometry::APD_THRESHOLDS,
             "tracking": tracking,
             "reconstruction": recon,
+            "motion": motion,
+            "confidence_filter": self.confidence,
             "per_sequence": self.per_sequence,
         })
     }
@@ -321,6 +440,36 @@ impl EvalReport {
             s.push_str(&header);
             line(&mut s, "model (point head)", &self.reconstruction_model);
             line(&mut s, "depth + cameras", &self.reconstruction_depth);
+            line(
+                &mut s,
+                &format!("confident ({})", self.confidence),
+                &self.reconstruction_confident,
+            );
+        }
+        s.push_str(
+            "\nMotion head alone: scene flow M_{0->q} at points seen in frames 0 and q, EPE after \
+             the frame-0 global median scale\n",
+        );
+        if self.motion_zero.is_none() {
+            s.push_str("  (no visible ground-truth tracks in this dataset)\n");
+        } else {
+            s.push_str(&format!(
+                "  {:<22} {:>8} {:>10} {:>6} {:>10}\n",
+                "method", "", "EPE", "seqs", "points"
+            ));
+            let flow = |s: &mut String, name: &str, r: &Option<Row>| {
+                if let Some(r) = r {
+                    s.push_str(&format!(
+                        "  {name:<22} {:>8} {:>10.4} {:>6} {:>10}\n",
+                        "", r.epe, r.sequences, r.points
+                    ));
+                }
+            };
+            flow(&mut s, "model (motion head)", &self.motion_model);
+            flow(&mut s, "zero motion", &self.motion_zero);
+            if self.motion_model.is_none() {
+                s.push_str("  (checkpoint without a motion head: no model motion row)\n");
+            }
         }
         s
     }

@@ -101,9 +101,8 @@ pub struct EngineConfig {
     pub window: usize,
     /// Run every K frames.
     pub stride: usize,
-    /// Pixels with a confidence under this are NaN in clouds and depth, and start no track.
-    /// VGGT confidences are `1 + exp(x)`, i.e. above 1.
-    pub conf_threshold: f32,
+    /// Pixels this filter drops are NaN in clouds, motion and depth, and start no track.
+    pub conf_threshold: super::ConfidenceFilter,
     pub motion_source: MotionSource,
     pub track_mode: TrackMode,
     /// Motion head or track head.
@@ -123,7 +122,7 @@ impl Default for EngineConfig {
         EngineConfig {
             window: 8,
             stride: 1,
-            conf_threshold: 1.5,
+            conf_threshold: super::ConfidenceFilter::DEFAULT,
             motion_source: MotionSource::Oldest,
             track_mode: TrackMode::Query,
             track_source: TrackSource::Auto,
@@ -700,7 +699,10 @@ impl Run<'_> {
         let cam_from_world = pred.extrinsics[q];
         let anchor = &frames[0];
         let step = self.cfg.track_step;
-        let thr = self.cfg.conf_threshold;
+        let thr = self
+            .cfg
+            .conf_threshold
+            .cut(&pred.world_points_conf[..h * w]);
         let mut slots: Vec<Option<Vec<Point>>> = Vec::new();
         let mut tracks = Vec::new();
         let mut slot = 0u64;
@@ -768,13 +770,15 @@ impl Run<'_> {
         let n = tracked.queries.len();
         let lifted =
             crate::geometry::lift_tracks(&pred.world_points, (s, h, w), &tracked.positions);
+        let anchor_conf = pred.world_points_conf.get(..h * w).unwrap_or_default();
+        let cut = self.cfg.conf_threshold.cut(anchor_conf);
         let mut slots = Vec::with_capacity(n);
         let mut tracks = Vec::new();
         for (slot, query) in tracked.queries.iter().enumerate() {
             let (x, y) = (query[0] as usize, query[1] as usize);
             let i = y * w + x;
             let c0 = pred.world_points_conf.get(i).copied().unwrap_or(0.0);
-            if c0 < self.cfg.conf_threshold {
+            if c0 < cut {
                 slots.push(None);
                 continue;
             }

@@ -11,6 +11,7 @@
 //! window frame 0 (OpenCV axes: x right, y down, z forward) at the model's normalised scale, which
 //! is up to an unknown factor. Every output is stamped with the query (newest) frame's stamp.
 
+pub mod confidence;
 pub mod encoding;
 pub mod engine;
 pub mod error;
@@ -26,6 +27,7 @@ pub mod test_model;
 pub mod topics;
 pub mod window;
 
+pub use confidence::ConfidenceFilter;
 pub use engine::{Engine, EngineConfig, MotionSource, OutputSet, Outputs, TrackMode, TrackSource};
 pub use error::PipelineError;
 pub use image::{decode_compressed, decode_image, DecodeError, RgbFrame};

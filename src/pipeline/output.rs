@@ -12,7 +12,7 @@ use crate::msgs::sensor::{Image, PointCloud2, PointField};
 use crate::msgs::tf2::TFMessage;
 use crate::msgs::visualization::{Marker, MarkerArray};
 use crate::msgs::{ColorRGBA, Header};
-use crate::pipeline::DensePrediction;
+use crate::pipeline::{ConfidenceFilter, DensePrediction};
 use nalgebra::Isometry3;
 use std::mem::MaybeUninit;
 
@@ -110,7 +110,8 @@ pub struct DenseSource {
     pub query: usize,
     /// Source frame index of the motion field.
     pub motion_source: usize,
-    pub conf_threshold: f32,
+    /// Which pixels are confident; resolved per frame and per output once per message.
+    pub conf_threshold: ConfidenceFilter,
 }
 
 impl DenseSource {
@@ -143,21 +144,46 @@ impl DenseSource {
         self.prediction.motion.is_some() && self.prediction.motion_conf.is_some()
     }
 
+    /// The query frame's cut of the point confidence (the cloud's filter).
+    pub fn points_cut(&self) -> f32 {
+        let hw = self.hw();
+        let q = self.query * hw;
+        self.conf_threshold
+            .cut(&self.prediction.world_points_conf[q..q + hw])
+    }
+
+    /// The cut of the motion field's confidence (per pixel the lower of the motion and point
+    /// confidences of the source frame).
+    fn motion_cut(&self, mc: &[f32]) -> f32 {
+        let (src, hw) = (self.motion_source * self.hw(), self.hw());
+        let pc = &self.prediction.world_points_conf;
+        let c: Vec<f32> = (src..src + hw).map(|k| mc[k].min(pc[k])).collect();
+        self.conf_threshold.cut(&c)
+    }
+
+    /// The query frame's cut of the depth confidence.
+    fn depth_cut(&self) -> f32 {
+        let hw = self.hw();
+        let q = self.query * hw;
+        self.conf_threshold
+            .cut(&self.prediction.depth_conf[q..q + hw])
+    }
+
     /// Pixel `i` of the query frame's organized cloud, in the query camera.
-    fn point_at(&self, i: usize) -> [f32; 5] {
+    fn point_at(&self, i: usize, cut: f32) -> [f32; 5] {
         let (q, hw) = (self.query, self.hw());
         let rgb = &self.query_rgb;
         point_record(
             transform_point(&self.cam_from_world, self.world_point(q, i)),
             [rgb[3 * i], rgb[3 * i + 1], rgb[3 * i + 2]],
             self.prediction.world_points_conf[q * hw + i],
-            self.conf_threshold,
+            cut,
         )
     }
 
     /// Pixel `i` of the source frame's motion field, in the query camera: the point and its
     /// displacement, with the lower of the motion and point confidences.
-    fn motion_at(&self, m: &[f32], mc: &[f32], i: usize) -> [f32; 7] {
+    fn motion_at(&self, m: &[f32], mc: &[f32], i: usize, cut: f32) -> [f32; 7] {
         let (src, hw) = (self.motion_source, self.hw());
         let k = 3 * (src * hw + i);
         let pc = &self.prediction.world_points_conf;
@@ -165,26 +191,23 @@ impl DenseSource {
             transform_point(&self.cam_from_world, self.world_point(src, i)),
             rotate_vector(&self.cam_from_world, [m[k], m[k + 1], m[k + 2]]),
             mc[src * hw + i].min(pc[src * hw + i]),
-            self.conf_threshold,
+            cut,
         )
     }
 
     /// Pixel `i` of the query frame's depth.
-    fn depth_at(&self, i: usize) -> [f32; 1] {
+    fn depth_at(&self, i: usize, cut: f32) -> [f32; 1] {
         let k = self.query * self.hw() + i;
         let p = &self.prediction;
-        [depth_value(
-            p.depth[k],
-            p.depth_conf[k],
-            self.conf_threshold,
-        )]
+        [depth_value(p.depth[k], p.depth_conf[k], cut)]
     }
 
     /// Writes the query frame's organized cloud (the layout of [`points_message`]) into `out`.
     ///
     /// [`points_message`]: Self::points_message
     pub fn write_points(&self, out: &mut [MaybeUninit<f32>]) -> Result<(), LengthMismatch> {
-        write_records("points", out, self.hw(), |i| self.point_at(i))
+        let cut = self.points_cut();
+        write_records("points", out, self.hw(), |i| self.point_at(i, cut))
     }
 
     /// Writes the motion field of the source frame (the layout of [`motion_message`]) into
@@ -195,7 +218,8 @@ impl DenseSource {
         let (Some(m), Some(mc)) = (&self.prediction.motion, &self.prediction.motion_conf) else {
             return Ok(false);
         };
-        write_records("motion", out, self.hw(), |i| self.motion_at(m, mc, i))?;
+        let cut = self.motion_cut(mc);
+        write_records("motion", out, self.hw(), |i| self.motion_at(m, mc, i, cut))?;
         Ok(true)
     }
 
@@ -203,13 +227,15 @@ impl DenseSource {
     ///
     /// [`depth_message`]: Self::depth_message
     pub fn write_depth(&self, out: &mut [MaybeUninit<f32>]) -> Result<(), LengthMismatch> {
-        write_records("depth", out, self.hw(), |i| self.depth_at(i))
+        let cut = self.depth_cut();
+        write_records("depth", out, self.hw(), |i| self.depth_at(i, cut))
     }
 
     /// The organized `x y z rgb confidence` cloud of the query frame (point_step 20);
     /// low-confidence or non-finite pixels have NaN coordinates.
     pub fn points_message(&self, header: Header) -> PointCloud2 {
-        let data = le_bytes(self.hw(), |i| self.point_at(i));
+        let cut = self.points_cut();
+        let data = le_bytes(self.hw(), |i| self.point_at(i, cut));
         cloud(header, self.height, self.width, &POINT_FIELDS, data)
     }
 
@@ -219,13 +245,15 @@ impl DenseSource {
         let (Some(m), Some(mc)) = (&self.prediction.motion, &self.prediction.motion_conf) else {
             return None;
         };
-        let data = le_bytes(self.hw(), |i| self.motion_at(m, mc, i));
+        let cut = self.motion_cut(mc);
+        let data = le_bytes(self.hw(), |i| self.motion_at(m, mc, i, cut));
         Some(cloud(header, self.height, self.width, &MOTION_FIELDS, data))
     }
 
     /// The query frame's depth as a `32FC1` image (little endian), NaN where the confidence is
     /// under the threshold.
     pub fn depth_message(&self, header: Header) -> Image {
+        let cut = self.depth_cut();
         Image {
             header,
             height: self.height as u32,
@@ -233,7 +261,7 @@ impl DenseSource {
             encoding: "32FC1".into(),
             is_bigendian: 0,
             step: 4 * self.width as u32,
-            data: le_bytes(self.hw(), |i| self.depth_at(i)),
+            data: le_bytes(self.hw(), |i| self.depth_at(i, cut)),
         }
     }
 }
@@ -388,7 +416,7 @@ mod tests {
             width: w,
             query: 1,
             motion_source: 0,
-            conf_threshold: 1.5,
+            conf_threshold: ConfidenceFilter::Absolute(1.5),
         }
     }
 
@@ -462,6 +490,37 @@ mod tests {
         let px = |j: usize| f32::from_le_bytes(depth.data[4 * j..4 * j + 4].try_into().unwrap());
         assert!(px(0).is_nan());
         assert_eq!(px(i), 1.0);
+    }
+
+    #[test]
+    fn a_quantile_keeps_that_share_of_the_query_frame_in_every_output() {
+        let mut d = dense_source();
+        let hw = d.height * d.width;
+        // Graded confidences on the query frame (frame 1) and on the motion source (frame 0).
+        for i in 0..hw {
+            d.prediction.world_points_conf[hw + i] = 1.0 + i as f32 / 100.0;
+            d.prediction.depth_conf[hw + i] = 2.0 - i as f32 / 100.0;
+            d.prediction.world_points_conf[i] = 1.0 + i as f32 / 100.0;
+            d.prediction.motion_conf.as_mut().unwrap()[i] = 5.0;
+        }
+        d.conf_threshold = ConfidenceFilter::Quantile(0.25);
+        let finite = |data: &[u8], step: usize| {
+            (0..hw)
+                .filter(|k| {
+                    f32::from_le_bytes(data[k * step..k * step + 4].try_into().unwrap()).is_finite()
+                })
+                .collect::<Vec<_>>()
+        };
+        let c = d.points_message(Header::default());
+        // 12 pixels, the 3 least confident (0, 1, 2) dropped.
+        assert_eq!(finite(&c.data, 20), (3..12).collect::<Vec<_>>());
+        let depth = d.depth_message(Header::default());
+        // Depth confidence falls with the index: the last 3 go.
+        assert_eq!(finite(&depth.data, 4), (0..9).collect::<Vec<_>>());
+        let m = d.motion_message(Header::default()).unwrap();
+        // Frame 0 pixel 7 is infinite (always NaN); 0, 1, 2 are the least confident.
+        assert_eq!(finite(&m.data, 28), [3, 4, 5, 6, 8, 9, 10, 11].to_vec());
+        assert!((d.points_cut() - 1.03).abs() < 1e-6);
     }
 
     #[test]

@@ -8,7 +8,7 @@
 
 use super::args::RosArgs;
 use crate::pipeline::{
-    EngineConfig, MotionSource, RectifyMode, SyncConfig, TrackMode, TrackSource,
+    ConfidenceFilter, EngineConfig, MotionSource, RectifyMode, SyncConfig, TrackMode, TrackSource,
 };
 use crate::ranges::{self, Count, Real};
 use anyhow::{anyhow, bail, Context};
@@ -54,6 +54,24 @@ fn real_in(v: &ParameterValue, range: &Real) -> Result<(), String> {
         ParameterValue::Double(d) => range.check(*d).map(|_| ()).map_err(|e| e.0),
         _ => Ok(()),
     }
+}
+
+/// `confidence_threshold`: a double (an absolute confidence) or a string (`1.5`, `q0.5`), held
+/// as the string of the parsed filter, so the parameter keeps one type in the store.
+fn confidence_value(v: &ParameterValue) -> Result<ParameterValue, String> {
+    let filter = match v {
+        ParameterValue::Double(d) => ConfidenceFilter::absolute(*d)?,
+        ParameterValue::Integer(i) => ConfidenceFilter::absolute(*i as f64)?,
+        ParameterValue::String(s) => s.parse()?,
+        other => {
+            return Err(format!(
+                "expected a double or a string ({}), got {} {other:?}",
+                ConfidenceFilter::describe(),
+                type_name(other)
+            ))
+        }
+    };
+    Ok(ParameterValue::String(filter.to_string()))
 }
 
 fn one_of(v: &ParameterValue, allowed: &[&str]) -> Result<(), String> {
@@ -229,10 +247,12 @@ pub fn declarations() -> Vec<Decl> {
         },
         Decl {
             name: "confidence_threshold",
-            default: P::Double(d.confidence_threshold.into()),
+            default: P::String(d.confidence_threshold.to_string()),
             change: Change::Live,
-            description: "pixels under this confidence are NaN and start no track (0..=1e6)",
-            check: |v| real_in(v, &ranges::CONFIDENCE),
+            description: "pixels this filter drops are NaN and start no track: an absolute \
+                          confidence (a double or a string, 0..=1e6) or qQ, a per-frame quantile \
+                          (q0.5 drops each frame's least confident half)",
+            check: |v| confidence_value(v).map(|_| ()),
         },
         Decl {
             name: "world_frame",
@@ -357,7 +377,6 @@ pub fn bounds(name: &str) -> Option<Bounds> {
         "stride" => C(&ranges::STRIDE),
         "track_step" => C(&ranges::TRACK_STEP),
         "track_chunk" => C(&ranges::TRACK_CHUNK_PARAM),
-        "confidence_threshold" => R(&ranges::CONFIDENCE),
         "sync_slop" => R(&ranges::SYNC_SLOP_S),
         "info_max_age" => R(&ranges::INFO_MAX_AGE_S),
         "queue_size" | "output_qos.depth" => C(&ranges::QUEUE),
@@ -387,6 +406,9 @@ pub fn validate(name: &str, value: &ParameterValue) -> Result<ParameterValue, St
     let Some(d) = decls.iter().find(|d| d.name == name) else {
         return Err(format!("parameter {name:?} is not declared by this node"));
     };
+    if name == "confidence_threshold" {
+        return confidence_value(value).map_err(|e| format!("parameter {name}: {e}"));
+    }
     let v = match (&d.default, value) {
         (P::Double(_), P::Integer(i)) => P::Double(*i as f64),
         (a, b) if std::mem::discriminant(a) == std::mem::discriminant(b) => b.clone(),
@@ -400,6 +422,14 @@ pub fn validate(name: &str, value: &ParameterValue) -> Result<ParameterValue, St
     };
     (d.check)(&v).map_err(|e| format!("parameter {name}: {e}"))?;
     Ok(v)
+}
+
+/// The value the parameter store holds for a set of `value`: the validated form (a double's
+/// integer widened, `confidence_threshold`'s double as its string), so that a set in either
+/// accepted type matches the declared one. A value that fails validation is passed on as it is,
+/// for the store's own type check and the validator to refuse with their reasons.
+pub fn stored_form(name: &str, value: ParameterValue) -> ParameterValue {
+    validate(name, &value).unwrap_or(value)
 }
 
 /// A YAML value as a parameter value.
@@ -557,7 +587,7 @@ pub struct Settings {
     pub track_chunk: usize,
     pub track_step: usize,
     pub motion_source: crate::pipeline::MotionSource,
-    pub confidence_threshold: f32,
+    pub confidence_threshold: ConfidenceFilter,
     pub world_frame: String,
     pub sync_slop_ns: i64,
     pub info_max_age_ns: i64,
@@ -701,7 +731,13 @@ impl Settings {
             track_chunk: i("track_chunk"),
             track_step: i("track_step").max(1),
             motion_source: parse_enum(&s("motion_source")).unwrap_or_default(),
-            confidence_threshold: f("confidence_threshold") as f32,
+            confidence_threshold: confidence_value(&get("confidence_threshold"))
+                .ok()
+                .and_then(|v| match v {
+                    P::String(s) => s.parse().ok(),
+                    _ => None,
+                })
+                .unwrap_or_default(),
             world_frame: s("world_frame"),
             sync_slop_ns: (f("sync_slop") * 1e9).round() as i64,
             info_max_age_ns: (f("info_max_age") * 1e9).round() as i64,
@@ -753,11 +789,9 @@ impl Settings {
         count("window_size", &ranges::WINDOW, self.window_size)?;
         count("stride", &ranges::STRIDE, self.stride)?;
         count("track_step", &ranges::TRACK_STEP, self.track_step)?;
-        real(
-            "confidence_threshold",
-            &ranges::CONFIDENCE,
-            self.confidence_threshold.into(),
-        )?;
+        self.confidence_threshold
+            .check()
+            .map_err(|e| format!("parameter confidence_threshold: {e}"))?;
         real(
             "sync_slop",
             &ranges::SYNC_SLOP_S,
@@ -989,7 +1023,7 @@ mod tests {
             ),
             (
                 Settings {
-                    confidence_threshold: f32::NAN,
+                    confidence_threshold: ConfidenceFilter::Absolute(f32::NAN),
                     ..Settings::default()
                 },
                 "confidence_threshold",
@@ -1042,7 +1076,7 @@ mod tests {
         assert!(e.contains("expected integer"), "{e}");
         assert_eq!(
             validate("confidence_threshold", &P::Integer(2)),
-            Ok(P::Double(2.0))
+            Ok(P::String("2".into()))
         );
         let e = validate("confidence_threshold", &P::Double(f64::NAN)).unwrap_err();
         assert!(e.contains("NaN"), "{e}");
@@ -1057,6 +1091,48 @@ mod tests {
         assert!(validate("device", &P::String("tpu".into())).is_err());
         assert!(validate("model.input_width", &P::Integer(70)).is_ok());
         assert!(validate("model.input_width", &P::Integer(71)).is_err());
+    }
+
+    #[test]
+    fn confidence_threshold_takes_a_double_or_either_string_form() {
+        let ok = |v: P, want: &str| {
+            assert_eq!(
+                validate("confidence_threshold", &v),
+                Ok(P::String(want.into())),
+                "{v:?}"
+            )
+        };
+        ok(P::Double(1.5), "1.5");
+        ok(P::String("1.5".into()), "1.5");
+        ok(P::String("q0.3".into()), "q0.3");
+        ok(P::String(" Q0.3".into()), "q0.3");
+        for (v, shown) in [
+            (P::String("q1.5".into()), "\"q1.5\""),
+            (P::String("q-0.1".into()), "\"q-0.1\""),
+            (P::String("abc".into()), "\"abc\""),
+            (P::String("qnan".into()), "\"qnan\""),
+            (P::String(String::new()), "\"\""),
+            (P::Double(f64::NAN), "NaN"),
+            (P::Double(-2.0), "-2"),
+            (P::Boolean(true), "bool"),
+        ] {
+            let e = validate("confidence_threshold", &v).unwrap_err();
+            assert!(
+                e.contains("confidence_threshold") && e.contains(shown),
+                "{v:?}: {e}"
+            );
+        }
+        let values = BTreeMap::from([(
+            "confidence_threshold".to_string(),
+            P::String("q0.25".into()),
+        )]);
+        let s = Settings::from_values(&values);
+        assert_eq!(s.confidence_threshold, ConfidenceFilter::Quantile(0.25));
+        assert_eq!(s.engine().conf_threshold, ConfidenceFilter::Quantile(0.25));
+        assert_eq!(
+            Settings::default().confidence_threshold,
+            ConfidenceFilter::DEFAULT
+        );
     }
 
     #[test]

@@ -14,6 +14,6 @@ pub use data::{sample, Sample, SampleConfig};
 pub use optim::{Adam, ParamGroup, Schedule};
 pub use phase::{Phase, Phases};
 pub use trainer::{
-    batch_loss, Batch, EvalRecord, History, LossRecord, LossWeights, NoProgress, Progress, Start,
-    TrainOptions, Trainable, Trainer,
+    batch_loss, differences, stored_run, Batch, EvalRecord, History, LossRecord, LossWeights,
+    NoProgress, Progress, Start, TrainOptions, Trainable, Trainer,
 };

@@ -581,12 +581,75 @@ fn eval_record(step: usize, r: &EvalReport) -> EvalRecord {
     }
 }
 
+/// The fields in which two serialisable values differ, as `path: A in the checkpoint, B asked`
+/// (nested fields joined with dots).
+pub fn differences<T: serde::Serialize>(checkpoint: &T, asked: &T) -> Vec<String> {
+    fn walk(path: &str, a: &serde_json::Value, b: &serde_json::Value, out: &mut Vec<String>) {
+        use serde_json::Value;
+        match (a, b) {
+            (Value::Object(x), Value::Object(y)) => {
+                let mut keys: Vec<&String> = x.keys().chain(y.keys()).collect();
+                keys.sort();
+                keys.dedup();
+                for k in keys {
+                    let p = if path.is_empty() {
+                        k.clone()
+                    } else {
+                        format!("{path}.{k}")
+                    };
+                    walk(
+                        &p,
+                        x.get(k).unwrap_or(&Value::Null),
+                        y.get(k).unwrap_or(&Value::Null),
+                        out,
+                    );
+                }
+            }
+            _ if a != b => out.push(format!("{path}: {a} in the checkpoint, {b} asked")),
+            _ => {}
+        }
+    }
+    let mut out = Vec::new();
+    match (
+        serde_json::to_value(checkpoint),
+        serde_json::to_value(asked),
+    ) {
+        (Ok(a), Ok(b)) => walk("", &a, &b, &mut out),
+        (Err(e), _) | (_, Err(e)) => out.push(format!("cannot compare: {e}")),
+    }
+    out
+}
+
+/// The options and model config a training checkpoint's run was started with.
+pub fn stored_run(path: &Path) -> anyhow::Result<(TrainOptions, ModelConfig)> {
+    let ckpt = Checkpoint::open(path)?;
+    stored_run_of(&ckpt, path)
+}
+
+fn stored_run_of(ckpt: &Checkpoint, path: &Path) -> anyhow::Result<(TrainOptions, ModelConfig)> {
+    let stored: TrainOptions = serde_json::from_str(
+        ckpt.metadata()
+            .get(META_OPTIONS)
+            .with_context(|| format!("{} is not a training checkpoint", path.display()))?,
+    )
+    .with_context(|| format!("{}: training options", path.display()))?;
+    let cfg = ckpt.stored_config()?.with_context(|| {
+        format!(
+            "{}: training checkpoint without model config",
+            path.display()
+        )
+    })?;
+    Ok((stored, cfg))
+}
+
 /// Where a run starts.
 pub enum Start {
     Scratch,
     /// `--init`: a VGGT or DePT3R checkpoint.
     Init(PathBuf),
-    /// `--resume`: a training checkpoint of this code.
+    /// `--resume`: a training checkpoint of this code. The run continues exactly: the model
+    /// config and every option but a larger step count must be the checkpoint's, or
+    /// [`Trainer::new`] refuses naming each difference.
     Resume(PathBuf),
 }
 
@@ -643,20 +706,38 @@ impl Trainer {
             }
             Start::Resume(p) => {
                 let ckpt = Checkpoint::open(&p)?;
-                let stored: TrainOptions =
-                    serde_json::from_str(ckpt.metadata().get(META_OPTIONS).with_context(
-                        || format!("{} is not a training checkpoint", p.display()),
-                    )?)?;
+                let (stored, cfg) = stored_run_of(&ckpt, &p)?;
                 history = serde_json::from_str(
                     ckpt.metadata()
                         .get(META_HISTORY)
                         .context("training checkpoint without history")?,
                 )?;
-                let cfg = ckpt
-                    .stored_config()?
-                    .context("training checkpoint without model config")?;
+                let hint = "a resumed run continues the checkpoint's own; leave out what changes \
+                            it, or start a new run without --resume";
+                let d = differences(&cfg, config);
+                if !d.is_empty() {
+                    bail!(
+                        "cannot resume {}: its model config differs: {} ({hint})",
+                        p.display(),
+                        d.join("; ")
+                    );
+                }
                 // The run's definition comes from the checkpoint; only the step count may grow.
                 let steps = opts.steps.max(stored.steps);
+                let d = differences(
+                    &stored,
+                    &TrainOptions {
+                        steps: stored.steps,
+                        ..opts.clone()
+                    },
+                );
+                if !d.is_empty() {
+                    bail!(
+                        "cannot resume {}: the run's options differ: {} ({hint})",
+                        p.display(),
+                        d.join("; ")
+                    );
+                }
                 opts = TrainOptions { steps, ..stored };
                 let (net, _) = Trainable::from_opened(&ckpt, &cfg, device)?;
                 let mut st = HashMap::new();

@@ -1,8 +1,9 @@
 //! `dept3r eval`: the paper's tables (3D tracking, reconstruction) with the static baseline.
 
 use dept3r::eval::{
-    evaluate_sequence, DataSpec, EvalReport, LoadOptions, OraclePredictor, Predictor,
+    evaluate_sequence_with, DataSpec, EvalReport, LoadOptions, OraclePredictor, Predictor,
 };
+use dept3r::pipeline::ConfidenceFilter;
 use dept3r::ranges::{self, Real};
 use dept3r::synth::{Preset, SynthConfig};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
@@ -75,6 +76,11 @@ pub struct Args {
     /// Uniform noise (+- metres per coordinate) the oracle adds to its point maps.
     #[arg(long, default_value_t = 0.0, value_parser = |s: &str| ORACLE_NOISE.parse_f32(s))]
     pub oracle_noise: f32,
+    /// The confident reconstruction row's filter, the rule `dept3r replay` and the node mask
+    /// their outputs with: an absolute confidence (`1.5`) or `qQ`, a per-frame quantile
+    /// (`q0.5` keeps each frame's more confident half). `--conf-threshold` is accepted too.
+    #[arg(long, alias = "conf-threshold", default_value_t = ConfidenceFilter::DEFAULT)]
+    pub confidence_threshold: ConfidenceFilter,
     /// Print the tables as JSON.
     #[arg(long)]
     pub json: bool,
@@ -133,7 +139,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let seq = r.load(&opts)?;
         bar.set_message(seq.name.clone());
         let report = match &model {
-            Some(m) => evaluate_sequence(m.as_ref(), &seq)?,
+            Some(m) => evaluate_sequence_with(m.as_ref(), &seq, args.confidence_threshold)?,
             None => {
                 let o = OraclePredictor::new(&seq, args.oracle_scale, args.oracle_noise, i as u64);
                 let o = if args.predictor == PredictorKind::OracleNoMotion {
@@ -141,14 +147,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 } else {
                     o
                 };
-                evaluate_sequence(&o, &seq)?
+                evaluate_sequence_with(&o, &seq, args.confidence_threshold)?
             }
         };
         reports.push(report);
         bar.inc(1);
     }
     bar.finish_and_clear();
-    let report = EvalReport::from_sequences(reports);
+    let report = EvalReport::from_sequences(reports).with_confidence(args.confidence_threshold);
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report.to_json())?);
     } else {

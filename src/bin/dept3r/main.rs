@@ -12,7 +12,7 @@ mod synth;
 #[cfg(feature = "train")]
 mod train;
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 
 #[derive(Parser)]
 #[command(
@@ -57,7 +57,10 @@ fn main() -> anyhow::Result<()> {
         )
         .with_writer(std::io::stderr)
         .init();
-    let cli = Cli::parse();
+    // The matches stay around for what a command needs to know beyond the values: which flags
+    // were given (`train --resume` takes the rest from the checkpoint).
+    let matches = Cli::command().get_matches();
+    let cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
     match cli.command {
         Command::Infer(a) => infer::run(a),
         Command::Bench(a) => bench::run(a),
@@ -68,6 +71,13 @@ fn main() -> anyhow::Result<()> {
         #[cfg(feature = "ipc")]
         Command::Listen(a) => listen::run(a),
         #[cfg(feature = "train")]
-        Command::Train(a) => train::run(a),
+        Command::Train(a) => {
+            let given = |id: &str| {
+                matches.subcommand_matches("train").is_some_and(|m| {
+                    m.value_source(id) == Some(clap::parser::ValueSource::CommandLine)
+                })
+            };
+            train::run(a, &given)
+        }
     }
 }

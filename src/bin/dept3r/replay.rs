@@ -79,10 +79,12 @@ pub struct Args {
     /// Process at most this many images (at least 1).
     #[arg(long, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     pub max_frames: Option<usize>,
-    /// Confidence under which points are NaN and no track starts (finite, 0..=1e6).
-    #[arg(long, default_value_t = EngineConfig::default().conf_threshold,
-          value_parser = |s: &str| ranges::CONFIDENCE.parse_f32(s))]
-    pub confidence_threshold: f32,
+    /// Which pixels are confident; the rest are NaN in the clouds, motion and depth and start
+    /// no track: an absolute confidence (`1.5`; finite, 0..=1e6) or `qQ`, a per-frame quantile
+    /// (`q0.5` drops each frame's least confident half; Q in 0..=1). `--conf-threshold` is
+    /// accepted too.
+    #[arg(long, alias = "conf-threshold", default_value_t = EngineConfig::default().conf_threshold)]
+    pub confidence_threshold: dept3r::pipeline::ConfidenceFilter,
     /// Source frame of the motion field.
     #[arg(long, value_enum, default_value_t = EngineConfig::default().motion_source)]
     pub motion_source: MotionSource,

@@ -7,8 +7,7 @@ use anyhow::Context;
 use dept3r::model::ModelConfig;
 use dept3r::ranges;
 use dept3r::train::{
-    plot::plot_losses, EvalRecord, LossRecord, LossWeights, Phases, Progress, SampleConfig, Start,
-    TrainOptions, Trainer,
+    plot::plot_losses, EvalRecord, LossRecord, Phases, Progress, Start, TrainOptions, Trainer,
 };
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
@@ -36,6 +35,9 @@ pub struct Args {
     #[arg(long, conflicts_with = "resume")]
     pub init: Option<PathBuf>,
     /// Continue a run from its training checkpoint (OUT with the extension .ckpt.safetensors).
+    /// The run continues as it was: flags left out take the checkpoint's values, and a flag
+    /// or --config that differs from them is an error naming the difference (only --steps may
+    /// grow).
     #[arg(long)]
     pub resume: Option<PathBuf>,
     /// With --phase both: fraction of the steps in phase 1.
@@ -129,12 +131,11 @@ fn parse_data(spec: &str) -> anyhow::Result<u64> {
     }
 }
 
-pub fn run(args: Args) -> anyhow::Result<()> {
-    let data_seed = parse_data(&args.data)?;
-    let (min_frames, max_frames) = match args.frames.split_once('-') {
+fn parse_frames(spec: &str) -> anyhow::Result<(usize, usize)> {
+    let (min_frames, max_frames) = match spec.split_once('-') {
         Some((a, b)) => (a.parse::<usize>()?, b.parse::<usize>()?),
         None => {
-            let n = args.frames.parse::<usize>()?;
+            let n = spec.parse::<usize>()?;
             (n, n)
         }
     };
@@ -142,15 +143,77 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         (1..=max_frames).contains(&min_frames),
         "--frames MIN-MAX needs 1 <= MIN <= MAX"
     );
+    Ok((min_frames, max_frames))
+}
+
+/// The run's options: `base` with the flags `given` reports set on the command line.
+fn options(
+    args: &Args,
+    base: TrainOptions,
+    given: &dyn Fn(&str) -> bool,
+) -> anyhow::Result<TrainOptions> {
+    let mut o = base;
+    o.steps = args.steps;
+    if given("phase") {
+        o.phases = args.phase;
+    }
+    if given("data") {
+        o.data_seed = parse_data(&args.data)?;
+    }
+    if given("frames") {
+        (o.sample.min_frames, o.sample.max_frames) = parse_frames(&args.frames)?;
+    }
+    if given("size") {
+        (o.sample.width, o.sample.height) = args.size;
+    }
+    let set = |o: &mut f64, id: &str, v: f64| {
+        if given(id) {
+            *o = v;
+        }
+    };
+    set(
+        &mut o.phase1_fraction,
+        "phase1_fraction",
+        args.phase1_fraction,
+    );
+    set(&mut o.lr1, "lr1", args.lr1);
+    set(&mut o.lr2, "lr2", args.lr2);
+    set(&mut o.fast_factor, "fast_factor", args.fast_factor);
+    set(&mut o.weights.motion, "motion_weight", args.motion_weight);
+    let set = |o: &mut usize, id: &str, v: usize| {
+        if given(id) {
+            *o = v;
+        }
+    };
+    set(&mut o.warmup, "warmup", args.warmup);
+    set(&mut o.sample.max_stride, "max_stride", args.max_stride);
+    set(&mut o.eval_every, "eval_every", args.eval_every);
+    set(&mut o.eval_sequences, "eval_sequences", args.eval_sequences);
+    set(&mut o.eval_frames, "eval_frames", args.eval_frames);
+    set(
+        &mut o.checkpoint_every,
+        "checkpoint_every",
+        args.checkpoint_every,
+    );
+    if given("init_seed") {
+        o.init_seed = args.init_seed;
+    }
+    Ok(o)
+}
+
+/// `given`: whether a flag (by its field name) was on the command line.
+pub fn run(args: Args, given: &dyn Fn(&str) -> bool) -> anyhow::Result<()> {
     anyhow::ensure!(args.steps >= 1, "--steps must be at least 1");
     let device = candle_core::Device::Cpu;
     let ckpt_path = args.out.with_extension("ckpt.safetensors");
-    let (config, start) = match (&args.resume, &args.init) {
+    let (config, start, opts) = match (&args.resume, &args.init) {
         (Some(r), _) => {
-            let c = dept3r::model::Checkpoint::open(r)?
-                .stored_config()?
-                .context("the resume checkpoint carries no config")?;
-            (c, Start::Resume(r.clone()))
+            let (stored, stored_config) = dept3r::train::stored_run(r)?;
+            let c = match &args.config {
+                Some(c) => ModelConfig::from_name_or_path(c)?,
+                None => stored_config,
+            };
+            (c, Start::Resume(r.clone()), options(&args, stored, given)?)
         }
         (None, init) => {
             let c = ModelConfig::from_name_or_path(
@@ -162,36 +225,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 Some(p) => Start::Init(p.clone()),
                 None => Start::Scratch,
             };
-            (c, s)
+            (c, s, options(&args, TrainOptions::default(), &|_| true)?)
         }
-    };
-    let opts = TrainOptions {
-        phases: args.phase,
-        steps: args.steps,
-        phase1_fraction: args.phase1_fraction,
-        lr1: args.lr1,
-        lr2: args.lr2,
-        fast_factor: args.fast_factor,
-        warmup: args.warmup,
-        weights: LossWeights {
-            motion: args.motion_weight,
-            ..Default::default()
-        },
-        data_seed,
-        init_seed: args.init_seed,
-        sample: SampleConfig {
-            width: args.size.0,
-            height: args.size.1,
-            min_frames,
-            max_frames,
-            max_stride: args.max_stride,
-            ..Default::default()
-        },
-        eval_every: args.eval_every,
-        eval_sequences: args.eval_sequences,
-        eval_frames: args.eval_frames,
-        checkpoint_every: args.checkpoint_every,
-        ..Default::default()
     };
     let mut trainer = Trainer::new(opts, &config, start, &device)?;
     let bar = ProgressBar::new(trainer.opts.steps as u64);

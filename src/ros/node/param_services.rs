@@ -48,6 +48,7 @@ pub fn descriptor(name: &str, value: Option<&ParameterValue>) -> raw::ParameterD
         }
         Some(Bounds::Count(c)) => format!("{}: {}", c.describe(), c.why),
         Some(Bounds::Real(r)) => format!("{}: {}", r.describe(), r.why),
+        None if name == "confidence_threshold" => crate::pipeline::ConfidenceFilter::describe(),
         None => String::new(),
     };
     // model.input_width's 0 lies outside the range; a range tools would enforce would refuse
@@ -199,6 +200,7 @@ impl ParamServices {
                 .into_iter()
                 .map(|p| {
                     let Parameter { name, value } = Parameter::from(p);
+                    let value = params::stored_form(&name, value);
                     result(node.set_parameter(&name, value))
                 })
                 .collect(),
@@ -226,8 +228,10 @@ impl ParamServices {
                 params::validate(&p.name, &p.value).map(|_| ())
             });
             let r = check.and_then(|()| {
-                ps.into_iter()
-                    .try_for_each(|p| node.set_parameter(&p.name, p.value))
+                ps.into_iter().try_for_each(|p| {
+                    let value = params::stored_form(&p.name, p.value);
+                    node.set_parameter(&p.name, value)
+                })
             });
             SetParametersAtomicallyResponse { result: result(r) }
         });
