@@ -17,7 +17,7 @@
     track_chunk: 0         # queries per track-head run; 0 = as many as fit 4 GiB
     track_step: 16         # track grid spacing in model-input pixels
     motion_source: oldest  # oldest | previous
-    confidence_threshold: 1.5
+    confidence_threshold: q0.5
     world_frame: dept3r_world   # frame of ~/window_state's per-run world (the window's oldest camera)
     odom_frame: dept3r_odom     # persistent frame of ~/odom, ~/path, ~/map; TF <image frame> -> dept3r_odom
     base_frame: ""              # e.g. base_link: read base_link -> image frame off /tf_static, publish odom -> base_link

@@ -14,7 +14,7 @@
 
 use super::engine::Rejected;
 use super::preprocess::Preprocessed;
-use super::DensePrediction;
+use super::{ConfidenceFilter, DensePrediction};
 use crate::msgs::sensor::Image;
 use crate::msgs::Time;
 use std::collections::VecDeque;
@@ -283,11 +283,12 @@ pub struct ScaleFit {
 }
 
 /// The median of measured over predicted depth over the pixels of the frames in `measured`
-/// (window index, depth per model-input pixel) whose depth confidence is at least `threshold`.
+/// (window index, depth per model-input pixel) whose depth confidence passes `threshold` (its
+/// cut in that frame).
 pub fn fit_scale<'a>(
     measured: impl Iterator<Item = (usize, &'a [f32])>,
     pred: &DensePrediction,
-    threshold: f32,
+    threshold: ConfidenceFilter,
 ) -> ScaleFit {
     let hw = pred.height * pred.width;
     let mut ratios = Vec::new();
@@ -296,6 +297,7 @@ pub fn fit_scale<'a>(
             &pred.depth[f * hw..(f + 1) * hw],
             &pred.depth_conf[f * hw..(f + 1) * hw],
         );
+        let threshold = threshold.cut(c);
         for ((&m, &d), &c) in m.iter().zip(d).zip(c) {
             if c >= threshold && m.is_finite() && m > 0.0 && d.is_finite() && d > 0.0 {
                 ratios.push(m as f64 / d as f64);
@@ -458,9 +460,17 @@ mod tests {
         let mut m = vec![2.5f32; 14 * 14];
         m[..14].fill(7.0);
         m[14..54].fill(100.0);
-        let fit = fit_scale([(1usize, &m[..])].into_iter(), &p, 1.5);
+        let fit = fit_scale(
+            [(1usize, &m[..])].into_iter(),
+            &p,
+            ConfidenceFilter::Absolute(1.5),
+        );
         assert_eq!((fit.scale, fit.samples), (Some(2.5), 13 * 14));
-        let few = fit_scale([(1usize, &m[..40])].into_iter(), &p, 1.5);
+        let few = fit_scale(
+            [(1usize, &m[..40])].into_iter(),
+            &p,
+            ConfidenceFilter::Absolute(1.5),
+        );
         assert_eq!(few.scale, None);
         apply_scale(&mut p, 2.5);
         assert_eq!(p.depth[0], 2.5);

@@ -106,9 +106,8 @@ pub struct EngineConfig {
     pub window: usize,
     /// Run every K frames.
     pub stride: usize,
-    /// Pixels with a confidence under this are NaN in clouds and depth, and start no track.
-    /// VGGT confidences are `1 + exp(x)`, i.e. above 1.
-    pub conf_threshold: f32,
+    /// Pixels this filter drops are NaN in clouds, motion and depth, and start no track.
+    pub conf_threshold: super::ConfidenceFilter,
     pub motion_source: MotionSource,
     pub track_mode: TrackMode,
     /// Motion head or track head.
@@ -132,7 +131,7 @@ impl Default for EngineConfig {
         EngineConfig {
             window: 8,
             stride: 1,
-            conf_threshold: 1.5,
+            conf_threshold: super::ConfidenceFilter::DEFAULT,
             motion_source: MotionSource::Oldest,
             track_mode: TrackMode::Query,
             track_source: TrackSource::Auto,

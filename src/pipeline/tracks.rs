@@ -12,7 +12,7 @@
 //! (or a second engine) never gives an id to another track.
 
 use super::preprocess::Preprocessed;
-use super::DensePrediction;
+use super::{ConfidenceFilter, DensePrediction};
 use crate::geometry::lift::sample_point_map;
 use crate::geometry::rigid::transform_point;
 use crate::msgs::dept3r::Track;
@@ -81,7 +81,8 @@ pub struct WindowView<'a> {
     pub stamps: &'a [Time],
     /// The oldest frame's preprocessing (model-input pixel to image pixel).
     pub anchor: &'a Preprocessed,
-    pub conf_threshold: f32,
+    /// Which point-map pixels are confident enough to start or carry a track (per frame).
+    pub conf_threshold: ConfidenceFilter,
     /// Index of the frame that will be the next window's oldest (the stride), `None` when it
     /// is not in this window.
     pub handoff: Option<usize>,
@@ -177,7 +178,14 @@ impl TrackBook {
         let q = s - 1;
         let (h, w) = (pred.height, pred.width);
         let cam_from_world = pred.extrinsics[q];
-        let thr = view.conf_threshold;
+        // The confidence cut of each frame's point map.
+        let cut = |f: usize| {
+            let conf = pred.world_points_conf.get(f * h * w..(f + 1) * h * w);
+            view.conf_threshold.cut(conf.unwrap_or(&[]))
+        };
+        let thr = cut(0);
+        // Only read at the handoff frame, which exists when `view.handoff` does.
+        let handoff_thr = view.handoff.map_or(f32::INFINITY, cut);
         let tracker = pred.tracks.as_ref();
         // A track head that answered other queries than asked starts fresh tracks from them.
         let (ids, pixels): (Vec<Option<u64>>, Vec<[f32; 2]>) = match tracker {
@@ -253,7 +261,7 @@ impl TrackBook {
                         && (0.0..=(h - 1) as f32).contains(&p[1]);
                     if !inside {
                         ends[1] += 1;
-                    } else if conf_at(pred, k, p) < thr {
+                    } else if conf_at(pred, k, p) < handoff_thr {
                         ends[2] += 1;
                     } else {
                         live.push(Live { id, pixel: p });
@@ -432,7 +440,7 @@ mod tests {
         let view = WindowView {
             stamps: &st,
             anchor: &p,
-            conf_threshold: 1.5,
+            conf_threshold: ConfidenceFilter::Absolute(1.5),
             handoff: Some(2),
         };
         let seeds = book.seeds(st[0], (14, 28), 7);
@@ -510,7 +518,7 @@ mod tests {
             let view = WindowView {
                 stamps: &st,
                 anchor: &p,
-                conf_threshold: 1.5,
+                conf_threshold: ConfidenceFilter::Absolute(1.5),
                 handoff: Some(handoff),
             };
             book.follow(&view, &pred, &[], seeds)

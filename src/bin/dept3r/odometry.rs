@@ -35,10 +35,10 @@ pub struct Args {
     /// Frames between runs, 1..=64.
     #[arg(long, default_value_t = 2, value_parser = |s: &str| ranges::STRIDE.parse_usize(s))]
     pub stride: usize,
-    /// Points under this confidence take no part in the chain's fit.
-    #[arg(long, default_value_t = EngineConfig::default().conf_threshold,
-          value_parser = |s: &str| ranges::CONFIDENCE.parse_f32(s))]
-    pub confidence_threshold: f32,
+    /// Which points take part in the chain's fit: an absolute confidence (`1.5`) or `qQ`, a
+    /// per-frame quantile (`q0.5` drops each frame's least confident half), as in `replay`.
+    #[arg(long, alias = "conf-threshold", default_value_t = EngineConfig::default().conf_threshold)]
+    pub confidence_threshold: dept3r::pipeline::ConfidenceFilter,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {

@@ -5,6 +5,7 @@
 use crate::geometry::align::{median, Sim3};
 use crate::geometry::robust_fit::{robust_fit, RobustFitOptions};
 use crate::msgs::Time;
+use crate::pipeline::ConfidenceFilter;
 use nalgebra::{Isometry3, Matrix3, Vector3};
 
 /// Points sampled per frame for the fit, about: enough for a robust fit, few enough that a
@@ -36,7 +37,8 @@ pub struct RunGeometry<'a> {
     pub motion: Option<&'a [f32]>,
     pub height: usize,
     pub width: usize,
-    pub conf_threshold: f32,
+    /// Which points are confident enough to fit and map (per frame).
+    pub conf_threshold: ConfidenceFilter,
     /// The window restarted before this run (camera change, `~/reset`, new settings).
     pub reset: bool,
 }
@@ -217,6 +219,9 @@ fn sample(g: &RunGeometry) -> Vec<Samples> {
         .iter()
         .enumerate()
         .map(|(t, &stamp)| {
+            let cut = g
+                .conf_threshold
+                .cut(g.conf.get(t * hw..(t + 1) * hw).unwrap_or(&[]));
             let centre = g
                 .world_from_cam
                 .get(t)
@@ -226,7 +231,7 @@ fn sample(g: &RunGeometry) -> Vec<Samples> {
                 .iter()
                 .map(|&i| {
                     let k = t * hw + i;
-                    let ok = g.conf.get(k).is_some_and(|c| *c >= g.conf_threshold);
+                    let ok = g.conf.get(k).is_some_and(|c| *c >= cut);
                     let p = (3 * k + 2 < g.points.len()).then(|| v3(g.points, k));
                     p.filter(|p| ok && p.iter().all(|v| v.is_finite()))
                 })
@@ -272,7 +277,8 @@ pub fn static_points(g: &RunGeometry, t: usize, rgb: &[u8]) -> Vec<([f32; 3], [u
         .map(|p| p.translation.vector)
         .unwrap_or_else(Vector3::zeros);
     let at = |i: usize| [points[3 * i], points[3 * i + 1], points[3 * i + 2]];
-    let ok = |i: usize| conf[i] >= g.conf_threshold && at(i).iter().all(|v| v.is_finite());
+    let cut = g.conf_threshold.cut(conf);
+    let ok = |i: usize| conf[i] >= cut && at(i).iter().all(|v| v.is_finite());
     let motion = g.motion.and_then(|m| m.get(3 * t * hw..3 * (t + 1) * hw));
     let limit = motion.map(|_| {
         let mut d: Vec<f64> = (0..hw)
@@ -371,7 +377,7 @@ mod tests {
             motion: None,
             height: s.h,
             width: s.w,
-            conf_threshold: 1.5,
+            conf_threshold: ConfidenceFilter::Absolute(1.5),
             reset: false,
         }
     }

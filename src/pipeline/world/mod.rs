@@ -321,7 +321,7 @@ mod tests {
             motion: None,
             height: 0,
             width: 0,
-            conf_threshold: 1.5,
+            conf_threshold: crate::pipeline::ConfidenceFilter::Absolute(1.5),
             reset: false,
         })
     }
