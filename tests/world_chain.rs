@@ -41,6 +41,16 @@ struct Out {
 }
 
 fn run(input: &Path, out: &Path, model: &mut dyn WindowModel) -> Out {
+    run_with_depth(input, out, model, None)
+}
+
+/// [`run`], with `depth_topic` as the replay's `--depth-topic`.
+fn run_with_depth(
+    input: &Path,
+    out: &Path,
+    model: &mut dyn WindowModel,
+    depth_topic: Option<&str>,
+) -> Out {
     let opts = ReplayOptions {
         progress: false,
         engine: EngineConfig {
@@ -48,6 +58,7 @@ fn run(input: &Path, out: &Path, model: &mut dyn WindowModel) -> Out {
             stride: 2,
             ..EngineConfig::default()
         },
+        depth_topic: depth_topic.map(str::to_string),
         ..ReplayOptions::default()
     };
     let s = replay(input, out, model, &opts).unwrap();
@@ -164,4 +175,37 @@ fn the_test_model_chains_and_tf_never_parents_the_image_frame() {
     let mut m = PlaneModel::new(56);
     let o = run(&bag, &out, &mut m);
     assert_continuous(&o);
+}
+
+/// With the ground truth's depth as the depth topic every run is in metres, so the chain holds
+/// its scale at one and carries the metric scale: the odometry's path is as long as the true
+/// one, although the oracle gives each window a scale of its own.
+#[test]
+fn a_depth_topic_makes_the_chain_metric() {
+    let dir = tempfile::tempdir().unwrap();
+    let bag = synth_bag(dir.path());
+    let out = dir.path().join("metric.mcap");
+    let mut oracle = OracleWindowModel::from_bag(&bag, 112).unwrap();
+    let o = run_with_depth(&bag, &out, &mut oracle, Some("/ground_truth/depth"));
+    assert_continuous(&o);
+    for s in &o.states {
+        assert_eq!(s.scale_convention, WindowState::SCALE_METRIC, "{s:?}");
+        assert!((s.odom_scale - 1.0).abs() < 1e-9, "{}", s.odom_scale);
+    }
+    let e = trajectory_error(&bag, &out, "/dept3r").unwrap();
+    assert_eq!((e.matched, e.segments), (13, 1));
+    let position = |o: &Odometry| {
+        let p = &o.pose.pose.position;
+        Vector3::new(p.x, p.y, p.z)
+    };
+    let length: f64 = o
+        .odom
+        .windows(2)
+        .map(|w| (position(&w[1]) - position(&w[0])).norm())
+        .sum();
+    assert!(
+        (length / e.path_length - 1.0).abs() < 0.05,
+        "odometry path {length} m, true path {} m",
+        e.path_length
+    );
 }

@@ -292,3 +292,23 @@ impl RosMessage for PoseWithCovariance {
 impl RosMessage for TwistWithCovariance {
     const DESC: &'static MsgDesc = &TWIST_WITH_COVARIANCE;
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// What a predicted pose becomes on /tf: 90° about z, then a translation.
+    #[test]
+    fn a_pose_becomes_a_transform_with_a_unit_quaternion() {
+        let pose = crate::geometry::isometry_from_rows(&[
+            0.0, -1.0, 0.0, 1.0, 1.0, 0.0, 0.0, 2.0, 0.0, 0.0, 1.0, 3.0,
+        ]);
+        let t: Transform = (&pose).into();
+        assert_eq!((t.translation.x, t.translation.z), (1.0, 3.0));
+        let q = t.rotation;
+        let s = std::f64::consts::FRAC_1_SQRT_2;
+        assert!((q.z - s).abs() < 1e-9 && (q.w - s).abs() < 1e-9, "{q:?}");
+        let n = (q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w).sqrt();
+        assert!((n - 1.0).abs() < 1e-12);
+    }
+}

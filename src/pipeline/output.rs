@@ -533,26 +533,6 @@ mod tests {
     }
 
     #[test]
-    fn tf_is_the_camera_pose_with_a_unit_quaternion() {
-        // 90° about z, then a translation: what a predicted pose becomes on /tf.
-        let pose = crate::geometry::isometry_from_rows(&[
-            0.0, -1.0, 0.0, 1.0, 1.0, 0.0, 0.0, 2.0, 0.0, 0.0, 1.0, 3.0,
-        ]);
-        let tf = transform(Header::default(), "cam", &pose);
-        let t = &tf.transforms[0];
-        assert_eq!(t.child_frame_id, "cam");
-        assert_eq!(
-            (t.transform.translation.x, t.transform.translation.z),
-            (1.0, 3.0)
-        );
-        let q = t.transform.rotation;
-        let s = std::f64::consts::FRAC_1_SQRT_2;
-        assert!((q.z - s).abs() < 1e-9 && (q.w - s).abs() < 1e-9, "{q:?}");
-        let n = (q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w).sqrt();
-        assert!((n - 1.0).abs() < 1e-12);
-    }
-
-    #[test]
     fn markers_follow_the_track_ids() {
         use crate::msgs::dept3r::Track;
         let p = Point::default();

@@ -309,6 +309,8 @@ pub fn declarations() -> Vec<Decl> {
             change: Change::Live,
             description: "largest ~/map rate in Hz of image stamps (0.001..=100)",
             check: |v| real_in(v, &ranges::MAP_RATE),
+        },
+        Decl {
             name: "depth_topic",
             default: P::String(String::new()),
             change: Change::Startup,
