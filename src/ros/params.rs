@@ -427,9 +427,19 @@ pub fn validate(name: &str, value: &ParameterValue) -> Result<ParameterValue, St
 /// The value the parameter store holds for a set of `value`: the validated form (a double's
 /// integer widened, `confidence_threshold`'s double as its string), so that a set in either
 /// accepted type matches the declared one. A value that fails validation is passed on as it is,
-/// for the store's own type check and the validator to refuse with their reasons.
+/// for the store's own type check and the validator to refuse with their reasons; a bad
+/// `confidence_threshold` number goes on as its string, so the refusal names the value
+/// rather than a change of type.
 pub fn stored_form(name: &str, value: ParameterValue) -> ParameterValue {
-    validate(name, &value).unwrap_or(value)
+    match validate(name, &value) {
+        Ok(v) => v,
+        Err(_) if name == "confidence_threshold" => match value {
+            P::Double(d) => P::String(d.to_string()),
+            P::Integer(i) => P::String(i.to_string()),
+            other => other,
+        },
+        Err(_) => value,
+    }
 }
 
 /// A YAML value as a parameter value.
@@ -1122,6 +1132,16 @@ mod tests {
                 "{v:?}: {e}"
             );
         }
+        // What the store is handed: one type, and a bad number as its string for the refusal.
+        assert_eq!(
+            stored_form("confidence_threshold", P::Double(2.5)),
+            P::String("2.5".into())
+        );
+        assert_eq!(
+            stored_form("confidence_threshold", P::Double(f64::NAN)),
+            P::String("NaN".into())
+        );
+        assert_eq!(stored_form("window_size", P::Integer(1)), P::Integer(1));
         let values = BTreeMap::from([(
             "confidence_threshold".to_string(),
             P::String("q0.25".into()),
