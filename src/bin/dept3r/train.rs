@@ -204,6 +204,9 @@ fn options(
 /// `given`: whether a flag (by its field name) was on the command line.
 pub fn run(args: Args, given: &dyn Fn(&str) -> bool) -> anyhow::Result<()> {
     anyhow::ensure!(args.steps >= 1, "--steps must be at least 1");
+    // Malformed flags are named before anything is read, resumed or not.
+    parse_data(&args.data)?;
+    parse_frames(&args.frames)?;
     let device = candle_core::Device::Cpu;
     let ckpt_path = args.out.with_extension("ckpt.safetensors");
     let (config, start, opts) = match (&args.resume, &args.init) {
