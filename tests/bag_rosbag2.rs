@@ -9,7 +9,9 @@ mod pyrun;
 use dept3r::bag::{
     recover, replay, BagError, BagSource, BagWriter, Qos, ReplayOptions, ReplaySummary,
 };
-use dept3r::msgs::Time;
+use dept3r::msgs::dept3r::TrackArray;
+use dept3r::msgs::visualization::MarkerArray;
+use dept3r::msgs::{from_cdr, to_cdr, Time};
 use dept3r::pipeline::test_model::PlaneModel;
 use dept3r::pipeline::EngineConfig;
 use std::ffi::OsStr;
@@ -53,13 +55,32 @@ fn replay_with_inputs(input: &Path, out: &Path) -> ReplaySummary {
 }
 
 /// Every message of a bag as (topic, log time, data), in read order. The window state carries
-/// the measured inference latency, so its data is left out of comparisons between runs.
+/// the measured inference latency, so its data is left out of comparisons between runs. Track
+/// ids are unique for the life of the process, so two replays in one test give the same tracks
+/// other ids: tracks and markers are compared with their ids numbered by first appearance.
 fn messages(path: &Path) -> Vec<(String, u64, Vec<u8>)> {
     let mut s = BagSource::open(path, 1 << 28).unwrap();
     let mut out = Vec::new();
+    let mut track_ids = std::collections::HashMap::new();
+    let mut marker_ids = std::collections::HashMap::new();
     while let Some(m) = s.next_message().unwrap() {
-        let data = if m.channel.topic.ends_with("/window_state") {
+        let topic = m.channel.topic.as_str();
+        let data = if topic.ends_with("/window_state") {
             Vec::new()
+        } else if topic.ends_with("/tracks") {
+            let mut t: TrackArray = from_cdr(&m.data).unwrap();
+            for track in &mut t.tracks {
+                let n = track_ids.len() as u64;
+                track.id = *track_ids.entry(track.id).or_insert(n);
+            }
+            to_cdr(&t).unwrap()
+        } else if topic.ends_with("/track_markers") {
+            let mut a: MarkerArray = from_cdr(&m.data).unwrap();
+            for marker in &mut a.markers {
+                let n = marker_ids.len() as i32;
+                marker.id = *marker_ids.entry(marker.id).or_insert(n);
+            }
+            to_cdr(&a).unwrap()
         } else {
             m.data.to_vec()
         };
