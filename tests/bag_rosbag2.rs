@@ -57,7 +57,8 @@ fn replay_with_inputs(input: &Path, out: &Path) -> ReplaySummary {
 /// Every message of a bag as (topic, log time, data), in read order. The window state carries
 /// the measured inference latency, so its data is left out of comparisons between runs. Track
 /// ids are unique for the life of the process, so two replays in one test give the same tracks
-/// other ids: tracks and markers are compared with their ids numbered by first appearance.
+/// other ids: tracks and markers are compared with their ids numbered by first appearance
+/// (and the markers without their colour, which follows the id).
 fn messages(path: &Path) -> Vec<(String, u64, Vec<u8>)> {
     let mut s = BagSource::open(path, 1 << 28).unwrap();
     let mut out = Vec::new();
@@ -79,6 +80,8 @@ fn messages(path: &Path) -> Vec<(String, u64, Vec<u8>)> {
             for marker in &mut a.markers {
                 let n = marker_ids.len() as i32;
                 marker.id = *marker_ids.entry(marker.id).or_insert(n);
+                // Its colour is a function of the id.
+                marker.color = Default::default();
             }
             to_cdr(&a).unwrap()
         } else {
@@ -194,7 +197,18 @@ fn db3_and_split_bags_replay_with_the_same_outputs_as_the_mcap() {
     // 9 per-run topics, and one map within the 1 s of map.rate.
     assert_eq!(reference.len(), 5 * 9 + 1);
     for (name, got) in &outputs[1..] {
-        assert!(got == reference, "{name}: outputs differ from the .mcap's");
+        let differ: Vec<(&str, u64)> = got
+            .iter()
+            .zip(reference)
+            .filter(|(a, b)| a != b)
+            .map(|(a, _)| (a.0.as_str(), a.1))
+            .collect();
+        assert!(
+            got.len() == reference.len() && differ.is_empty(),
+            "{name}: {} messages against the .mcap's {}; these differ: {differ:?}",
+            got.len(),
+            reference.len()
+        );
     }
     // A single .db3 file, without its directory, reads too.
     let mut model = PlaneModel::new(28);
