@@ -10,20 +10,11 @@
 mod common;
 
 use common::*;
-use std::path::Path;
-use std::process::{Command, Stdio};
 use std::time::Duration;
 
 #[test]
 fn base_frame_chain_from_a_cyclone_tf_static_in_a_private_namespace() {
-    let ok = Command::new("python3")
-        .args(["-c", "import cyclonedds"])
-        .status()
-        .is_ok_and(|s| s.success());
-    assert!(
-        ok,
-        "python3 with cyclonedds is required (pip install -r tests/requirements.txt)"
-    );
+    require_cyclonedds();
     in_netns("inner_base_frame_chain", Duration::from_secs(150));
 }
 
@@ -31,11 +22,10 @@ fn base_frame_chain_from_a_cyclone_tf_static_in_a_private_namespace() {
 #[ignore = "run inside a private network namespace by base_frame_chain_from_a_cyclone_tf_static_in_a_private_namespace"]
 fn inner_base_frame_chain() {
     assert_private_netns();
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let dir = tempfile::tempdir().unwrap();
     let log = dir.path().join("node.log");
     let domain = 43;
-    let mut node = spawn_tiny_node(
+    let node = spawn_tiny_node(
         domain,
         &[
             "-p",
@@ -47,27 +37,13 @@ fn inner_base_frame_chain() {
         ],
         &log,
     );
-    let out = Command::new("python3")
-        .arg(root.join("tests/python/node_tf_static.py"))
-        .args([&domain.to_string(), "60"])
-        .stdin(Stdio::null())
-        .output()
-        .unwrap();
-    let _ = Command::new("kill")
-        .args(["-TERM", &node.id().to_string()])
-        .status();
-    let status = node.wait().unwrap();
-    let node_log = std::fs::read_to_string(&log).unwrap_or_default();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "python peer failed: {}\n{}\nnode log:\n{node_log}",
-        out.status,
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let report: serde_json::Value =
-        serde_json::from_str(stdout.trim().lines().last().unwrap_or(""))
-            .unwrap_or_else(|e| panic!("bad report {stdout:?}: {e}\nnode log:\n{node_log}"));
+    let peer = spawn_peer("node_tf_static.py", &[&domain.to_string(), "60"]);
+    let PeerRun {
+        report,
+        node_log,
+        status,
+        ..
+    } = finish_peer(node, peer, &log);
     let tf = report["tf"].as_array().unwrap();
     let odom_base = tf
         .iter()
