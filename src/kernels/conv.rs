@@ -19,8 +19,8 @@
 use super::conv_avx512 as conv_kernel;
 use super::f32_contiguous;
 use super::scratch::with_scratch;
-use super::threading::{chunks_for_each, for_each_index, num_threads};
-use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+use super::threading::{chunks_for_each, for_each_index, map_collect, num_threads, threaded};
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use std::cell::RefCell;
 
 /// The forward pass's input layout for stride `st` (1 or 2): `st * st` phase planes per
@@ -169,45 +169,66 @@ impl CustomOp2 for Conv3x3KernelGrad {
         }
         let grid = PhaseGrid::new(h, wd, 1);
         let (pw, plane, wide) = (grid.qw, grid.plane, grid.wide());
-        let mut padded = vec![0f32; cin * plane];
-        // The output gradient on the wide grid; the spare columns stay zero so the
-        // throw-away outputs of the forward pass contribute nothing.
-        let mut gwide = vec![0f32; cout * wide];
-        let mut taps = vec![0f32; 9 * cout * cin]; // [9][Cout][Cin]
-        let par = gemm::Parallelism::Rayon(num_threads());
+        // Every image's padded input, and its output gradient on the wide grid (the spare
+        // columns stay zero, so the throw-away outputs of the forward pass contribute nothing).
+        let mut padded = vec![0f32; n * cin * plane];
+        let mut gwide = vec![0f32; n * cout * wide];
         for b in 0..n {
             grid.fill(
                 &x[b * cin * h * wd..(b + 1) * cin * h * wd],
                 cin,
                 h,
                 wd,
-                &mut padded,
+                &mut padded[b * cin * plane..(b + 1) * cin * plane],
             );
             let gb = &g[b * cout * h * wd..(b + 1) * cout * h * wd];
-            for (plane_g, plane_w) in gb.chunks_exact(h * wd).zip(gwide.chunks_exact_mut(wide)) {
+            let wb = &mut gwide[b * cout * wide..(b + 1) * cout * wide];
+            for (plane_g, plane_w) in gb.chunks_exact(h * wd).zip(wb.chunks_exact_mut(wide)) {
                 for (j, len) in grid.valid_runs(0, wide) {
                     let (y, xx) = (j / pw, j % pw);
                     plane_w[j..j + len].copy_from_slice(&plane_g[y * wd + xx..][..len]);
                 }
             }
+        }
+        // The sums run over the grid's columns: a [Cout, Cin] result per tap is too small for
+        // gemm to split over threads, so the columns are split instead, each piece summing into
+        // its own partial kernel, and the partials are added at the end.
+        let work = n * 9 * cout * cin * wide;
+        let pieces = if threaded(work) {
+            (2 * num_threads()).div_ceil(n).max(1)
+        } else {
+            1
+        };
+        let piece = wide.div_ceil(pieces).max(1);
+        let partials = map_collect(n * pieces, work, |task| {
+            let (b, p) = (task / pieces, task % pieces);
+            let j0 = (p * piece).min(wide);
+            let len = piece.min(wide - j0);
+            let mut taps = vec![0f32; 9 * cout * cin]; // [9][Cout][Cin]
+            if len == 0 {
+                return taps;
+            }
+            let lhs = &gwide[b * cout * wide..(b + 1) * cout * wide];
+            let rhs = &padded[b * cin * plane..(b + 1) * cin * plane];
             for t in 0..9 {
                 let offset = (t / 3) * pw + t % 3;
-                // SAFETY: dst is the [Cout, Cin] block of tap t inside `taps`; lhs is gwide,
-                // cout x wide row-major; rhs element (j, ci) is padded[ci * plane + offset + j]
-                // with offset + j < (h+2) * pw + 2 = plane. All are live Vecs of these sizes.
+                // SAFETY: dst is the [Cout, Cin] block of tap t inside `taps`; lhs reads
+                // columns j0..j0+len of the cout x wide row-major `lhs`; rhs element (j, ci) is
+                // rhs[ci * plane + offset + j0 + j] with offset + j0 + j < (h+2) * pw + 2 =
+                // plane. All are live Vecs of these sizes.
                 unsafe {
                     gemm::gemm(
                         cout,
                         cin,
-                        wide,
+                        len,
                         taps.as_mut_ptr().add(t * cout * cin),
                         1,
                         cin as isize,
-                        b > 0,
-                        gwide.as_ptr(),
+                        false,
+                        lhs.as_ptr().add(j0),
                         1,
                         wide as isize,
-                        padded.as_ptr().add(offset),
+                        rhs.as_ptr().add(offset + j0),
                         plane as isize,
                         1,
                         1.0,
@@ -215,9 +236,16 @@ impl CustomOp2 for Conv3x3KernelGrad {
                         false,
                         false,
                         false,
-                        par,
+                        gemm::Parallelism::None,
                     );
                 }
+            }
+            taps
+        });
+        let mut taps = vec![0f32; 9 * cout * cin];
+        for partial in &partials {
+            for (t, v) in taps.iter_mut().zip(partial) {
+                *t += v;
             }
         }
         let out = reorder_taps(&taps, cout, cin, false);
@@ -490,6 +518,103 @@ impl CustomOp2 for Conv3x3Same<'_> {
     }
 }
 
+/// `relu?(conv3x3(x, w) + b)` at stride 1 as one node of the training graph: the bias and
+/// the ReLU are applied as the outputs are stored, as in inference. Composed, the same layer is
+/// three nodes over the full output (convolution, bias, ReLU), and candle's backward pass
+/// zero-fills and adds a gradient buffer for each.
+struct Conv3x3BiasRelu {
+    relu: bool,
+}
+
+impl CustomOp3 for Conv3x3BiasRelu {
+    fn name(&self) -> &'static str {
+        "conv3x3-bias-relu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+        bs: &CpuStorage,
+        bl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let b = f32_contiguous(bs, bl, "conv3x3: bias")?;
+        let cout = wl.shape().dims4()?.0;
+        if b.len() != cout {
+            candle_core::bail!(
+                "conv3x3: bias of {} values for kernel {:?}",
+                b.len(),
+                wl.shape()
+            );
+        }
+        Conv3x3Same {
+            stride: 1,
+            bias: Some(b),
+            relu: self.relu,
+        }
+        .cpu_fwd(xs, xl, ws, wl)
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        // Through the ReLU: an output that was clamped passes no gradient.
+        let grad = if self.relu {
+            grad.apply_op2_no_bwd(&res.detach().contiguous()?, &PassWherePositive)?
+        } else {
+            grad
+        };
+        let grad_b = grad.apply_op1_no_bwd(&ChannelSum)?;
+        let grad_x = grad.apply_op2_no_bwd(&flipped_transposed(w)?, &Conv3x3Same::plain(1))?;
+        let grad_w = x
+            .detach()
+            .contiguous()?
+            .apply_op2_no_bwd(&grad, &Conv3x3KernelGrad)?;
+        Ok((Some(grad_x), Some(grad_w), Some(grad_b)))
+    }
+}
+
+/// `grad` where `out > 0`, 0 elsewhere: the gradient through a ReLU whose output is `out`.
+struct PassWherePositive;
+
+impl CustomOp2 for PassWherePositive {
+    fn name(&self) -> &'static str {
+        "relu-backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        gs: &CpuStorage,
+        gl: &Layout,
+        os: &CpuStorage,
+        ol: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let g = f32_contiguous(gs, gl, "relu backward: gradient")?;
+        let o = f32_contiguous(os, ol, "relu backward: output")?;
+        if g.len() != o.len() {
+            candle_core::bail!(
+                "relu backward: gradient {:?} for output {:?}",
+                gl.shape(),
+                ol.shape()
+            );
+        }
+        let out = g
+            .iter()
+            .zip(o)
+            .map(|(&g, &o)| if o > 0.0 { g } else { 0.0 })
+            .collect();
+        Ok((CpuStorage::F32(out), gl.shape().clone()))
+    }
+}
+
 /// `x + b` for `x` [N, C, H, W] and a per-channel bias `b` [C].
 struct ChannelBias;
 
@@ -575,6 +700,19 @@ pub fn conv3x3(
 pub fn conv3x3_differentiable(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     x.contiguous()?
         .apply_op2(&w.contiguous()?, Conv3x3Same::plain(1))
+}
+
+/// `conv3x3(x, w) + b`, then a ReLU when `relu`, at stride 1 (padding 1), for f32 CPU tensors
+/// x [N, Cin, H, W], w [Cout, Cin, 3, 3] and b [Cout], as one differentiable op: the backward
+/// pass gives the input, kernel and bias gradients (training).
+pub fn conv3x3_bias_differentiable(
+    x: &Tensor,
+    w: &Tensor,
+    b: &Tensor,
+    relu: bool,
+) -> Result<Tensor> {
+    x.contiguous()?
+        .apply_op3(&w.contiguous()?, &b.contiguous()?, Conv3x3BiasRelu { relu })
 }
 
 /// `x + b` for f32 CPU tensors x [N, C, H, W] and a per-channel bias b [C]. With
@@ -719,7 +857,13 @@ mod tests {
     fn gradients_match_candle_conv2d() {
         use candle_core::Var;
         let dev = Device::Cpu;
-        for (n, cin, cout, h, w) in [(2, 3, 5, 7, 9), (1, 4, 6, 5, 1), (3, 8, 4, 6, 11)] {
+        // The last case is large enough for the kernel gradient to split over threads.
+        for (n, cin, cout, h, w) in [
+            (2, 3, 5, 7, 9),
+            (1, 4, 6, 5, 1),
+            (3, 8, 4, 6, 11),
+            (2, 8, 8, 40, 36),
+        ] {
             let x = Var::randn(0f32, 1.0, (n, cin, h, w), &dev).unwrap();
             let k = Var::randn(0f32, 1.0, (cout, cin, 3, 3), &dev).unwrap();
             let b = Var::randn(0f32, 1.0, cout, &dev).unwrap();
@@ -742,6 +886,118 @@ mod tests {
                 assert!(d < 1e-3, "{name} {n} {cin} {cout} {h} {w}: {d}");
             }
         }
+    }
+
+    /// The fused op's value and gradients against the composed convolution, bias and ReLU
+    /// (candle's conv2d, broadcast_add, relu).
+    #[test]
+    fn fused_bias_relu_gradients_match_the_composed_ops() {
+        use candle_core::Var;
+        let dev = Device::Cpu;
+        for relu in [false, true] {
+            for (n, cin, cout, h, w) in [(2, 3, 5, 7, 9), (1, 4, 6, 5, 1), (3, 8, 4, 6, 11)] {
+                let x = Var::randn(0f32, 1.0, (n, cin, h, w), &dev).unwrap();
+                let k = Var::randn(0f32, 1.0, (cout, cin, 3, 3), &dev).unwrap();
+                let b = Var::randn(0f32, 1.0, cout, &dev).unwrap();
+                let r = Tensor::randn(0f32, 1.0, (n, cout, h, w), &dev).unwrap();
+                let grads = |y: Tensor| {
+                    let g = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+                    let gs = [x.as_tensor(), k.as_tensor(), b.as_tensor()]
+                        .map(|t| g.get(t).expect("gradient").clone());
+                    (y, gs)
+                };
+                let (ya, ours) = grads(
+                    conv3x3_bias_differentiable(x.as_tensor(), k.as_tensor(), b.as_tensor(), relu)
+                        .unwrap(),
+                );
+                let composed = candle_conv(x.as_tensor(), k.as_tensor(), b.as_tensor(), 1);
+                let composed = if relu {
+                    composed.relu().unwrap()
+                } else {
+                    composed
+                };
+                let (yb, theirs) = grads(composed);
+                let case = format!("relu {relu}, {n} {cin} {cout} {h} {w}");
+                assert!(max_abs_diff(&ya, &yb) < 1e-4, "value, {case}");
+                for (name, (a, b)) in ["input", "kernel", "bias"]
+                    .iter()
+                    .zip(ours.iter().zip(&theirs))
+                {
+                    assert_eq!(a.dims(), b.dims(), "{name}");
+                    let d = max_abs_diff(a, b);
+                    assert!(d < 1e-3, "{name}, {case}: {d}");
+                }
+            }
+        }
+    }
+
+    /// Central finite differences of a weighted sum of the fused op's outputs (f32, so the
+    /// step is large and the tolerance loose) against its backward pass, on entries of each
+    /// argument, skipping the entries whose step crosses the ReLU's kink.
+    #[test]
+    fn fused_bias_relu_gradients_match_finite_differences() {
+        let dev = Device::Cpu;
+        let (n, cin, cout, h, w) = (1, 3, 4, 5, 6);
+        let x = Tensor::randn(0f32, 1.0, (n, cin, h, w), &dev).unwrap();
+        let k = Tensor::randn(0f32, 0.5, (cout, cin, 3, 3), &dev).unwrap();
+        let b = Tensor::randn(0f32, 1.0, cout, &dev).unwrap();
+        let r = Tensor::randn(0f32, 1.0, (n, cout, h, w), &dev).unwrap();
+        let f = |x: &Tensor, k: &Tensor, b: &Tensor| -> f64 {
+            let y = conv3x3_bias_differentiable(x, k, b, true).unwrap();
+            (y * &r)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap() as f64
+        };
+        let vars = [x, k, b].map(|t| candle_core::Var::from_tensor(&t).unwrap());
+        let y = conv3x3_bias_differentiable(
+            vars[0].as_tensor(),
+            vars[1].as_tensor(),
+            vars[2].as_tensor(),
+            true,
+        )
+        .unwrap();
+        let grads = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        let eps = 1e-2f32;
+        let mut checked = 0;
+        for (arg, var) in vars.iter().enumerate() {
+            let base: Vec<f32> = var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+            let g: Vec<f32> = grads
+                .get(var.as_tensor())
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            for i in (0..base.len()).step_by(base.len().div_ceil(7)) {
+                let at = |d: f32| {
+                    let mut v = base.clone();
+                    v[i] += d;
+                    let t = Tensor::from_vec(v, var.as_tensor().shape(), &dev).unwrap();
+                    let mut args: Vec<Tensor> =
+                        vars.iter().map(|v| v.as_tensor().detach()).collect();
+                    args[arg] = t;
+                    f(&args[0], &args[1], &args[2])
+                };
+                // Skip an entry whose step moves an output across the ReLU's kink: there the
+                // one-sided slopes differ (the loss is piecewise linear in each entry).
+                let (plus, minus, mid) = (at(eps), at(-eps), at(0.0));
+                let (right, left) = ((plus - mid) / eps as f64, (mid - minus) / eps as f64);
+                if (right - left).abs() > 5e-3 * (1.0 + right.abs()) {
+                    continue;
+                }
+                let numeric = (plus - minus) / (2.0 * eps as f64);
+                let analytic = g[i] as f64;
+                assert!(
+                    (numeric - analytic).abs() < 2e-2 * (1.0 + analytic.abs()),
+                    "argument {arg} entry {i}: finite difference {numeric}, backward {analytic}"
+                );
+                checked += 1;
+            }
+        }
+        assert!(checked >= 12, "only {checked} entries away from the kink");
     }
 
     #[test]

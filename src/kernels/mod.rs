@@ -34,13 +34,13 @@ use candle_core::{CpuStorage, Device, Layout, Result};
 
 pub use amx::{amx_linear, PackedLinear};
 pub use attention::{blocked_attention, fused_self_attention, HeadKernel, QkNormHost, RopeHost};
-pub use conv::{channel_bias, conv3x3, conv3x3_differentiable};
+pub use conv::{channel_bias, conv3x3, conv3x3_bias_differentiable, conv3x3_differentiable};
 pub use correlation::FeaturePyramid;
 pub use linear::{gelu_erf, linear};
 pub use math::{erf, gelu};
-pub use resize::resize_bilinear_taps;
+pub use resize::{resize_bilinear_taps, resize_bilinear_taps_differentiable};
 pub(crate) use threading::on_pool;
-pub use threading::{pin_thread_count, tune_allocator};
+pub use threading::{pin_thread_count, shorten_candle_spin_for_training, tune_allocator};
 
 /// Set by [`use_portable_ops`]; read only by [`Backend::select`].
 static PORTABLE_OPS: AtomicBool = AtomicBool::new(false);

@@ -119,3 +119,24 @@ pub fn pin_thread_count() {
         std::env::set_var("RAYON_NUM_THREADS", n.to_string());
     }
 }
+
+/// How long candle's elementwise pool (its "barrier pool", CPU ops on 64 Ki elements or more)
+/// spins for the next op before it sleeps, in training, when `CANDLE_BARRIER_POOL_SPIN_LIMIT`
+/// is not set. candle's default is 25,000 spins after every op; a training step alternates
+/// candle's elementwise ops with rayon's convolutions and products, and on a 2-core machine the
+/// spinning worker takes a core from rayon's workers. With 500, `benches/train_speed.sh` gave
+/// 0.521 against 0.483 sequences/s and 30 against 36 CPU seconds (2-core AMD EPYC, 2 threads,
+/// best of 2 alternating runs).
+const TRAINING_SPIN_LIMIT: u32 = 500;
+
+/// Sets `CANDLE_BARRIER_POOL_SPIN_LIMIT` for training (see [`TRAINING_SPIN_LIMIT`]) when it is
+/// not set. Call before any other thread runs and before the first candle op (candle reads the
+/// variable once, when its pool starts).
+pub fn shorten_candle_spin_for_training() {
+    if std::env::var_os("CANDLE_BARRIER_POOL_SPIN_LIMIT").is_none() {
+        std::env::set_var(
+            "CANDLE_BARRIER_POOL_SPIN_LIMIT",
+            TRAINING_SPIN_LIMIT.to_string(),
+        );
+    }
+}

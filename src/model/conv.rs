@@ -112,12 +112,31 @@ impl Conv3x3 {
         }
     }
 
-    /// `relu(conv(x))`, with the ReLU applied as the outputs are stored in inference.
+    /// `relu(conv(x))`, with the ReLU applied as the outputs are stored (in training too, where
+    /// the layer has a bias).
     pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
         if self.inference_kernel(x) {
             return self.run_inference(x, 1, true);
         }
+        if let Some(y) = self.run_fused_training(x, true)? {
+            return Ok(y);
+        }
         self.forward(x)?.relu()
+    }
+
+    /// Training with the CPU kernels and a bias: the convolution, its bias and optionally the
+    /// ReLU as one differentiable op (`None` where that does not apply).
+    fn run_fused_training(&self, x: &Tensor, relu: bool) -> Result<Option<Tensor>> {
+        match &self.bias {
+            Some(b)
+                if self.cpu_kernels(x)
+                    && self.backend.is_differentiable()
+                    && b.dtype() == DType::F32 =>
+            {
+                kernels::conv3x3_bias_differentiable(x, &self.weight, b, relu).map(Some)
+            }
+            _ => Ok(None),
+        }
     }
 }
 
@@ -128,6 +147,9 @@ impl Module for Conv3x3 {
         }
         if self.inference_kernel(x) {
             return self.run_inference(x, 1, false);
+        }
+        if let Some(y) = self.run_fused_training(x, false)? {
+            return Ok(y);
         }
         let y = kernels::conv3x3_differentiable(x, &self.weight)?;
         match &self.bias {

@@ -298,10 +298,60 @@ pub fn uv_embedding_parts(c: usize, gh: usize, gw: usize, aspect: f64) -> (Vec<f
     (table(&xs), table(&ys))
 }
 
+/// `x + uv` for an f32 CPU tensor [N, C, H, W] in one pass, whose gradient passes to `x`
+/// unchanged. Composed (two narrows, two broadcast additions and a concatenation), the
+/// embedding at the heads' full resolution was five nodes of the training graph, each with its
+/// own zero-filled gradient buffer in candle's backward pass.
+struct UvEmbeddingAdd {
+    /// [C/2, W]: added to channel c < C/2 along each row.
+    ux: Vec<f32>,
+    /// [C/2, H]: added to channel C/2 + c down each column.
+    vy: Vec<f32>,
+}
+
+impl candle_core::CustomOp1 for UvEmbeddingAdd {
+    fn name(&self) -> &'static str {
+        "uv-embedding-add"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s: &candle_core::CpuStorage,
+        l: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let (candle_core::CpuStorage::F32(data), Some((a, b))) = (s, l.contiguous_offsets()) else {
+            candle_core::bail!("uv embedding: the input must be contiguous f32");
+        };
+        let (_, c, h, w) = l.shape().dims4()?;
+        let half = c / 2;
+        let mut out = data[a..b].to_vec();
+        for (plane_index, plane) in out.chunks_mut(h * w).enumerate() {
+            let ch = plane_index % c;
+            for (y, row) in plane.chunks_mut(w).enumerate() {
+                if ch < half {
+                    let u = &self.ux[ch * w..(ch + 1) * w];
+                    row.iter_mut().zip(u).for_each(|(v, e)| *v += e);
+                } else {
+                    let e = self.vy[(ch - half) * h + y];
+                    row.iter_mut().for_each(|v| *v += e);
+                }
+            }
+        }
+        Ok((candle_core::CpuStorage::F32(out), l.shape().clone()))
+    }
+
+    fn bwd(&self, _x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(grad.clone()))
+    }
+}
+
 fn add_uv_embedding(x: &Tensor, aspect: f64) -> Result<Tensor> {
     let (_, c, h, w) = x.dims4()?;
     let (ux, vy) = uv_embedding_parts(c, h, w, aspect);
     let half = c / 2;
+    if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 && c % 2 == 0 {
+        return x.contiguous()?.apply_op1(UvEmbeddingAdd { ux, vy });
+    }
     let ux = Tensor::from_vec(ux, (1, half, 1, w), x.device())?.to_dtype(x.dtype())?;
     let vy = Tensor::from_vec(vy, (1, half, h, 1), x.device())?.to_dtype(x.dtype())?;
     let lo = x.narrow(1, 0, half)?.broadcast_add(&ux)?;
@@ -670,6 +720,28 @@ mod tests {
             .to_vec1()
             .unwrap();
         assert_eq!(full, sep);
+    }
+
+    /// The one-pass op against the composed form (an f64 input takes that path), and its
+    /// gradient: the embedding is a constant, so the input's gradient is the output's.
+    #[test]
+    fn the_one_pass_uv_embedding_equals_the_composed_one_with_its_gradient() {
+        let dev = Device::Cpu;
+        let (c, h, w, aspect) = (8, 4, 6, 1.5);
+        let x = candle_core::Var::randn(0f32, 1.0, (2, c, h, w), &dev).unwrap();
+        let y = add_uv_embedding(x.as_tensor(), aspect).unwrap();
+        let composed = add_uv_embedding(
+            &x.as_tensor().to_dtype(candle_core::DType::F64).unwrap(),
+            aspect,
+        )
+        .unwrap()
+        .to_dtype(candle_core::DType::F32)
+        .unwrap();
+        assert!(crate::model::max_abs_diff(&y, &composed) < 1e-6);
+        let r = Tensor::randn(0f32, 1.0, (2, c, h, w), &dev).unwrap();
+        let g = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        let gx = g.get(x.as_tensor()).expect("gradient");
+        assert!(crate::model::max_abs_diff(gx, &r) < 1e-7);
     }
 
     #[test]

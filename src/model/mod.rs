@@ -38,7 +38,7 @@ use candle_nn::VarBuilder;
 
 use crate::kernels::Backend;
 /// Process set-up the binaries run once at start-up (see [`crate::kernels`]).
-pub use crate::kernels::{pin_thread_count, tune_allocator};
+pub use crate::kernels::{pin_thread_count, shorten_candle_spin_for_training, tune_allocator};
 pub use config::{ModelConfig, TrackHeadConfig};
 pub use layers::MatmulPrecision;
 pub use loading::{save_checkpoint, Checkpoint, LoadError};

@@ -162,15 +162,19 @@ impl Resize2d {
     }
 }
 
-/// Bilinear align_corners=True resize of [N, C, H, W]: the two-tap kernel for CPU inference
-/// (the dense matrices cost ~30 GFLOP per DPT head and frame at 518², the taps ~0.1), the
-/// differentiable matrix form otherwise.
+/// Bilinear align_corners=True resize of [N, C, H, W]: the two-tap kernel on the CPU (the
+/// dense matrices cost ~30 GFLOP per DPT head and frame at 518², the taps ~0.1), with its
+/// backward pass when training; the differentiable matrix form on other devices.
 pub fn resize_bilinear(x: &Tensor, out_h: usize, out_w: usize, backend: Backend) -> Result<Tensor> {
     let (_, _, h, w) = x.dims4()?;
     if (h, w) == (out_h, out_w) {
         return Ok(x.clone());
     }
-    if backend.host().is_some() && x.dtype() == candle_core::DType::F32 {
+    let f32_input = x.dtype() == candle_core::DType::F32;
+    if backend.is_differentiable() && backend.cpu_kernels() && f32_input {
+        return crate::kernels::resize_bilinear_taps_differentiable(x, out_h, out_w);
+    }
+    if backend.host().is_some() && f32_input {
         debug_assert!(
             !x.track_op(),
             "an inference backend got a resize that needs a gradient"

@@ -117,6 +117,23 @@ pub fn dense_loss(
     })
 }
 
+/// The total of [`dense_loss`] for training: on the CPU the fused op
+/// ([`super::fused_loss::fused_dense_loss`], one node of the graph instead of some sixty over
+/// the full-resolution maps), elsewhere the composed form.
+pub fn dense_loss_total(
+    pred: &Tensor,
+    conf: &Tensor,
+    gt: &Tensor,
+    mask: &Tensor,
+    terms: DenseTerms,
+) -> Result<Tensor> {
+    if pred.device().is_cpu() {
+        super::fused_loss::fused_dense_loss(pred, conf, gt, mask, terms)
+    } else {
+        Ok(dense_loss(pred, conf, gt, mask, terms)?.total)
+    }
+}
+
 /// Every `step`-th index of an axis (a strided view by gather).
 fn subsample(t: &Tensor, dim: usize, step: usize) -> Result<Tensor> {
     if step == 1 {

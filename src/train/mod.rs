@@ -4,16 +4,20 @@
 //! evaluation and a PNG plot of the loss curves. `dept3r train` is the front end.
 
 pub mod data;
+mod fused_loss;
 pub mod losses;
 pub mod optim;
 pub mod phase;
 pub mod plot;
+pub mod prefetch;
 pub mod trainer;
 
 pub use data::{sample, Sample, SampleConfig};
 pub use optim::{Adam, ParamGroup, Schedule};
 pub use phase::{Phase, Phases};
+pub use prefetch::StepTimes;
 pub use trainer::{
-    batch_loss, differences, stored_run, Batch, EvalRecord, History, LossRecord, LossWeights,
-    NoProgress, Progress, Start, TrainOptions, Trainable, Trainer,
+    batch_forward, batch_loss, differences, predictions_loss, stored_run, Batch, EvalRecord,
+    History, LossRecord, LossWeights, NoProgress, Progress, Start, TrainOptions, Trainable,
+    Trainer,
 };

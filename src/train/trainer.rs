@@ -20,14 +20,16 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::data::{sample, Sample, SampleConfig};
-use super::losses::{camera_loss, dense_loss, DenseTerms, CONF_ALPHA};
+use super::losses::{camera_loss, dense_loss_total, DenseTerms, CONF_ALPHA};
 use super::optim::{Adam, ParamGroup, Schedule, STATE_PREFIX};
 use super::phase::{Phase, Phases};
+use super::prefetch::{NextClip, StepTimes};
 use crate::eval::{evaluate_sequence, EvalReport, EvalSequence};
+use crate::kernels::on_pool;
 use crate::model::loading::{
     vggt_init, Addition, Checkpoint, FillOptions, LoadReport, MissingAdditions, Substitute,
 };
-use crate::model::{save_checkpoint, Dept3r, ForwardOptions, ModelConfig};
+use crate::model::{save_checkpoint, Dept3r, ForwardOptions, ModelConfig, Predictions};
 
 /// Loss weights (lambda_c, lambda_d, lambda_p, lambda_m).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -492,14 +494,29 @@ pub fn batch_loss(
     phase: Phase,
     w: &LossWeights,
 ) -> anyhow::Result<(Tensor, LossRecord)> {
-    let out = model.forward_with(
+    let out = batch_forward(model, batch)?;
+    predictions_loss(&out, batch, phase, w)
+}
+
+/// The model's forward pass on a batch (its query frame and intrinsics).
+pub fn batch_forward(model: &Dept3r, batch: &Batch) -> anyhow::Result<Predictions> {
+    Ok(model.forward_with(
         &batch.images,
         Some(&batch.intrinsics),
         &ForwardOptions {
             query: batch.query,
             ..Default::default()
         },
-    )?;
+    )?)
+}
+
+/// The weighted loss of a forward pass's predictions against the batch, and its parts.
+pub fn predictions_loss(
+    out: &Predictions,
+    batch: &Batch,
+    phase: Phase,
+    w: &LossWeights,
+) -> anyhow::Result<(Tensor, LossRecord)> {
     // The paper drops the confidence terms in phase 2 "for stability and speed".
     let conf = phase == Phase::Reconstruction;
     let terms = DenseTerms {
@@ -508,22 +525,20 @@ pub fn batch_loss(
         alpha: CONF_ALPHA,
     };
     let cam = camera_loss(&out.pose_enc_list, &batch.pose_enc)?;
-    let depth = dense_loss(
+    let depth = dense_loss_total(
         &out.depth,
         &out.depth_conf,
         &batch.depth,
         &batch.valid,
         terms,
-    )?
-    .total;
-    let point = dense_loss(
+    )?;
+    let point = dense_loss_total(
         &out.world_points,
         &out.world_points_conf,
         &batch.points,
         &batch.valid,
         terms,
-    )?
-    .total;
+    )?;
     let mut total = ((&cam * w.camera)? + (&depth * w.depth)? + (&point * w.point)?)?;
     let mut motion_v = 0.0;
     if phase == Phase::Motion {
@@ -535,7 +550,7 @@ pub fn batch_loss(
             grad: false,
             alpha: CONF_ALPHA,
         };
-        let ml = dense_loss(m, mc, &batch.motion, &batch.motion_valid, mterms)?.total;
+        let ml = dense_loss_total(m, mc, &batch.motion, &batch.motion_valid, mterms)?;
         motion_v = ml.to_scalar::<f32>()? as f64;
         total = (total + (ml * w.motion)?)?;
     }
@@ -670,6 +685,8 @@ pub struct Trainer {
     pub history: History,
     phase: Phase,
     eval_seqs: Option<Arc<Vec<EvalSequence>>>,
+    /// Where this process's steps spent their time (not stored in checkpoints).
+    pub times: StepTimes,
 }
 
 impl Trainer {
@@ -761,6 +778,7 @@ impl Trainer {
             history,
             phase,
             eval_seqs: None,
+            times: StepTimes::default(),
         })
     }
 
@@ -786,6 +804,7 @@ impl Trainer {
         progress: &mut dyn Progress,
     ) -> anyhow::Result<()> {
         let dev = self.net.model.device().clone();
+        let mut next_clip: Option<NextClip> = None;
         while self.history.step < self.opts.steps {
             let step = self.history.step;
             let t0 = std::time::Instant::now();
@@ -814,33 +833,65 @@ impl Trainer {
                 }
                 self.history.motion_initialised = true;
             }
-            let s = sample(
-                self.opts.data_seed,
-                step as u64,
-                &self.opts.sample,
-                phase,
-                self.net.config.patch_size,
-            )?;
+            let mut clock = std::time::Instant::now();
+            let s = match next_clip.take() {
+                Some(clip) => clip.take(step, phase)?,
+                None => None,
+            };
+            let s = match s {
+                Some(s) => s,
+                None => sample(
+                    self.opts.data_seed,
+                    step as u64,
+                    &self.opts.sample,
+                    phase,
+                    self.net.config.patch_size,
+                )?,
+            };
+            // The next clip renders on its own thread while this step runs (a clip is a
+            // function of the data seed and the step, so the run sees the same data).
+            if step + 1 < self.opts.steps {
+                next_clip = Some(NextClip::render(
+                    self.opts.data_seed,
+                    step + 1,
+                    self.opts.sample.clone(),
+                    self.opts.phase_of(step + 1),
+                    self.net.config.patch_size,
+                ));
+            }
             let batch = Batch::new(&s, &dev)?;
+            self.times.data += lap(&mut clock);
             let model = match phase {
                 Phase::Reconstruction => &self.net.model_no_motion,
                 Phase::Motion => &self.net.model,
             };
-            let (loss, mut rec) = batch_loss(model, &batch, phase, &self.opts.weights)
+            // On a pool thread, as inference runs: a parallel op called from outside the pool
+            // sleeps until the pool is done, and pays a wake-up each time.
+            let out =
+                on_pool(|| batch_forward(model, &batch)).with_context(|| format!("step {step}"))?;
+            self.times.forward += lap(&mut clock);
+            let weights = self.opts.weights;
+            let (loss, mut rec) = on_pool(|| predictions_loss(&out, &batch, phase, &weights))
                 .with_context(|| format!("step {step}"))?;
+            self.times.losses += lap(&mut clock);
             if !rec.total.is_finite() {
                 bail!(
                     "loss is {} at step {step} (phase {phase}, scene seed {}): camera {}, depth {}, point {}, motion {}",
                     rec.total, s.scene_seed, rec.camera, rec.depth, rec.point, rec.motion
                 );
             }
-            let grads = loss.backward()?;
+            drop(out);
+            let grads = on_pool(|| loss.backward())?;
+            drop(loss);
+            self.times.backward += lap(&mut clock);
             let (sched, local) = self.opts.schedule(step);
             let lr = sched.lr(local);
-            let info = self
-                .adam
-                .step(&grads, lr)
+            let adam = &mut self.adam;
+            let info = on_pool(|| adam.step(&grads, lr))
                 .with_context(|| format!("optimiser update at step {step}"))?;
+            drop(grads);
+            self.times.optimiser += lap(&mut clock);
+            self.times.steps += 1;
             rec.step = step;
             rec.lr = lr;
             rec.grad_norm = info.grad_norm;
@@ -893,4 +944,12 @@ impl Trainer {
         )];
         save_checkpoint(path, &self.net.weights()?, &self.net.config, &meta)
     }
+}
+
+/// Seconds since `clock`, restarting it.
+fn lap(clock: &mut std::time::Instant) -> f64 {
+    let now = std::time::Instant::now();
+    let seconds = (now - *clock).as_secs_f64();
+    *clock = now;
+    seconds
 }

@@ -78,6 +78,8 @@ fn main() -> anyhow::Result<()> {
         Command::Listen(a) => listen::run(a),
         #[cfg(feature = "train")]
         Command::Train(a) => {
+            // Still on the only thread, before the first candle op.
+            dept3r::model::shorten_candle_spin_for_training();
             let given = |id: &str| {
                 matches.subcommand_matches("train").is_some_and(|m| {
                     m.value_source(id) == Some(clap::parser::ValueSource::CommandLine)

@@ -59,6 +59,10 @@ pub struct Args {
     /// Frames per training clip: MIN-MAX (the paper: 2-10).
     #[arg(long, default_value = "2-10")]
     pub frames: String,
+    /// Fraction of the clips drawn from the `busy` preset (6 to 8 faster objects, more
+    /// occlusion), 0..=1; the rest are `default` scenes.
+    #[arg(long, default_value_t = dept3r::train::SampleConfig::default().busy_fraction, value_parser = |s: &str| ranges::FRACTION.parse(s))]
+    pub busy_fraction: f64,
     /// Largest frame stride (the paper: 1 to 4), 1..=64.
     #[arg(long, default_value_t = 4, value_parser = |s: &str| ranges::CLIP_STRIDE.parse_usize(s))]
     pub max_stride: usize,
@@ -179,6 +183,11 @@ fn options(
     set(&mut o.lr1, "lr1", args.lr1);
     set(&mut o.lr2, "lr2", args.lr2);
     set(&mut o.fast_factor, "fast_factor", args.fast_factor);
+    set(
+        &mut o.sample.busy_fraction,
+        "busy_fraction",
+        args.busy_fraction,
+    );
     set(&mut o.weights.motion, "motion_weight", args.motion_weight);
     let set = |o: &mut usize, id: &str, v: usize| {
         if given(id) {
@@ -270,5 +279,8 @@ pub fn run(args: Args, given: &dyn Fn(&str) -> bool) -> anyhow::Result<()> {
         n / h.seconds.max(1e-9),
         png.display()
     );
+    if trainer.times.steps > 0 {
+        tracing::info!("{}", trainer.times.summary());
+    }
     Ok(())
 }
