@@ -18,6 +18,7 @@ pub mod recover;
 pub mod replay;
 pub mod source;
 pub mod synth_bag;
+pub mod viewing;
 pub mod writer;
 
 pub use error::BagError;
@@ -26,4 +27,5 @@ pub use reader::{BagReader, DataCrc, ReadStats, SkippedChunk, DEFAULT_RECORD_LEN
 pub use recover::{recover, RecoverSummary};
 pub use replay::{replay, ReplayOptions, ReplaySummary};
 pub use source::BagSource;
+pub use viewing::{ViewingGuide, WrittenTopic};
 pub use writer::{is_single_file_output, BagWriter, Qos};

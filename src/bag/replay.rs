@@ -191,11 +191,30 @@ pub struct ReplaySummary {
     /// The replay was stopped by [`ReplayOptions::interrupt`]; the outputs cover the part
     /// before.
     pub interrupted: bool,
+    /// The output's topics as the writer recorded them, with their message counts.
+    pub written_topics: Vec<super::viewing::WrittenTopic>,
+    /// The namespace the output topics were resolved under and the odometry frame, for
+    /// [`ReplaySummary::viewing_guide`].
+    pub namespace: String,
+    pub odom_frame: String,
 }
 
 impl ReplaySummary {
     pub fn frames_dropped(&self) -> u64 {
         self.dropped.values().sum()
+    }
+
+    /// Where to look at the output: the file, the viewers and their layouts, the fixed frame
+    /// and what each written topic carries.
+    pub fn viewing_guide(&self) -> super::viewing::ViewingGuide<'_> {
+        super::viewing::ViewingGuide {
+            output: &self.output,
+            topics: &self.written_topics,
+            namespace: &self.namespace,
+            odom_frame: &self.odom_frame,
+            image_topic: self.image_topic.as_deref(),
+            info_topic: self.info_topic.as_deref(),
+        }
     }
 
     pub fn mean_latency(&self) -> Option<Duration> {
@@ -675,6 +694,8 @@ pub fn replay(
         output: output.to_path_buf(),
         image_topic: opts.image_topic.clone(),
         info_topic: opts.info_topic.clone(),
+        namespace: opts.namespace.clone(),
+        odom_frame: opts.engine.world.odom_frame.clone(),
         ..Default::default()
     };
     let mut writer = BagWriter::create_output(output, None).map_err(BagError::Write)?;
@@ -943,6 +964,7 @@ pub fn replay(
         return Err(BagError::NoFramesUsed(Box::new(summary)));
     }
     summary.messages_written = writer.messages();
+    summary.written_topics = writer.written_topics();
     summary.output = writer
         .finish()
         .with_context(|| format!("cannot complete output {}", output.display()))

@@ -302,6 +302,18 @@ impl BagWriter {
         self.messages
     }
 
+    /// Every topic added so far, by name, with its type and the messages written to it.
+    pub fn written_topics(&self) -> Vec<super::viewing::WrittenTopic> {
+        self.topics
+            .values()
+            .map(|t| super::viewing::WrittenTopic {
+                name: t.name.clone(),
+                type_name: t.type_name.clone(),
+                messages: t.message_count,
+            })
+            .collect()
+    }
+
     /// Writes the summary and footer, and renames the file to its final name; for a directory
     /// output, then writes metadata.yaml and renames the directory into place. Returns the
     /// final path (the file, or the directory).

@@ -269,6 +269,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
         std::process::exit(code);
     }
+    eprint!("{}", summary.viewing_guide());
     Ok(())
 }
 
