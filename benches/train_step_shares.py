@@ -13,6 +13,8 @@ that matches, in this order:
   autograd      candle's gradient bookkeeping: the zero-filled buffers and the additions that
                 accumulate each node's gradient (GradStore::or_insert, the adds under backward)
   waiting       threads spinning or sleeping between parallel ops (rayon's and candle's pools)
+  elementwise on candle's pool thread   candle's worker's share of an elementwise op (its
+                stack does not say which)
   everything else, by the candle op or dept3r kernel nearest the leaf
 and the table gives each class's share of the step samples. Threads are summed, so with two
 threads a share is of CPU time, not of wall time.
@@ -50,10 +52,19 @@ def frame_name(line):
 def classify(frames):
     joined = "\n".join(frames)
     leaf = frames[0]
-    if PRODUCT.search(leaf):
+    if any(PRODUCT.search(f) for f in frames[:3]):
         return "products"
-    if "train::data::" in joined or "dept3r::synth::" in joined:
-        return "data"
+    if any("candle_core::utils::call_trampoline" in f for f in frames[:4]):
+        return "elementwise on candle's pool thread"
+    # The first frame from the leaf that names one of these decides (deeper frames of a pool
+    # thread's stack can be stale: dwarf unwinding reads whatever the stack holds there).
+    for f in frames:
+        if re.search(r"candle_core::(tensor|backprop|cpu_backend|storage)|dept3r::(kernels|model)", f):
+            break
+        if re.search(r"dept3r::train::data::|dept3r::synth::(render|scene|texture|motion)", f):
+            return "data"
+        if "Adam::step" in f:
+            return "optimiser"
     if "Adam::step" in joined:
         return "optimiser"
     if re.search(r"BarrierGuard|rayon_core::(registry::WorkerThread::wait|sleep)|"

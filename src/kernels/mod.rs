@@ -22,6 +22,7 @@ mod conv_avx512;
 mod correlation;
 mod linear;
 mod math;
+mod norm;
 mod resize;
 mod scratch;
 #[cfg(test)]
@@ -38,6 +39,7 @@ pub use conv::{channel_bias, conv3x3, conv3x3_bias_differentiable, conv3x3_diffe
 pub use correlation::FeaturePyramid;
 pub use linear::{gelu_erf, linear};
 pub use math::{erf, gelu};
+pub use norm::{layer_norm_differentiable, softmax_last_dim_differentiable};
 pub use resize::{resize_bilinear_taps, resize_bilinear_taps_differentiable};
 pub(crate) use threading::on_pool;
 pub use threading::{pin_thread_count, shorten_candle_spin_for_training, tune_allocator};

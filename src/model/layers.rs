@@ -42,6 +42,8 @@ pub struct LayerNorm {
     eps: f64,
     /// The composed form (a backward pass) instead of candle's fused op.
     differentiable: bool,
+    /// Training on the CPU kernels: the one-op form with its backward pass.
+    cpu_kernels: bool,
 }
 
 impl LayerNorm {
@@ -51,6 +53,7 @@ impl LayerNorm {
             bias: Some(vb.get(dim, "bias")?),
             eps,
             differentiable: backend.is_differentiable(),
+            cpu_kernels: backend.cpu_kernels(),
         })
     }
 
@@ -62,6 +65,7 @@ impl LayerNorm {
             bias: None,
             eps,
             differentiable: backend.is_differentiable(),
+            cpu_kernels: backend.cpu_kernels(),
         }
     }
 
@@ -92,6 +96,29 @@ impl LayerNorm {
 
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if self.differentiable && self.cpu_kernels && x.dtype() == DType::F32 {
+            // One op with its backward pass instead of eight nodes (crate::kernels::norm).
+            let dim = x.dim(D::Minus1)?;
+            let ones;
+            let zeros;
+            let w = match &self.weight {
+                Some(w) => w,
+                None => {
+                    ones = Tensor::ones(dim, x.dtype(), x.device())?;
+                    &ones
+                }
+            };
+            let b = match &self.bias {
+                Some(b) => b,
+                None => {
+                    zeros = Tensor::zeros(dim, x.dtype(), x.device())?;
+                    &zeros
+                }
+            };
+            if w.dtype() == DType::F32 && b.dtype() == DType::F32 {
+                return crate::kernels::layer_norm_differentiable(x, w, b, self.eps);
+            }
+        }
         if self.differentiable || x.dtype() != DType::F32 {
             return self.forward_composed(x);
         }
@@ -108,8 +135,13 @@ impl Module for LayerNorm {
     }
 }
 
-/// Softmax over the last axis: fused for inference, composed (max-subtracted) for training.
-pub fn softmax_last_dim(x: &Tensor, differentiable: bool) -> Result<Tensor> {
+/// Softmax over the last axis: fused for inference; for training one op with its backward
+/// pass on the CPU kernels (f32), composed (max-subtracted) elsewhere.
+pub fn softmax_last_dim(x: &Tensor, backend: Backend) -> Result<Tensor> {
+    let differentiable = backend.is_differentiable();
+    if differentiable && backend.cpu_kernels() && x.dtype() == DType::F32 {
+        return crate::kernels::softmax_last_dim_differentiable(x);
+    }
     if differentiable {
         let max = x.max_keepdim(D::Minus1)?;
         let e = x.broadcast_sub(&max)?.exp()?;
@@ -494,7 +526,6 @@ pub fn scaled_dot_product_attention(
             return kernels::blocked_attention(q, k, v, host.head_kernel(false));
         }
     }
-    let differentiable = backend.is_differentiable();
     let (b, h, n, hd) = q.dims4()?;
     let nk = k.dim(2)?;
     let scale = 1.0 / (hd as f64).sqrt();
@@ -502,9 +533,9 @@ pub fn scaled_dot_product_attention(
     // Low-precision products keep the softmax in f32 (as fused attention kernels do).
     let softmax = |scores: &Tensor| -> Result<Tensor> {
         if scores.dtype() == DType::F32 {
-            softmax_last_dim(scores, differentiable)
+            softmax_last_dim(scores, backend)
         } else {
-            softmax_last_dim(&scores.to_dtype(DType::F32)?, differentiable)?
+            softmax_last_dim(&scores.to_dtype(DType::F32)?, backend)?
                 .to_dtype(scores.dtype())
         }
     };
@@ -619,6 +650,7 @@ mod tests {
             bias: Some(b),
             eps: 1e-5,
             differentiable: false,
+            cpu_kernels: true,
         };
         let d = max_abs(&ln.forward(&x).unwrap(), &ln.forward_composed(&x).unwrap());
         assert!(d < 1e-5, "fused vs composed layer norm differ by {d}");
