@@ -97,11 +97,24 @@ fn partial_of(out: &Path, pid: u32) -> PathBuf {
 
 /// Waits until the child's partial file holds more than the header (at least one window was
 /// flushed as a chunk).
+/// Messages the reader finds in a partial file now (0 while it holds only the header and the
+/// schema and channel records, which for every output type pass 16 KiB before the first chunk).
+fn messages_in(partial: &Path) -> usize {
+    let Ok(mut r) = BagReader::open(partial, 1 << 28) else {
+        return 0;
+    };
+    let mut n = 0;
+    while let Ok(Some(_)) = r.next_message() {
+        n += 1;
+    }
+    n
+}
+
 fn wait_for_flushed_window(g: &mut Guard, partial: &Path, log: &Path) {
     let t = Instant::now();
     loop {
         let len = std::fs::metadata(partial).map(|m| m.len()).unwrap_or(0);
-        if len > 16 << 10 {
+        if len > 16 << 10 && messages_in(partial) > 0 {
             return;
         }
         if let Some(st) = g.0.try_wait().unwrap() {

@@ -535,8 +535,7 @@ pub fn scaled_dot_product_attention(
         if scores.dtype() == DType::F32 {
             softmax_last_dim(scores, backend)
         } else {
-            softmax_last_dim(&scores.to_dtype(DType::F32)?, backend)?
-                .to_dtype(scores.dtype())
+            softmax_last_dim(&scores.to_dtype(DType::F32)?, backend)?.to_dtype(scores.dtype())
         }
     };
     let rows_per_chunk = (MAX_SCORE_ELEMS / (b * h * nk).max(1)).max(1);

@@ -21,7 +21,7 @@ pub struct NextClip {
 enum Clip {
     Rendering(JoinHandle<anyhow::Result<Sample>>),
     /// No thread could be started, so the clip was rendered on the caller's.
-    Rendered(anyhow::Result<Sample>),
+    Rendered(Box<anyhow::Result<Sample>>),
 }
 
 impl NextClip {
@@ -39,7 +39,7 @@ impl NextClip {
             .spawn(move || sample(data_seed, step as u64, &thread_cfg, phase, patch));
         let clip = match spawned {
             Ok(handle) => Clip::Rendering(handle),
-            Err(_) => Clip::Rendered(sample(data_seed, step as u64, &cfg, phase, patch)),
+            Err(_) => Clip::Rendered(Box::new(sample(data_seed, step as u64, &cfg, phase, patch))),
         };
         Self { step, phase, clip }
     }
@@ -53,7 +53,7 @@ impl NextClip {
                 Ok(clip) => clip?,
                 Err(_) => anyhow::bail!("rendering the clip of step {} panicked", self.step),
             },
-            Clip::Rendered(clip) => clip?,
+            Clip::Rendered(clip) => (*clip)?,
         };
         Ok((self.step == step && self.phase == phase).then_some(clip))
     }

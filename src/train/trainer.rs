@@ -500,14 +500,14 @@ pub fn batch_loss(
 
 /// The model's forward pass on a batch (its query frame and intrinsics).
 pub fn batch_forward(model: &Dept3r, batch: &Batch) -> anyhow::Result<Predictions> {
-    Ok(model.forward_with(
+    model.forward_with(
         &batch.images,
         Some(&batch.intrinsics),
         &ForwardOptions {
             query: batch.query,
             ..Default::default()
         },
-    )?)
+    )
 }
 
 /// The weighted loss of a forward pass's predictions against the batch, and its parts.
