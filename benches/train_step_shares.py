@@ -7,7 +7,7 @@ the trainer's step loop (`Trainer::run`) to the first one of the evaluation at i
 bench's command evaluates only after its last step). Each sample is put in the first class
 that matches, in this order:
   products      the matrix-product microkernels and packing (gemm) and the 3x3 convolution's
-                direct microkernel: the multiply-adds themselves
+                direct microkernels (AVX-512, AVX2): the multiply-adds themselves
   data          rendering and normalising the training clips
   optimiser     gradient clipping and Adam
   autograd      candle's gradient bookkeeping: the zero-filled buffers and the additions that
@@ -26,7 +26,7 @@ import re
 import sys
 
 PRODUCT = re.compile(r"gemm_f32::microkernel|gemm_common::(pack|gemm)|gemm_f32::gemm|"
-                     r"conv_avx512|dept3r::kernels::amx")
+                     r"conv_direct::micro|dept3r::kernels::amx")
 
 
 def samples(path):

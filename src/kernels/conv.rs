@@ -5,8 +5,8 @@
 //! "wide" output grid of H x (W+2) (two throw-away columns per row), the window of every
 //! kernel tap is then one contiguous run of each padded channel plane, so each of the 9 taps is
 //! a single GEMM `[Cout, Cin] x [Cin, H*(W+2)]` accumulated in place. Same maths, full GEMM
-//! speed, and only the padded copy as extra memory. On AVX-512 CPUs the inference pass runs
-//! the same wide-grid layout through the register-blocked microkernel of `conv_avx512.rs`
+//! speed, and only the padded copy as extra memory. On AVX-512 and AVX2 (FMA) CPUs the pass runs
+//! the same wide-grid layout through the register-blocked microkernels of `conv_direct.rs`
 //! instead of gemm (output channels a multiple of 8: every DPT layer).
 //!
 //! The backward pass uses the same trick: the input gradient is this convolution of the output
@@ -16,7 +16,7 @@
 //! whole-image-kernel conv) ran on scalar dot products and took about half of a training step.
 //! Non-CPU devices and other dtypes use candle's conv2d (the model's `Conv3x3` decides).
 
-use super::conv_avx512 as conv_kernel;
+use super::conv_direct as conv_kernel;
 use super::f32_contiguous;
 use super::scratch::with_scratch;
 use super::threading::{chunks_for_each, for_each_index, map_collect, num_threads, threaded};

@@ -18,7 +18,7 @@ mod attention;
 #[cfg(target_arch = "x86_64")]
 mod attention_avx512;
 mod conv;
-mod conv_avx512;
+mod conv_direct;
 mod correlation;
 mod linear;
 mod math;

@@ -1,13 +1,19 @@
-//! The register-blocked AVX-512 microkernel of the 3x3 convolution's forward pass.
+//! The register-blocked microkernels of the 3x3 convolution's forward pass, for AVX-512 and
+//! AVX2 (with FMA).
 //!
 //! Per tap, the shifted-GEMM formulation in `conv.rs` hands gemm a `[Cout, Cin] x [Cin, cols]`
 //! product, and gemm packs both operands again for each of the 9 taps of every column tile:
 //! the DPT heads' convolutions ran at 110-230 GFLOP/s against ~300 for large GEMMs. Here the
 //! weights are packed once per call as `[Cout/8][Cin][9 taps][8]`, and each microkernel call
-//! keeps an 8-channel x 48-column block of outputs in 24 zmm registers while it runs over the
-//! 9 taps of a block of 64 input channels, reading the input straight from the padded planes
-//! (one unaligned load per 16 columns; the 3 taps of a kernel row read the same cache lines).
+//! keeps an 8-channel x 48-column block of outputs in registers while it runs over the 9 taps
+//! of a block of 64 input channels, reading the input straight from the padded planes (one
+//! unaligned load per vector of columns; the 3 taps of a kernel row read the same cache lines).
 //! No packing of the input; each output is loaded and stored once per channel block.
+//! - AVX-512: the whole 8 x 48 block in 24 zmm accumulators.
+//! - AVX2: 16 ymm registers hold a quarter of it (4 channels x 24 columns, 12 accumulators, 3
+//!   input vectors and the broadcast weight), so the block runs as four quarters, each over all
+//!   the taps. With 16-32 input channels (the DPT heads), gemm's per-tap products are short
+//!   and pass their accumulators through memory 9 times; here they stay in registers.
 
 use super::threading::chunks_for_each;
 
@@ -16,11 +22,13 @@ pub(super) const CO_BLOCK: usize = 8;
 /// Wide-grid columns per microkernel call (3 vectors of 16 lanes).
 pub(super) const COLS: usize = 48;
 
-/// Whether this CPU and shape can take the microkernel.
+/// Whether this CPU and shape can take a microkernel.
 pub(super) fn available(cout: usize) -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        cout > 0 && cout.is_multiple_of(CO_BLOCK) && std::is_x86_feature_detected!("avx512f")
+        cout > 0
+            && cout.is_multiple_of(CO_BLOCK)
+            && (std::is_x86_feature_detected!("avx512f") || avx2_fma())
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -91,7 +99,8 @@ pub(super) fn conv_tile(
     assert!(cin == 0 || (cin - 1) * input.plane + max_offset + j0 + cols <= input.x.len());
     #[cfg(target_arch = "x86_64")]
     {
-        assert!(std::is_x86_feature_detected!("avx512f"));
+        let avx512 = std::is_x86_feature_detected!("avx512f");
+        assert!(avx512 || avx2_fma());
         let zero = [0f32; CO_BLOCK];
         for ci0 in (0..cin.max(1)).step_by(CI_BLOCK) {
             let kc = CI_BLOCK.min(cin - ci0);
@@ -108,15 +117,19 @@ pub(super) fn conv_tile(
                 for c0 in (0..cols).step_by(COLS) {
                     let out = &mut dst[blk * CO_BLOCK * ld + c0..];
                     let x = &input.x[ci0 * input.plane + j0 + c0..];
-                    // SAFETY: avx512f is present (asserted). The asserts above bound every
-                    // access: input reads reach at most (cin-1)*plane + max_offset + j0 +
-                    // cols - 1; the accesses to `out` are CO_BLOCK rows of stride ld, COLS
-                    // floats each, which the dst length check covers.
+                    // SAFETY: avx512f, or avx2 and fma, are present (asserted). The asserts
+                    // above bound every access: input reads reach at most (cin-1)*plane +
+                    // max_offset + j0 + cols - 1; the accesses to `out` are CO_BLOCK rows of
+                    // stride ld, COLS floats each, which the dst length check covers.
                     unsafe {
-                        if relu && last {
-                            micro_8x48::<true>(x, input, kc, w, init, out.as_mut_ptr(), ld);
-                        } else {
-                            micro_8x48::<false>(x, input, kc, w, init, out.as_mut_ptr(), ld);
+                        let o = out.as_mut_ptr();
+                        match (avx512, relu && last) {
+                            (true, true) => micro_8x48::<true>(x, input, kc, w, init, o, ld),
+                            (true, false) => micro_8x48::<false>(x, input, kc, w, init, o, ld),
+                            (false, true) => micro_8x48_avx2::<true>(x, input, kc, w, init, o, ld),
+                            (false, false) => {
+                                micro_8x48_avx2::<false>(x, input, kc, w, init, o, ld)
+                            }
                         }
                     }
                 }
@@ -198,6 +211,77 @@ unsafe fn micro_8x48<const RELU: bool>(
     }
 }
 
+/// Whether the CPU has AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+fn avx2_fma() -> bool {
+    std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+}
+
+/// [`micro_8x48`] for AVX2: the same 8 x 48 block and inputs, as four quarters of 4 channels x
+/// 24 columns (12 ymm accumulators each), each over all `kc` channels and 9 taps.
+///
+/// # Safety
+/// The CPU must support AVX2 and FMA; otherwise as [`micro_8x48`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn micro_8x48_avx2<const RELU: bool>(
+    x: &[f32],
+    input: &TapInput,
+    kc: usize,
+    w: &[f32],
+    init: Init,
+    out: *mut f32,
+    ld: usize,
+) {
+    use std::arch::x86_64::*;
+    const CH: usize = CO_BLOCK / 2;
+    const QCOLS: usize = COLS / 2;
+    for half in 0..2 {
+        for part in 0..2 {
+            let (c0, col0) = (half * CH, part * QCOLS);
+            let mut acc = [_mm256_setzero_ps(); 3 * CH];
+            for r in 0..CH {
+                for v in 0..3 {
+                    acc[3 * r + v] = match init {
+                        Init::Bias(b) => _mm256_set1_ps(b[c0 + r]),
+                        Init::Load => _mm256_loadu_ps(out.add((c0 + r) * ld + col0 + 8 * v)),
+                    };
+                }
+            }
+            let (xp, wp) = (x.as_ptr().add(col0), w.as_ptr().add(c0));
+            for ci in 0..kc {
+                let xc = xp.add(ci * input.plane);
+                let wc = wp.add(ci * 9 * CO_BLOCK);
+                for t in 0..9 {
+                    let p = xc.add(input.offsets[t]);
+                    let x0 = _mm256_loadu_ps(p);
+                    let x1 = _mm256_loadu_ps(p.add(8));
+                    let x2 = _mm256_loadu_ps(p.add(16));
+                    let wt = wc.add(t * CO_BLOCK);
+                    for r in 0..CH {
+                        let a = _mm256_broadcast_ss(&*wt.add(r));
+                        acc[3 * r] = _mm256_fmadd_ps(a, x0, acc[3 * r]);
+                        acc[3 * r + 1] = _mm256_fmadd_ps(a, x1, acc[3 * r + 1]);
+                        acc[3 * r + 2] = _mm256_fmadd_ps(a, x2, acc[3 * r + 2]);
+                    }
+                }
+            }
+            let zero = _mm256_setzero_ps();
+            for r in 0..CH {
+                let row = out.add((c0 + r) * ld + col0);
+                for v in 0..3 {
+                    let y = if RELU {
+                        _mm256_max_ps(acc[3 * r + v], zero)
+                    } else {
+                        acc[3 * r + v]
+                    };
+                    _mm256_storeu_ps(row.add(8 * v), y);
+                }
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -207,7 +291,7 @@ mod tests {
     #[test]
     fn tile_matches_scalar_reference() {
         if !available(16) {
-            eprintln!("no AVX-512 here: skipped");
+            eprintln!("neither AVX-512 nor AVX2 with FMA here: skipped");
             return;
         }
         // 130 input channels: three channel blocks, the last one partial.
