@@ -171,83 +171,88 @@ impl CustomOp2 for Conv3x3KernelGrad {
         let (pw, plane, wide) = (grid.qw, grid.plane, grid.wide());
         // Every image's padded input, and its output gradient on the wide grid (the spare
         // columns stay zero, so the throw-away outputs of the forward pass contribute nothing).
-        let mut padded = vec![0f32; n * cin * plane];
-        let mut gwide = vec![0f32; n * cout * wide];
-        for b in 0..n {
-            grid.fill(
-                &x[b * cin * h * wd..(b + 1) * cin * h * wd],
-                cin,
-                h,
-                wd,
-                &mut padded[b * cin * plane..(b + 1) * cin * plane],
-            );
-            let gb = &g[b * cout * h * wd..(b + 1) * cout * h * wd];
-            let wb = &mut gwide[b * cout * wide..(b + 1) * cout * wide];
-            for (plane_g, plane_w) in gb.chunks_exact(h * wd).zip(wb.chunks_exact_mut(wide)) {
-                for (j, len) in grid.valid_runs(0, wide) {
-                    let (y, xx) = (j / pw, j % pw);
-                    plane_w[j..j + len].copy_from_slice(&plane_g[y * wd + xx..][..len]);
+        // The padded planes go in the thread's scratch buffer, as in the forward pass (`fill`
+        // writes every element); the wide gradient must start at zero.
+        let taps = with_scratch(&PADDED, n * cin * plane, |padded| {
+            let mut gwide = vec![0f32; n * cout * wide];
+            for b in 0..n {
+                grid.fill(
+                    &x[b * cin * h * wd..(b + 1) * cin * h * wd],
+                    cin,
+                    h,
+                    wd,
+                    &mut padded[b * cin * plane..(b + 1) * cin * plane],
+                );
+                let gb = &g[b * cout * h * wd..(b + 1) * cout * h * wd];
+                let wb = &mut gwide[b * cout * wide..(b + 1) * cout * wide];
+                for (plane_g, plane_w) in gb.chunks_exact(h * wd).zip(wb.chunks_exact_mut(wide)) {
+                    for (j, len) in grid.valid_runs(0, wide) {
+                        let (y, xx) = (j / pw, j % pw);
+                        plane_w[j..j + len].copy_from_slice(&plane_g[y * wd + xx..][..len]);
+                    }
                 }
             }
-        }
-        // The sums run over the grid's columns: a [Cout, Cin] result per tap is too small for
-        // gemm to split over threads, so the columns are split instead, each piece summing into
-        // its own partial kernel, and the partials are added at the end.
-        let work = n * 9 * cout * cin * wide;
-        let pieces = if threaded(work) {
-            (2 * num_threads()).div_ceil(n).max(1)
-        } else {
-            1
-        };
-        let piece = wide.div_ceil(pieces).max(1);
-        let partials = map_collect(n * pieces, work, |task| {
-            let (b, p) = (task / pieces, task % pieces);
-            let j0 = (p * piece).min(wide);
-            let len = piece.min(wide - j0);
-            let mut taps = vec![0f32; 9 * cout * cin]; // [9][Cout][Cin]
-            if len == 0 {
-                return taps;
-            }
-            let lhs = &gwide[b * cout * wide..(b + 1) * cout * wide];
-            let rhs = &padded[b * cin * plane..(b + 1) * cin * plane];
-            for t in 0..9 {
-                let offset = (t / 3) * pw + t % 3;
-                // SAFETY: dst is the [Cout, Cin] block of tap t inside `taps`; lhs reads
-                // columns j0..j0+len of the cout x wide row-major `lhs`; rhs element (j, ci) is
-                // rhs[ci * plane + offset + j0 + j] with offset + j0 + j < (h+2) * pw + 2 =
-                // plane. All are live Vecs of these sizes.
-                unsafe {
-                    gemm::gemm(
-                        cout,
-                        cin,
-                        len,
-                        taps.as_mut_ptr().add(t * cout * cin),
-                        1,
-                        cin as isize,
-                        false,
-                        lhs.as_ptr().add(j0),
-                        1,
-                        wide as isize,
-                        rhs.as_ptr().add(offset + j0),
-                        plane as isize,
-                        1,
-                        1.0,
-                        1.0,
-                        false,
-                        false,
-                        false,
-                        gemm::Parallelism::None,
-                    );
+            let padded = &*padded;
+            // The sums run over the grid's columns: a [Cout, Cin] result per tap is too small for
+            // gemm to split over threads, so the columns are split instead, each piece summing into
+            // its own partial kernel, and the partials are added at the end.
+            let work = n * 9 * cout * cin * wide;
+            let pieces = if threaded(work) {
+                (2 * num_threads()).div_ceil(n).max(1)
+            } else {
+                1
+            };
+            let piece = wide.div_ceil(pieces).max(1);
+            let partials = map_collect(n * pieces, work, |task| {
+                let (b, p) = (task / pieces, task % pieces);
+                let j0 = (p * piece).min(wide);
+                let len = piece.min(wide - j0);
+                let mut taps = vec![0f32; 9 * cout * cin]; // [9][Cout][Cin]
+                if len == 0 {
+                    return taps;
+                }
+                let lhs = &gwide[b * cout * wide..(b + 1) * cout * wide];
+                let rhs = &padded[b * cin * plane..(b + 1) * cin * plane];
+                for t in 0..9 {
+                    let offset = (t / 3) * pw + t % 3;
+                    // SAFETY: dst is the [Cout, Cin] block of tap t inside `taps`; lhs reads
+                    // columns j0..j0+len of the cout x wide row-major `lhs`; rhs element (j, ci) is
+                    // rhs[ci * plane + offset + j0 + j] with offset + j0 + j < (h+2) * pw + 2 =
+                    // plane. All are live Vecs of these sizes.
+                    unsafe {
+                        gemm::gemm(
+                            cout,
+                            cin,
+                            len,
+                            taps.as_mut_ptr().add(t * cout * cin),
+                            1,
+                            cin as isize,
+                            false,
+                            lhs.as_ptr().add(j0),
+                            1,
+                            wide as isize,
+                            rhs.as_ptr().add(offset + j0),
+                            plane as isize,
+                            1,
+                            1.0,
+                            1.0,
+                            false,
+                            false,
+                            false,
+                            gemm::Parallelism::None,
+                        );
+                    }
+                }
+                taps
+            });
+            let mut taps = vec![0f32; 9 * cout * cin];
+            for partial in &partials {
+                for (t, v) in taps.iter_mut().zip(partial) {
+                    *t += v;
                 }
             }
             taps
         });
-        let mut taps = vec![0f32; 9 * cout * cin];
-        for partial in &partials {
-            for (t, v) in taps.iter_mut().zip(partial) {
-                *t += v;
-            }
-        }
         let out = reorder_taps(&taps, cout, cin, false);
         Ok((CpuStorage::F32(out), Shape::from((cout, cin, 3, 3))))
     }
@@ -853,6 +858,25 @@ mod tests {
         }
     }
 
+    /// The gradients of `sum(y * r)` with respect to the input, kernel and bias (`r` a fixed
+    /// random weighting of the outputs, so every output element matters).
+    fn weighted_grads(y: &Tensor, r: &Tensor, args: [&Tensor; 3]) -> [Tensor; 3] {
+        let g = (y * r).unwrap().sum_all().unwrap().backward().unwrap();
+        args.map(|t| g.get(t).expect("gradient").clone())
+    }
+
+    /// Each of the input, kernel and bias gradients within 1e-3 of the reference's.
+    fn assert_grads_close(ours: &[Tensor; 3], theirs: &[Tensor; 3], case: &str) {
+        for (name, (a, b)) in ["input", "kernel", "bias"]
+            .iter()
+            .zip(ours.iter().zip(theirs))
+        {
+            assert_eq!(a.dims(), b.dims(), "{name}");
+            let d = max_abs_diff(a, b);
+            assert!(d < 1e-3, "{name}, {case}: {d}");
+        }
+    }
+
     #[test]
     fn gradients_match_candle_conv2d() {
         use candle_core::Var;
@@ -867,24 +891,13 @@ mod tests {
             let x = Var::randn(0f32, 1.0, (n, cin, h, w), &dev).unwrap();
             let k = Var::randn(0f32, 1.0, (cout, cin, 3, 3), &dev).unwrap();
             let b = Var::randn(0f32, 1.0, cout, &dev).unwrap();
-            // A fixed random weighting of the outputs, so every output element matters.
             let r = Tensor::randn(0f32, 1.0, (n, cout, h, w), &dev).unwrap();
-            let grads = |y: Tensor| {
-                let g = (y * &r).unwrap().sum_all().unwrap().backward().unwrap();
-                [x.as_tensor(), k.as_tensor(), b.as_tensor()]
-                    .map(|t| g.get(t).expect("gradient").clone())
-            };
+            let args = [x.as_tensor(), k.as_tensor(), b.as_tensor()];
             let y = conv3x3_differentiable(x.as_tensor(), k.as_tensor()).unwrap();
-            let ours = grads(channel_bias(&y, b.as_tensor(), true).unwrap());
-            let theirs = grads(candle_conv(x.as_tensor(), k.as_tensor(), b.as_tensor(), 1));
-            for (name, (a, b)) in ["input", "kernel", "bias"]
-                .iter()
-                .zip(ours.iter().zip(&theirs))
-            {
-                assert_eq!(a.dims(), b.dims(), "{name}");
-                let d = max_abs_diff(a, b);
-                assert!(d < 1e-3, "{name} {n} {cin} {cout} {h} {w}: {d}");
-            }
+            let ours = weighted_grads(&channel_bias(&y, b.as_tensor(), true).unwrap(), &r, args);
+            let composed = candle_conv(x.as_tensor(), k.as_tensor(), b.as_tensor(), 1);
+            let theirs = weighted_grads(&composed, &r, args);
+            assert_grads_close(&ours, &theirs, &format!("{n} {cin} {cout} {h} {w}"));
         }
     }
 
@@ -900,33 +913,21 @@ mod tests {
                 let k = Var::randn(0f32, 1.0, (cout, cin, 3, 3), &dev).unwrap();
                 let b = Var::randn(0f32, 1.0, cout, &dev).unwrap();
                 let r = Tensor::randn(0f32, 1.0, (n, cout, h, w), &dev).unwrap();
-                let grads = |y: Tensor| {
-                    let g = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
-                    let gs = [x.as_tensor(), k.as_tensor(), b.as_tensor()]
-                        .map(|t| g.get(t).expect("gradient").clone());
-                    (y, gs)
-                };
-                let (ya, ours) = grads(
+                let args = [x.as_tensor(), k.as_tensor(), b.as_tensor()];
+                let fused =
                     conv3x3_bias_differentiable(x.as_tensor(), k.as_tensor(), b.as_tensor(), relu)
-                        .unwrap(),
-                );
+                        .unwrap();
                 let composed = candle_conv(x.as_tensor(), k.as_tensor(), b.as_tensor(), 1);
                 let composed = if relu {
                     composed.relu().unwrap()
                 } else {
                     composed
                 };
-                let (yb, theirs) = grads(composed);
                 let case = format!("relu {relu}, {n} {cin} {cout} {h} {w}");
-                assert!(max_abs_diff(&ya, &yb) < 1e-4, "value, {case}");
-                for (name, (a, b)) in ["input", "kernel", "bias"]
-                    .iter()
-                    .zip(ours.iter().zip(&theirs))
-                {
-                    assert_eq!(a.dims(), b.dims(), "{name}");
-                    let d = max_abs_diff(a, b);
-                    assert!(d < 1e-3, "{name}, {case}: {d}");
-                }
+                assert!(max_abs_diff(&fused, &composed) < 1e-4, "value, {case}");
+                let ours = weighted_grads(&fused, &r, args);
+                let theirs = weighted_grads(&composed, &r, args);
+                assert_grads_close(&ours, &theirs, &case);
             }
         }
     }
