@@ -7,7 +7,8 @@ the trainer's step loop (`Trainer::run`) to the first one of the evaluation at i
 bench's command evaluates only after its last step). Each sample is put in the first class
 that matches, in this order:
   products      the matrix-product microkernels and packing (gemm) and the 3x3 convolution's
-                direct microkernels (AVX-512, AVX2): the multiply-adds themselves
+                direct microkernels (AVX-512, AVX2; a sample counts when one of its four
+                frames nearest the leaf is one): the multiply-adds themselves
   data          rendering and normalising the training clips
   optimiser     gradient clipping and Adam
   autograd      candle's gradient bookkeeping: the zero-filled buffers and the additions that
@@ -25,8 +26,10 @@ import collections
 import re
 import sys
 
+# perf names an inlined frame without its module path, and the convolution's microkernels are
+# inlined into `conv_direct::conv_tile` (their leaves are the FMA, broadcast and load intrinsics).
 PRODUCT = re.compile(r"gemm_f32::microkernel|gemm_common::(pack|gemm)|gemm_f32::gemm|"
-                     r"conv_direct::micro|dept3r::kernels::amx")
+                     r"conv_direct::micro|^micro_8x48|dept3r::kernels::amx")
 
 
 def samples(path):
@@ -52,7 +55,7 @@ def frame_name(line):
 def classify(frames):
     joined = "\n".join(frames)
     leaf = frames[0]
-    if any(PRODUCT.search(f) for f in frames[:3]):
+    if any(PRODUCT.search(f) for f in frames[:4]):
         return "products"
     if any("candle_core::utils::call_trampoline" in f for f in frames[:4]):
         return "elementwise on candle's pool thread"

@@ -221,6 +221,12 @@ pub struct EvalRecord {
     pub tracking_static_apd: Option<f64>,
     pub reconstruction_apd: Option<f64>,
     pub reconstruction_epe: Option<f64>,
+    /// The motion head's scene-flow EPE, and zero motion's at the same points (the motion row
+    /// of `dept3r eval`; absent from the histories of runs that predate it).
+    #[serde(default)]
+    pub motion_epe: Option<f64>,
+    #[serde(default)]
+    pub motion_zero_epe: Option<f64>,
 }
 
 /// What a run has done so far (the resumable state besides weights and optimiser).
@@ -593,6 +599,8 @@ fn eval_record(step: usize, r: &EvalReport) -> EvalRecord {
         tracking_static_apd: r.tracking_static.map(|x| x.apd),
         reconstruction_apd: r.reconstruction_model.map(|x| x.apd),
         reconstruction_epe: r.reconstruction_model.map(|x| x.epe),
+        motion_epe: r.motion_model.map(|x| x.epe),
+        motion_zero_epe: r.motion_zero.map(|x| x.epe),
     }
 }
 
@@ -952,4 +960,47 @@ fn lap(clock: &mut std::time::Instant) -> f64 {
     let seconds = (now - *clock).as_secs_f64();
     *clock = now;
     seconds
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::eval::Row;
+
+    fn row(apd: f64, epe: f64) -> Option<Row> {
+        Some(Row {
+            apd,
+            epe,
+            sequences: 2,
+            points: 10,
+        })
+    }
+
+    #[test]
+    fn the_periodic_evaluation_keeps_the_motion_rows() {
+        let report = EvalReport {
+            tracking_model: row(30.0, 0.9),
+            tracking_static: row(29.0, 1.0),
+            reconstruction_model: row(31.0, 0.8),
+            motion_model: row(0.0, 0.05),
+            motion_zero: row(0.0, 0.11),
+            ..EvalReport::from_sequences(Vec::new())
+        };
+        let rec = eval_record(500, &report);
+        assert_eq!(rec.step, 500);
+        assert_eq!(rec.tracking_apd, Some(30.0));
+        assert_eq!(rec.reconstruction_epe, Some(0.8));
+        assert_eq!(rec.motion_epe, Some(0.05));
+        assert_eq!(rec.motion_zero_epe, Some(0.11));
+    }
+
+    #[test]
+    fn a_history_without_the_motion_rows_still_loads() {
+        let old = r#"{"step":2000,"tracking_apd":24.9,"tracking_static_apd":24.9,
+            "reconstruction_apd":23.3,"reconstruction_epe":1.17}"#;
+        let rec: EvalRecord = serde_json::from_str(old).unwrap();
+        assert_eq!(rec.reconstruction_apd, Some(23.3));
+        assert_eq!(rec.motion_epe, None);
+        assert_eq!(rec.motion_zero_epe, None);
+    }
 }

@@ -108,14 +108,16 @@ impl Progress for Bar {
 
     fn eval(&mut self, e: &EvalRecord) {
         let f = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.1}"));
+        let f3 = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.4}"));
         let line = format!(
-            "eval at step {}: tracking APD {} (static {}), reconstruction APD {} EPE {}",
+            "eval at step {}: tracking APD {} (static {}), reconstruction APD {} EPE {}, motion EPE {} (zero motion {})",
             e.step,
             f(e.tracking_apd),
             f(e.tracking_static_apd),
             f(e.reconstruction_apd),
-            e.reconstruction_epe
-                .map_or("-".into(), |v| format!("{v:.3}"))
+            f3(e.reconstruction_epe),
+            f3(e.motion_epe),
+            f3(e.motion_zero_epe),
         );
         if self.bar.is_hidden() {
             tracing::info!("{line}");
