@@ -17,6 +17,7 @@
 //! Non-CPU devices and other dtypes use candle's conv2d (the model's `Conv3x3` decides).
 
 use super::conv_direct as conv_kernel;
+use super::conv_kernel_grad::{self, KernelGradInput};
 use super::f32_contiguous;
 use super::scratch::with_scratch;
 use super::threading::{chunks_for_each, for_each_index, map_collect, num_threads, threaded};
@@ -213,6 +214,19 @@ impl CustomOp2 for Conv3x3KernelGrad {
                 }
                 let lhs = &gwide[b * cout * wide..(b + 1) * cout * wide];
                 let rhs = &padded[b * cin * plane..(b + 1) * cin * plane];
+                if conv_kernel_grad::available(cout) {
+                    let input = KernelGradInput {
+                        g: lhs,
+                        ld: wide,
+                        x: rhs,
+                        plane,
+                        offsets: std::array::from_fn(|t| (t / 3) * pw + t % 3),
+                        cout,
+                        cin,
+                    };
+                    conv_kernel_grad::accumulate(&input, j0, len, &mut taps);
+                    return taps;
+                }
                 for t in 0..9 {
                     let offset = (t / 3) * pw + t % 3;
                     // SAFETY: dst is the [Cout, Cin] block of tap t inside `taps`; lhs reads

@@ -19,6 +19,7 @@ mod attention;
 mod attention_avx512;
 mod conv;
 mod conv_direct;
+mod conv_kernel_grad;
 mod correlation;
 mod linear;
 mod math;
