@@ -6,9 +6,10 @@ Only samples taken while the steps ran count, on every thread: from the first sa
 the trainer's step loop (`Trainer::run`) to the first one of the evaluation at its end (the
 bench's command evaluates only after its last step). Each sample is put in the first class
 that matches, in this order:
-  products      the matrix-product microkernels and packing (gemm) and the 3x3 convolution's
-                direct microkernels (AVX-512, AVX2; a sample counts when one of its four
-                frames nearest the leaf is one): the multiply-adds themselves
+  products      the matrix-product microkernels and packing (gemm), the 3x3 convolution's
+                direct microkernels (AVX-512, AVX2) and its kernel gradient's (AVX2); a sample
+                counts when one of its four frames nearest the leaf is one: the multiply-adds
+                themselves
   data          rendering and normalising the training clips
   optimiser     gradient clipping and Adam
   autograd      candle's gradient bookkeeping: the zero-filled buffers and the additions that
@@ -27,9 +28,11 @@ import re
 import sys
 
 # perf names an inlined frame without its module path, and the convolution's microkernels are
-# inlined into `conv_direct::conv_tile` (their leaves are the FMA, broadcast and load intrinsics).
+# inlined into `conv_direct::conv_tile` and `conv_kernel_grad::accumulate` (their leaves are the
+# FMA, broadcast and load intrinsics).
 PRODUCT = re.compile(r"gemm_f32::microkernel|gemm_common::(pack|gemm)|gemm_f32::gemm|"
-                     r"conv_direct::micro|^micro_8x48|dept3r::kernels::amx")
+                     r"conv_direct::micro|^micro_8x48|^micro_4x3|conv_kernel_grad::micro|"
+                     r"dept3r::kernels::amx")
 
 
 def samples(path):

@@ -61,6 +61,11 @@ fn train_writes_weights_checkpoint_and_plot_then_resumes() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let text = String::from_utf8_lossy(&o.stderr).to_string();
     assert!(text.contains("from step 2"), "{text}");
+    // Steps 1 and 2 are phase 2: the run ends by comparing the motion loss with zero motion's.
+    assert!(
+        text.contains("motion loss over the last 2 phase-2 steps"),
+        "{text}"
+    );
     // Resuming with the flags left out continues the same run.
     let o = dept3r(&[
         "train",

@@ -117,6 +117,16 @@ pub fn dense_loss(
     })
 }
 
+/// The regression term a prediction of zero everywhere would score: `sum ||gt||` over the
+/// supervised pixels over their count. For the motion loss this is the zero-motion baseline the
+/// motion head has to beat (the trainer logs it beside the motion loss).
+pub fn zero_prediction_loss(gt: &Tensor, mask: &Tensor) -> Result<f64> {
+    let mask = mask.to_dtype(DType::F64)?;
+    let norm = gt.to_dtype(DType::F64)?.sqr()?.sum(D::Minus1)?.sqrt()?;
+    let count = mask.sum_all()?.to_scalar::<f64>()?.max(1.0);
+    Ok((norm * mask)?.sum_all()?.to_scalar::<f64>()? / count)
+}
+
 /// The total of [`dense_loss`] for training: on the CPU the fused op
 /// ([`super::fused_loss::fused_dense_loss`], one node of the graph instead of some sixty over
 /// the full-resolution maps), elsewhere the composed form.
@@ -248,6 +258,25 @@ mod tests {
         // One pixel pair along x, but only one side is supervised: no gradient term.
         assert!(scalar(l.grad.as_ref().unwrap()).abs() < 1e-12);
         assert!((scalar(&l.total) - 5.0 - want_conf).abs() < 1e-9);
+    }
+
+    #[test]
+    fn zero_prediction_loss_is_the_regression_term_of_a_zero_prediction() {
+        let gt = t(&[3.0, 4.0, 1.0, 0.0, 100.0, 100.0], &[1, 1, 1, 3, 2]);
+        let mask = t(&[1.0, 1.0, 0.0], &[1, 1, 1, 3]);
+        let zero = zero_prediction_loss(&gt, &mask).unwrap();
+        assert!((zero - 3.0).abs() < 1e-12, "(5 + 1) / 2, got {zero}");
+        let terms = DenseTerms {
+            conf: false,
+            grad: false,
+            alpha: 0.2,
+        };
+        let conf = t(&[1.0; 3], &[1, 1, 1, 3]);
+        let l = dense_loss(&gt.zeros_like().unwrap(), &conf, &gt, &mask, terms).unwrap();
+        assert!((scalar(&l.total) - zero).abs() < 1e-9);
+        // Nothing supervised: zero, not NaN.
+        let none = zero_prediction_loss(&gt, &mask.zeros_like().unwrap()).unwrap();
+        assert_eq!(none, 0.0);
     }
 
     #[test]

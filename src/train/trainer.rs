@@ -20,7 +20,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::data::{sample, Sample, SampleConfig};
-use super::losses::{camera_loss, dense_loss_total, DenseTerms, CONF_ALPHA};
+use super::losses::{camera_loss, dense_loss_total, zero_prediction_loss, DenseTerms, CONF_ALPHA};
 use super::optim::{Adam, ParamGroup, Schedule, STATE_PREFIX};
 use super::phase::{Phase, Phases};
 use super::prefetch::{NextClip, StepTimes};
@@ -209,6 +209,10 @@ pub struct LossRecord {
     pub depth: f64,
     pub point: f64,
     pub motion: f64,
+    /// Phase 2: the motion loss a zero-motion prediction would score on the same clip, the
+    /// baseline the motion head has to beat (absent from histories that predate it).
+    #[serde(default)]
+    pub motion_zero: f64,
     pub lr: f64,
     pub grad_norm: f64,
 }
@@ -242,6 +246,28 @@ pub struct History {
     pub adam_t: usize,
     /// Seconds spent training so far (over all resumed segments).
     pub seconds: f64,
+}
+
+impl History {
+    /// The mean motion loss of the last `last` phase-2 steps that logged a zero-motion
+    /// baseline, that baseline's mean over the same steps, and their count (`None` without any
+    /// such step). A ratio under 1 means the motion head beats predicting no motion.
+    pub fn motion_against_zero(&self, last: usize) -> Option<(f64, f64, usize)> {
+        let recent: Vec<&LossRecord> = self
+            .losses
+            .iter()
+            .rev()
+            .filter(|r| r.phase == Phase::Motion && r.motion_zero > 0.0)
+            .take(last)
+            .collect();
+        if recent.is_empty() {
+            return None;
+        }
+        let n = recent.len() as f64;
+        let motion = recent.iter().map(|r| r.motion).sum::<f64>() / n;
+        let zero = recent.iter().map(|r| r.motion_zero).sum::<f64>() / n;
+        Some((motion, zero, recent.len()))
+    }
 }
 
 /// Metadata keys of a training checkpoint.
@@ -546,7 +572,7 @@ pub fn predictions_loss(
         terms,
     )?;
     let mut total = ((&cam * w.camera)? + (&depth * w.depth)? + (&point * w.point)?)?;
-    let mut motion_v = 0.0;
+    let (mut motion_v, mut motion_zero) = (0.0, 0.0);
     if phase == Phase::Motion {
         let (Some(m), Some(mc)) = (&out.motion, &out.motion_conf) else {
             bail!("phase 2 needs a model with a motion head (config motion_head: true)");
@@ -558,6 +584,7 @@ pub fn predictions_loss(
         };
         let ml = dense_loss_total(m, mc, &batch.motion, &batch.motion_valid, mterms)?;
         motion_v = ml.to_scalar::<f32>()? as f64;
+        motion_zero = zero_prediction_loss(&batch.motion, &batch.motion_valid)?;
         total = (total + (ml * w.motion)?)?;
     }
     let rec = LossRecord {
@@ -567,6 +594,7 @@ pub fn predictions_loss(
         depth: depth.to_scalar::<f32>()? as f64,
         point: point.to_scalar::<f32>()? as f64,
         motion: motion_v,
+        motion_zero,
         ..Default::default()
     };
     Ok((total, rec))
@@ -995,6 +1023,31 @@ mod tests {
     }
 
     #[test]
+    fn the_motion_loss_is_compared_with_zero_motion_over_the_last_phase_2_steps() {
+        let rec = |step, phase, motion, motion_zero| LossRecord {
+            step,
+            phase,
+            motion,
+            motion_zero,
+            ..Default::default()
+        };
+        let mut h = History::default();
+        assert_eq!(h.motion_against_zero(10), None);
+        h.losses.push(rec(0, Phase::Reconstruction, 0.0, 0.0));
+        assert_eq!(h.motion_against_zero(10), None);
+        h.losses.push(rec(1, Phase::Motion, 0.5, 1.0));
+        h.losses.push(rec(2, Phase::Motion, 0.2, 0.4));
+        h.losses.push(rec(3, Phase::Motion, 0.4, 0.6));
+        let (m, z, n) = h.motion_against_zero(2).unwrap();
+        assert_eq!(n, 2);
+        assert!(
+            (m - 0.3).abs() < 1e-12 && (z - 0.5).abs() < 1e-12,
+            "{m} {z}"
+        );
+        assert_eq!(h.motion_against_zero(10).unwrap().2, 3);
+    }
+
+    #[test]
     fn a_history_without_the_motion_rows_still_loads() {
         let old = r#"{"step":2000,"tracking_apd":24.9,"tracking_static_apd":24.9,
             "reconstruction_apd":23.3,"reconstruction_epe":1.17}"#;
@@ -1002,5 +1055,9 @@ mod tests {
         assert_eq!(rec.reconstruction_apd, Some(23.3));
         assert_eq!(rec.motion_epe, None);
         assert_eq!(rec.motion_zero_epe, None);
+        let old_loss = r#"{"step":3,"phase":2,"total":1.0,"camera":0.1,"depth":0.3,"point":0.4,
+            "motion":0.05,"lr":1e-4,"grad_norm":2.0}"#;
+        let rec: LossRecord = serde_json::from_str(old_loss).unwrap();
+        assert_eq!((rec.motion, rec.motion_zero), (0.05, 0.0));
     }
 }

@@ -7,9 +7,13 @@ use anyhow::Context;
 use dept3r::model::ModelConfig;
 use dept3r::ranges;
 use dept3r::train::{
-    plot::plot_losses, EvalRecord, LossRecord, Phases, Progress, Start, TrainOptions, Trainer,
+    plot::plot_losses, EvalRecord, LossRecord, Phase, Phases, Progress, Start, TrainOptions,
+    Trainer,
 };
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+/// Phase-2 steps the end-of-run motion summary averages over (one clip's loss is noisy).
+const MOTION_SUMMARY_STEPS: usize = 200;
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -95,8 +99,13 @@ impl Progress for Bar {
     fn step(&mut self, r: &LossRecord, total: usize) {
         self.bar.set_length(total as u64);
         self.bar.set_position(r.step as u64 + 1);
+        let zero = if r.phase == Phase::Motion {
+            format!(" (zero motion {:.4})", r.motion_zero)
+        } else {
+            String::new()
+        };
         let msg = format!(
-            "phase {} loss {:.4} (camera {:.4} depth {:.4} point {:.4} motion {:.4}) lr {:.2e}",
+            "phase {} loss {:.4} (camera {:.4} depth {:.4} point {:.4} motion {:.4}{zero}) lr {:.2e}",
             r.phase, r.total, r.camera, r.depth, r.point, r.motion, r.lr
         );
         self.bar.set_message(msg.clone());
@@ -283,6 +292,12 @@ pub fn run(args: Args, given: &dyn Fn(&str) -> bool) -> anyhow::Result<()> {
     );
     if trainer.times.steps > 0 {
         tracing::info!("{}", trainer.times.summary());
+    }
+    if let Some((motion, zero, n)) = h.motion_against_zero(MOTION_SUMMARY_STEPS) {
+        tracing::info!(
+            "motion loss over the last {n} phase-2 steps: {motion:.4}, zero motion {zero:.4} (ratio {:.3}; under 1 beats predicting no motion)",
+            motion / zero.max(1e-12)
+        );
     }
     Ok(())
 }
