@@ -5,8 +5,8 @@
 //! --ignored` runs it, ~90 s). On this clip (112x84, 3 frames, the golden fixture's tiny VGGT
 //! with the paper's initialisation) zero motion scores 0.0149, and after 150 steps the motion
 //! loss is still above it:
-//! - this test as written (all losses, motion weight 4, motion head at 10x 3e-4): 0.021 and 0.028 in two runs (the loss swings from step to step,
-//!   and the parallel sums make runs differ);
+//! - this test as written (all losses, motion weight 4, motion head at 10x 3e-4): 0.021 and
+//!   0.028 in two runs (the loss swings from step to step, and parallel sums make runs differ);
 //! - the motion head at the base rate, 3e-4 or 1e-4: 0.0156 and 0.0186, still falling slowly;
 //! - the copied point head's last layer scaled by 0.01 first (starting from almost no motion
 //!   instead of from the point map): 0.0151, flat;
@@ -16,7 +16,8 @@
 //! loss is a per-pixel Euclidean norm, so on a clip whose pixels are mostly static it behaves
 //! like an L1 loss whose minimiser is zero motion wherever the head cannot place moving
 //! objects to the pixel; at this size a patch token covers 14x14 pixels. Finding a setting in
-//! which this passes is the next step for the bundled model's motion head (docs/training.md).
+//! which this passes is the next step for the bundled model's motion head
+//! (docs/training.md#the-bundled-model).
 #![cfg(feature = "train")]
 
 use candle_core::Device;
