@@ -8,6 +8,10 @@
 //! - this test as written (all losses, motion weight 4, motion head at 10x 3e-4): 0.021 and
 //!   0.028 in two runs (the loss swings from step to step, and parallel sums make runs differ);
 //! - the motion head at the base rate, 3e-4 or 1e-4: 0.0156 and 0.0186, still falling slowly;
+//!   at 3e-4 for 400 steps it goes under zero motion from about step 175 and reaches 0.0081
+//!   (0.55x) at step 400, with swings (0.0156 at step 375): the 10x rate is what holds it at
+//!   zero;
+//! - at 224x168 instead, 10x: 0.025;
 //! - the copied point head's last layer scaled by 0.01 first (starting from almost no motion
 //!   instead of from the point map): 0.0151, flat;
 //! - the motion loss alone: ~0.022.
@@ -15,9 +19,9 @@
 //! The depth and point losses on the same clip fall several-fold in those steps. The motion
 //! loss is a per-pixel Euclidean norm, so on a clip whose pixels are mostly static it behaves
 //! like an L1 loss whose minimiser is zero motion wherever the head cannot place moving
-//! objects to the pixel; at this size a patch token covers 14x14 pixels. Finding a setting in
-//! which this passes is the next step for the bundled model's motion head
-//! (docs/training.md#the-bundled-model).
+//! objects to the pixel, and with the motion head at 10x the rate its steps are too coarse to
+//! leave that minimiser. Training the bundled model's motion head at the base rate
+//! (`--fast-factor 1`) is the next step (docs/training.md#the-bundled-model).
 #![cfg(feature = "train")]
 
 use candle_core::Device;
