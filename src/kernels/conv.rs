@@ -953,10 +953,13 @@ mod tests {
     fn fused_bias_relu_gradients_match_finite_differences() {
         let dev = Device::Cpu;
         let (n, cin, cout, h, w) = (1, 3, 4, 5, 6);
-        let x = Tensor::randn(0f32, 1.0, (n, cin, h, w), &dev).unwrap();
-        let k = Tensor::randn(0f32, 0.5, (cout, cin, 3, 3), &dev).unwrap();
-        let b = Tensor::randn(0f32, 1.0, cout, &dev).unwrap();
-        let r = Tensor::randn(0f32, 1.0, (n, cout, h, w), &dev).unwrap();
+        // Seeded: how many sampled entries sit away from the kink depends on the draw, and an
+        // unseeded one left too few now and then.
+        use crate::kernels::test_util::seeded_normal;
+        let x = seeded_normal((n, cin, h, w), 1.0, 1, &dev);
+        let k = seeded_normal((cout, cin, 3, 3), 0.5, 2, &dev);
+        let b = seeded_normal(cout, 1.0, 3, &dev);
+        let r = seeded_normal((n, cout, h, w), 1.0, 4, &dev);
         let f = |x: &Tensor, k: &Tensor, b: &Tensor| -> f64 {
             let y = conv3x3_bias_differentiable(x, k, b, true).unwrap();
             (y * &r)
