@@ -20,8 +20,8 @@
 //! loss is a per-pixel Euclidean norm, so on a clip whose pixels are mostly static it behaves
 //! like an L1 loss whose minimiser is zero motion wherever the head cannot place moving
 //! objects to the pixel, and with the motion head at 10x the rate its steps are too coarse to
-//! leave that minimiser. Training the bundled model's motion head at the base rate
-//! (`--fast-factor 1`) is the next step (docs/training.md#the-bundled-model).
+//! leave that minimiser: the bundled model's motion head should train at the base rate
+//! (`--fast-factor 1`; docs/training.md#the-bundled-model).
 #![cfg(feature = "train")]
 
 use candle_core::Device;
