@@ -204,6 +204,7 @@ impl CustomOp2 for Conv3x3KernelGrad {
                 1
             };
             let piece = wide.div_ceil(pieces).max(1);
+            let offsets: [usize; 9] = std::array::from_fn(|t| grid.tap_offset(t, cin));
             let partials = map_collect(n * pieces, work, |task| {
                 let (b, p) = (task / pieces, task % pieces);
                 let j0 = (p * piece).min(wide);
@@ -220,15 +221,14 @@ impl CustomOp2 for Conv3x3KernelGrad {
                         ld: wide,
                         x: rhs,
                         plane,
-                        offsets: std::array::from_fn(|t| (t / 3) * pw + t % 3),
+                        offsets,
                         cout,
                         cin,
                     };
                     conv_kernel_grad::accumulate(&input, j0, len, &mut taps);
                     return taps;
                 }
-                for t in 0..9 {
-                    let offset = (t / 3) * pw + t % 3;
+                for (t, &offset) in offsets.iter().enumerate() {
                     // SAFETY: dst is the [Cout, Cin] block of tap t inside `taps`; lhs reads
                     // columns j0..j0+len of the cout x wide row-major `lhs`; rhs element (j, ci) is
                     // rhs[ci * plane + offset + j0 + j] with offset + j0 + j < (h+2) * pw + 2 =

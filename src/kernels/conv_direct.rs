@@ -213,7 +213,7 @@ unsafe fn micro_8x48<const RELU: bool>(
 
 /// Whether the CPU has AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
-fn avx2_fma() -> bool {
+pub(super) fn avx2_fma() -> bool {
     std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
 }
 

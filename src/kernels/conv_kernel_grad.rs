@@ -26,8 +26,7 @@ pub(super) fn available(cout: usize) -> bool {
         cout > 0
             && cout.is_multiple_of(CO_BLOCK)
             && !std::is_x86_feature_detected!("avx512f")
-            && std::is_x86_feature_detected!("avx2")
-            && std::is_x86_feature_detected!("fma")
+            && super::conv_direct::avx2_fma()
     }
     #[cfg(not(target_arch = "x86_64"))]
     {

@@ -193,6 +193,18 @@ pub(crate) fn gelu_par(v: &mut [f32]) {
     chunks_for_each(v, 1 << 14, len, |_, c| gelu_in_place(c));
 }
 
+/// `n` draws of N(0, std^2) from `rng` (Box-Muller): the trainer's weight initialisation and
+/// the seeded inputs of the kernels' tests, so that a seed gives the same draws in both.
+pub fn normal_draws(rng: &mut impl rand::Rng, n: usize, std: f64) -> Vec<f32> {
+    (0..n)
+        .map(|_| {
+            let u1: f64 = rng.gen_range(f64::EPSILON..1.0);
+            let u2: f64 = rng.gen();
+            (std * (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -39,7 +39,7 @@ pub use attention::{blocked_attention, fused_self_attention, HeadKernel, QkNormH
 pub use conv::{channel_bias, conv3x3, conv3x3_bias_differentiable, conv3x3_differentiable};
 pub use correlation::FeaturePyramid;
 pub use linear::{gelu_erf, linear};
-pub use math::{erf, gelu};
+pub use math::{erf, gelu, normal_draws};
 pub use norm::{layer_norm_differentiable, softmax_last_dim_differentiable};
 pub use resize::{resize_bilinear_taps, resize_bilinear_taps_differentiable};
 pub(crate) use threading::on_pool;

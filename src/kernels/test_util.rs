@@ -28,22 +28,18 @@ pub(crate) fn all_finite(t: &Tensor) -> bool {
         .is_ok_and(|v| v.iter().all(|x| x.is_finite()))
 }
 
-/// Normal draws with standard deviation `std` from a fixed seed (Box-Muller on ChaCha8), for
-/// tests whose pass or fail must not depend on an unseeded generator.
+/// A tensor of normal draws with standard deviation `std` from a fixed seed
+/// ([`super::normal_draws`] on ChaCha8), for tests whose pass or fail must not depend on an
+/// unseeded generator.
 pub(crate) fn seeded_normal(
     shape: impl Into<candle_core::Shape>,
     std: f32,
     seed: u64,
     dev: &candle_core::Device,
 ) -> Tensor {
-    use rand::{Rng, SeedableRng};
+    use rand::SeedableRng;
     let shape = shape.into();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let v: Vec<f32> = (0..shape.elem_count())
-        .map(|_| {
-            let (u1, u2): (f64, f64) = (rng.gen_range(f64::EPSILON..1.0), rng.gen());
-            ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32 * std
-        })
-        .collect();
+    let v = super::normal_draws(&mut rng, shape.elem_count(), std as f64);
     Tensor::from_vec(v, shape, dev).expect("a tensor of the shape's size")
 }

@@ -15,7 +15,6 @@ use std::sync::Arc;
 use anyhow::{bail, Context};
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
-use rand::Rng;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -25,7 +24,7 @@ use super::optim::{Adam, ParamGroup, Schedule, STATE_PREFIX};
 use super::phase::{Phase, Phases};
 use super::prefetch::{NextClip, StepTimes};
 use crate::eval::{evaluate_sequence, EvalReport, EvalSequence};
-use crate::kernels::on_pool;
+use crate::kernels::{normal_draws, on_pool};
 use crate::model::loading::{
     vggt_init, Addition, Checkpoint, FillOptions, LoadReport, MissingAdditions, Substitute,
 };
@@ -333,10 +332,10 @@ impl Trainable {
                     | "mask_token"
             ) || name.ends_with("empty_pose_tokens")
             {
-                normal(&mut rng, n, 0.02)
+                normal_draws(&mut rng, n, 0.02)
             } else {
                 let fan_in: usize = shape.iter().skip(1).product::<usize>().max(1);
-                normal(&mut rng, n, 1.0 / (fan_in as f64).sqrt())
+                normal_draws(&mut rng, n, 1.0 / (fan_in as f64).sqrt())
             };
             var.set(&Tensor::from_vec(values, shape.as_slice(), device)?)?;
         }
@@ -463,17 +462,6 @@ impl Trainable {
             },
         ]
     }
-}
-
-/// `n` draws of N(0, std^2) (Box-Muller).
-fn normal(rng: &mut ChaCha8Rng, n: usize, std: f64) -> Vec<f32> {
-    (0..n)
-        .map(|_| {
-            let u1: f64 = rng.gen_range(f64::EPSILON..1.0);
-            let u2: f64 = rng.gen();
-            (std * (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
-        })
-        .collect()
 }
 
 /// The sample as batched tensors (B = 1).
