@@ -155,3 +155,53 @@ fn phase_two_from_vggt_fixture_trains() {
         .all(|r| r.phase == Phase::Motion && r.total.is_finite()));
     assert!(max_diff(&before, &t.net.weights().unwrap()) > 0.0);
 }
+
+/// A training checkpoint (weights, optimiser state and the run's metadata) loads for inference
+/// as its weights; the same optimiser tensors in a file that is not marked as a training
+/// checkpoint are refused by name.
+#[test]
+fn a_training_checkpoint_loads_for_inference_without_its_optimiser_state() {
+    use dept3r::model::{Checkpoint, Dept3r, LoadOptions};
+    let dev = Device::Cpu;
+    let dir = tempfile::tempdir().unwrap();
+    let mut trainer = Trainer::new(opts(2), &tiny_dept3r(), Start::Scratch, &dev).unwrap();
+    let ckpt = dir.path().join("run.ckpt.safetensors");
+    trainer.run(Some(&ckpt), &mut NoProgress).unwrap();
+    let weights = dir.path().join("run.safetensors");
+    trainer.save_weights(&weights).unwrap();
+    let opened = Checkpoint::open(&ckpt).unwrap();
+    assert!(opened.is_training_checkpoint());
+    assert!(opened.shapes().keys().any(|n| n.starts_with("adam.")));
+    assert!(!Checkpoint::open(&weights).unwrap().is_training_checkpoint());
+
+    let load = |p: &std::path::Path| Dept3r::load(p, None, &LoadOptions::default(), &dev);
+    let from_ckpt = load(&ckpt).unwrap();
+    let from_weights = load(&weights).unwrap();
+    let images = Tensor::rand(0f32, 1.0, (2, 3, 42, 56), &dev).unwrap();
+    let a = from_ckpt.forward(&images, None, 1).unwrap();
+    let b = from_weights.forward(&images, None, 1).unwrap();
+    assert_eq!(max_abs_diff(&a.world_points, &b.world_points), 0.0);
+    assert_eq!(
+        max_abs_diff(a.motion.as_ref().unwrap(), b.motion.as_ref().unwrap()),
+        0.0
+    );
+
+    // Without the marker the optimiser state is just unknown tensors.
+    let tensors: std::collections::HashMap<String, Tensor> = opened
+        .shapes()
+        .keys()
+        .map(|n| (n.clone(), opened.tensor(n, &dev).unwrap()))
+        .collect();
+    let unmarked = dir.path().join("unmarked.safetensors");
+    candle_core::safetensors::save(&tensors, &unmarked).unwrap();
+    let e = match Dept3r::load(
+        &unmarked,
+        Some(tiny_dept3r()),
+        &LoadOptions::default(),
+        &dev,
+    ) {
+        Ok(_) => panic!("unmarked optimiser tensors were accepted"),
+        Err(e) => format!("{e:#}"),
+    };
+    assert!(e.contains("adam."), "{e}");
+}

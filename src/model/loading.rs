@@ -43,6 +43,14 @@ pub fn is_ignored(name: &str) -> bool {
     IGNORED_PREFIXES.iter().any(|p| name.starts_with(p))
 }
 
+/// Safetensors metadata key that marks a training checkpoint (`dept3r train` writes its run's
+/// options under it).
+pub const TRAINING_OPTIONS_METADATA_KEY: &str = "dept3r_train_options";
+/// Name prefix of the optimiser state a training checkpoint carries beside the weights. The
+/// inference loaders skip these tensors in a file marked as a training checkpoint, so a run can
+/// be evaluated or replayed mid-way without exporting its weights first.
+pub const TRAINING_STATE_PREFIX: &str = "adam.";
+
 /// Checkpoint-name prefix of the motion head.
 pub const MOTION_HEAD_PREFIX: &str = "motion_head.";
 /// Checkpoint name of the query embedding.
@@ -285,6 +293,12 @@ impl Checkpoint {
 
     pub fn metadata(&self) -> &HashMap<String, String> {
         &self.metadata
+    }
+
+    /// Whether this is a training checkpoint ([`TRAINING_OPTIONS_METADATA_KEY`] in its
+    /// metadata): its optimiser state ([`TRAINING_STATE_PREFIX`]) is not part of the model.
+    pub fn is_training_checkpoint(&self) -> bool {
+        self.metadata.contains_key(TRAINING_OPTIONS_METADATA_KEY)
     }
 
     /// The config stored by [`save_checkpoint`], if any.
@@ -532,7 +546,12 @@ impl Checkpoint {
     ) -> Result<Vec<String>, LoadError> {
         let mut ignored = Vec::new();
         let mut unexpected = Vec::new();
+        let training_state =
+            |name: &str| self.is_training_checkpoint() && name.starts_with(TRAINING_STATE_PREFIX);
         for (name, shape) in self.shapes.iter().filter(|(n, _)| !used(n)) {
+            if training_state(name) {
+                continue;
+            }
             if is_ignored(name) || also_ignored.iter().any(|p| name.starts_with(p)) {
                 ignored.push(name.clone());
             } else {

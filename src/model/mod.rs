@@ -221,6 +221,12 @@ impl Dept3r {
             what: format!("model config for {}", path.display()),
             source,
         })?;
+        if ckpt.is_training_checkpoint() {
+            tracing::info!(
+                "{}: a training checkpoint; loading its weights, not its optimiser state",
+                path.display()
+            );
+        }
         let wants_additions = config.motion_head || config.query_embed || config.intrinsic_embed;
         let has_additions = ckpt.shapes().keys().any(|n| is_addition(n));
         let mut init = false;

@@ -7,8 +7,8 @@ use std::collections::HashMap;
 use anyhow::{bail, Context};
 use candle_core::{backprop::GradStore, DType, Tensor, Var};
 
-/// Name prefix of the optimiser state in a training checkpoint.
-pub const STATE_PREFIX: &str = "adam.";
+/// Name prefix of the optimiser state in a training checkpoint (the model's loaders skip it).
+pub use crate::model::loading::TRAINING_STATE_PREFIX as STATE_PREFIX;
 
 /// A set of parameters sharing one learning-rate multiplier.
 pub struct ParamGroup {

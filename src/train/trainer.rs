@@ -270,7 +270,7 @@ impl History {
 }
 
 /// Metadata keys of a training checkpoint.
-pub const META_OPTIONS: &str = "dept3r_train_options";
+pub use crate::model::loading::TRAINING_OPTIONS_METADATA_KEY as META_OPTIONS;
 pub const META_HISTORY: &str = "dept3r_train_history";
 
 /// A model with trainable variables.
