@@ -153,3 +153,132 @@ fn bundled_default_model_loads_without_weights() {
     )
     .is_err());
 }
+
+/// Starts `dept3r train ARGS` and sends it SIGINT a few seconds after its log says `started`
+/// (a step of the tests' clips takes a fraction of a second); returns the exit code and the log.
+fn train_then_sigint(args: &[&str], started: &str) -> (Option<i32>, String) {
+    use std::io::{BufRead, BufReader, Read};
+    use std::process::Stdio;
+    let mut child = Command::new(env!("CARGO_BIN_EXE_dept3r"))
+        .arg("train")
+        .args(args)
+        .env("RUST_BACKTRACE", "0")
+        .env("RUST_LOG", "dept3r=info")
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stderr = BufReader::new(child.stderr.take().unwrap());
+    let mut log = String::new();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(300);
+    loop {
+        let mut line = String::new();
+        if stderr.read_line(&mut line).unwrap() == 0 || std::time::Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("the run never logged {started:?}: {log}");
+        }
+        log.push_str(&line);
+        if line.contains(started) {
+            break;
+        }
+    }
+    std::thread::sleep(std::time::Duration::from_secs(3));
+    // SAFETY: `kill` with a child's pid and a valid signal number has no memory effects.
+    assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGINT) }, 0);
+    stderr.read_to_string(&mut log).unwrap();
+    (child.wait().unwrap().code(), log)
+}
+
+/// The step a training checkpoint holds.
+fn checkpoint_step(ckpt: &std::path::Path) -> u64 {
+    let opened = dept3r::model::Checkpoint::open(ckpt).unwrap();
+    let history: serde_json::Value =
+        serde_json::from_str(&opened.metadata()["dept3r_train_history"]).unwrap();
+    history["step"].as_u64().unwrap()
+}
+
+/// SIGINT stops a run after the step in progress with its outputs written for the step
+/// reached (exit 130, as a shell reports it), and `--resume` continues from there; a smaller
+/// `--steps` on resume is refused rather than ignored.
+#[test]
+fn sigint_stops_after_a_step_with_the_outputs_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("m.safetensors");
+    let ckpt = dir.path().join("m.ckpt.safetensors");
+    let fixture = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/vggt_tiny_a/weights.safetensors"
+    );
+    let cfg = dir.path().join("tiny_dept3r.json");
+    let config = dept3r::model::ModelConfig::tiny().with_dept3r_additions();
+    std::fs::write(&cfg, config.to_json()).unwrap();
+    let (cfg, out_s, ckpt_s) = (
+        cfg.to_str().unwrap(),
+        out.to_str().unwrap(),
+        ckpt.to_str().unwrap(),
+    );
+    // No periodic checkpoints: the one on disk afterwards is the stop's.
+    let (code, log) = train_then_sigint(
+        &[
+            "--steps",
+            "100000",
+            "--init",
+            fixture,
+            "--config",
+            cfg,
+            "--phase",
+            "2",
+            "--data",
+            "synth:3",
+            "--frames",
+            "2-2",
+            "--size",
+            "56x42",
+            "--eval-sequences",
+            "0",
+            "--warmup",
+            "1",
+            "--checkpoint-every",
+            "0",
+            "--out",
+            out_s,
+        ],
+        "training 100000 steps",
+    );
+    assert_eq!(code, Some(130), "{log}");
+    assert!(log.contains("stopped by SIGINT at step"), "{log}");
+    assert!(
+        out.exists() && dir.path().join("m.loss.png").exists(),
+        "{log}"
+    );
+    let reached = checkpoint_step(&ckpt);
+    assert!((1..100_000).contains(&reached), "{reached}");
+    // The weights written are those of the checkpoint's step.
+    let a = dept3r::model::Checkpoint::open(&out).unwrap();
+    let b = dept3r::model::Checkpoint::open(&ckpt).unwrap();
+    let name = "motion_head.scratch.output_conv2.2.weight";
+    let dev = candle_core::Device::Cpu;
+    let d = (a.tensor(name, &dev).unwrap() - b.tensor(name, &dev).unwrap())
+        .unwrap()
+        .abs()
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert_eq!(d, 0.0);
+
+    let o = dept3r(&["train", "--steps", "10", "--resume", ckpt_s, "--out", out_s]);
+    assert_eq!(o.status.code(), Some(1));
+    let text = String::from_utf8_lossy(&o.stderr).to_string();
+    assert!(
+        text.contains("--steps 10 is below the run's total of 100000 steps"),
+        "{text}"
+    );
+
+    let (code, log) = train_then_sigint(
+        &["--steps", "100000", "--resume", ckpt_s, "--out", out_s],
+        &format!("from step {reached}"),
+    );
+    assert_eq!(code, Some(130), "{log}");
+    assert!(checkpoint_step(&ckpt) > reached, "{log}");
+}

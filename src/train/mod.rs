@@ -18,6 +18,6 @@ pub use phase::{Phase, Phases};
 pub use prefetch::StepTimes;
 pub use trainer::{
     batch_forward, batch_loss, differences, predictions_loss, stored_run, Batch, EvalRecord,
-    History, LossRecord, LossWeights, NoProgress, Progress, Start, TrainOptions, Trainable,
+    History, LossRecord, LossWeights, NoProgress, Progress, RunEnd, Start, TrainOptions, Trainable,
     Trainer,
 };

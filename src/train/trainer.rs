@@ -10,6 +10,7 @@
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 use anyhow::{bail, Context};
@@ -702,6 +703,15 @@ pub struct NoProgress;
 impl Progress for NoProgress {}
 
 /// A run in progress.
+/// How [`Trainer::run_until`] ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RunEnd {
+    /// Every step of the run is done.
+    Finished,
+    /// Stopped on request before the last step; the checkpoint holds the step reached.
+    Stopped,
+}
+
 pub struct Trainer {
     pub opts: TrainOptions,
     pub net: Trainable,
@@ -763,8 +773,18 @@ impl Trainer {
                         d.join("; ")
                     );
                 }
-                // The run's definition comes from the checkpoint; only the step count may grow.
-                let steps = opts.steps.max(stored.steps);
+                // The run's definition comes from the checkpoint; only the step count may grow
+                // (the schedule is laid over the total, so a smaller one is another run).
+                if opts.steps < stored.steps {
+                    bail!(
+                        "cannot resume {}: --steps {} is below the run's total of {} steps (it may only grow; the checkpoint is at step {})",
+                        p.display(),
+                        opts.steps,
+                        stored.steps,
+                        history.step
+                    );
+                }
+                let steps = opts.steps;
                 let d = differences(
                     &stored,
                     &TrainOptions {
@@ -827,9 +847,28 @@ impl Trainer {
         checkpoint: Option<&Path>,
         progress: &mut dyn Progress,
     ) -> anyhow::Result<()> {
+        self.run_until(checkpoint, progress, &AtomicBool::new(false))
+            .map(|_| ())
+    }
+
+    /// [`Trainer::run`] that also ends, after the step in progress, once `stop` is set (a
+    /// signal handler sets it): the checkpoint is written then too, so a stopped run resumes
+    /// from the step it reached.
+    pub fn run_until(
+        &mut self,
+        checkpoint: Option<&Path>,
+        progress: &mut dyn Progress,
+        stop: &AtomicBool,
+    ) -> anyhow::Result<RunEnd> {
         let dev = self.net.model.device().clone();
         let mut next_clip: Option<NextClip> = None;
         while self.history.step < self.opts.steps {
+            if stop.load(Ordering::Relaxed) {
+                if let Some(path) = checkpoint {
+                    self.save_checkpoint(path)?;
+                }
+                return Ok(RunEnd::Stopped);
+            }
             let step = self.history.step;
             let t0 = std::time::Instant::now();
             let phase = self.opts.phase_of(step);
@@ -940,7 +979,7 @@ impl Trainer {
                 }
             }
         }
-        Ok(())
+        Ok(RunEnd::Finished)
     }
 
     /// Writes the resumable checkpoint: weights, optimiser moments, options and history.

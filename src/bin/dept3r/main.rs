@@ -9,6 +9,7 @@ mod infer;
 mod listen;
 mod odometry;
 mod replay;
+mod signals;
 mod synth;
 #[cfg(feature = "train")]
 mod train;
@@ -49,6 +50,10 @@ enum Command {
     Listen(listen::Args),
     #[cfg(feature = "train")]
     /// Train on synthetic scenes (the paper's two phases and losses).
+    ///
+    /// SIGINT (Ctrl-C) or SIGTERM stops the run after the step in progress: the weights, the
+    /// loss plot and the checkpoint are written for the step reached, and `--resume` continues
+    /// from it. A second signal exits at once, keeping the last periodic checkpoint.
     Train(train::Args),
 }
 

@@ -18,9 +18,10 @@ use dept3r::pipeline::{
     EngineConfig, MotionSource, RectifyMode, SyncConfig, TrackMode, TrackSource, WindowModel,
 };
 use dept3r::ranges;
+
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+
+use crate::signals::Signals;
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -251,6 +252,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     // Installed after the model loads: a signal before that simply ends the process, as
     // nothing is written yet.
+    // The first signal stops after the current message with the output bag completed; a
+    // second one leaves it as a partial file for `dept3r bag recover`.
     let signals = Signals::install()?;
     let opts = ReplayOptions {
         strict: args.strict,
@@ -271,42 +274,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     eprint!("{}", summary.viewing_guide());
     Ok(())
-}
-
-/// SIGINT and SIGTERM stop the replay after the current message; the output bag is completed
-/// and the process exits with 128 + the signal number (130, 143), as a shell reports a
-/// process ended by it. A second signal ends the process at once (exit 1, output left as a
-/// partial file for `dept3r bag recover`).
-struct Signals {
-    any: Arc<AtomicBool>,
-    term: Arc<AtomicBool>,
-}
-
-impl Signals {
-    fn install() -> anyhow::Result<Self> {
-        use signal_hook::consts::{SIGINT, SIGTERM};
-        let any = Arc::new(AtomicBool::new(false));
-        let term = Arc::new(AtomicBool::new(false));
-        for sig in [SIGINT, SIGTERM] {
-            // Registered first, so it sees the flag before this signal sets it.
-            signal_hook::flag::register_conditional_shutdown(sig, 1, any.clone())
-                .context("cannot install signal handlers")?;
-            signal_hook::flag::register(sig, any.clone())
-                .context("cannot install signal handlers")?;
-        }
-        signal_hook::flag::register(SIGTERM, term.clone())
-            .context("cannot install signal handlers")?;
-        Ok(Signals { any, term })
-    }
-
-    /// The signal that stopped the replay, and the exit code for it.
-    fn received(&self) -> (&'static str, i32) {
-        if self.term.load(Ordering::Relaxed) {
-            ("SIGTERM", 128 + signal_hook::consts::SIGTERM)
-        } else {
-            ("SIGINT", 128 + signal_hook::consts::SIGINT)
-        }
-    }
 }
 
 /// The flags checked against the node's parameter declarations, so a build without the node

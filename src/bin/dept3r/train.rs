@@ -7,10 +7,12 @@ use anyhow::Context;
 use dept3r::model::ModelConfig;
 use dept3r::ranges;
 use dept3r::train::{
-    plot::plot_losses, EvalRecord, LossRecord, Phase, Phases, Progress, Start, TrainOptions,
-    Trainer,
+    plot::plot_losses, EvalRecord, LossRecord, Phase, Phases, Progress, RunEnd, Start,
+    TrainOptions, Trainer,
 };
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+use crate::signals::Signals;
 
 /// Phase-2 steps the end-of-run motion summary averages over (one clip's loss is noisy).
 const MOTION_SUMMARY_STEPS: usize = 200;
@@ -261,6 +263,7 @@ pub fn run(args: Args, given: &dyn Fn(&str) -> bool) -> anyhow::Result<()> {
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     bar.set_position(trainer.history.step as u64);
+    let signals = Signals::install()?;
     tracing::info!(
         "training {} steps ({} in phase 1) from step {}; checkpoint {}",
         trainer.opts.steps,
@@ -272,13 +275,13 @@ pub fn run(args: Args, given: &dyn Fn(&str) -> bool) -> anyhow::Result<()> {
         bar: bar.clone(),
         last_log: std::time::Instant::now(),
     };
-    let result = trainer.run(Some(&ckpt_path), &mut progress);
+    let result = trainer.run_until(Some(&ckpt_path), &mut progress, &signals.any);
     bar.finish_and_clear();
     let png = args.out.with_extension("loss.png");
     if let Err(e) = plot_losses(&trainer.history.losses, &png, 800, 500) {
         tracing::warn!("loss plot not written: {e:#}");
     }
-    result?;
+    let end = result?;
     trainer.save_weights(&args.out)?;
     let h = &trainer.history;
     let n = h.losses.len().max(1) as f64;
@@ -298,6 +301,17 @@ pub fn run(args: Args, given: &dyn Fn(&str) -> bool) -> anyhow::Result<()> {
             "motion loss over the last {n} phase-2 steps: {motion:.4}, zero motion {zero:.4} (ratio {:.3}; under 1 beats predicting no motion)",
             motion / zero.max(1e-12)
         );
+    }
+    if end == RunEnd::Stopped {
+        let (name, code) = signals.received();
+        tracing::warn!(
+            "stopped by {name} at step {} of {}: the weights, loss plot and checkpoint are those of that step; `dept3r train --resume {} --out {}` continues the run",
+            h.step,
+            trainer.opts.steps,
+            ckpt_path.display(),
+            args.out.display()
+        );
+        std::process::exit(code);
     }
     Ok(())
 }
