@@ -205,9 +205,11 @@ def main():
     row = np.concatenate(sum(([p, gap] for p in panels), [])[:-1], axis=1)
     row = row.repeat(a.zoom, axis=0).repeat(a.zoom, axis=1)
     write_png(a.picture, row)
-    print("%s: run %d of %d, %dx%d, %d of %d points above the confidence threshold, %d tracks"
-          % (a.picture, run, runs, w, h, int(np.isfinite(points).all(axis=2).sum()), h * w,
-             drawn))
+    kept = np.isfinite(points).all(axis=2)
+    conf = rec[:, :, 4][kept]
+    spread = ", confidence %.3f to %.3f" % (conf.min(), conf.max()) if conf.size else ""
+    print("%s: run %d of %d, %dx%d, %d of %d points above the confidence threshold%s, %d tracks"
+          % (a.picture, run, runs, w, h, int(kept.sum()), h * w, spread, drawn))
 
 
 if __name__ == "__main__":

@@ -201,11 +201,25 @@ fn the_motion_row_scores_the_oracle_near_zero_and_under_zero_motion() {
             z.epe > 0.01 && z.epe > 10.0 * m.epe,
             "the scene must move: {z:?}"
         );
+        // The moving points are a part of them, where zero motion does worse than on all.
+        let (mm, zm) = (
+            r.motion_model_moving.unwrap(),
+            r.motion_zero_moving.unwrap(),
+        );
+        assert_eq!(mm.count, zm.count);
+        assert!(zm.count > 0 && zm.count < z.count, "{zm:?} of {z:?}");
+        assert!(zm.epe > z.epe && mm.epe < tol, "{zm:?} {z:?} {mm:?}");
+        // Zero motion's EPE over all points is its moving points' share of their mean flow.
+        let share = zm.count as f64 / z.count as f64;
+        assert!(
+            (z.epe - share * zm.epe).abs() < 1e-3 * z.epe,
+            "{z:?} {zm:?}"
+        );
     }
     let r = evaluate_sequence(&OraclePredictor::new(&s, 1.0, 0.0, 0), &s).unwrap();
     let report = EvalReport::from_sequences(vec![r]);
     let j = report.to_json();
-    for row in ["model", "zero"] {
+    for row in ["model", "zero", "model_moving", "zero_moving"] {
         assert!(j["motion"][row]["epe"].is_number(), "{}", j["motion"]);
         assert!(j["motion"][row]["points"].as_u64().unwrap() > 0);
     }

@@ -46,6 +46,20 @@ pub struct SequenceReport {
     pub motion_model: Option<Scores>,
     /// Scene-flow EPE of zero motion at the same points.
     pub motion_zero: Option<Scores>,
+    /// The motion head's scene-flow EPE at the points of those whose ground-truth flow is at
+    /// least [`MOVING_FLOW_M`]: whether it predicts the motion where there is some.
+    pub motion_model_moving: Option<Scores>,
+    /// Zero motion's EPE at the same moving points (their mean flow).
+    pub motion_zero_moving: Option<Scores>,
+}
+
+/// Ground-truth scene flow (metres) from which a point counts as moving in the motion rows'
+/// split: static points of the synthetic scenes move by float rounding only, the slowest
+/// objects by centimetres between frames.
+pub const MOVING_FLOW_M: f32 = 1e-3;
+
+fn is_moving(flow: &[f32; 3]) -> bool {
+    flow.iter().map(|c| c * c).sum::<f32>().sqrt() >= MOVING_FLOW_M
 }
 
 fn input(seq: &EvalSequence, query: usize) -> SequenceInput {
@@ -219,6 +233,12 @@ pub fn evaluate_sequence_with(
         })
         .collect();
     report.motion_zero = scores_with_scale(&vec![[0.0; 3]; flow_gt.len()], &flow_gt, 1.0);
+    let moving: Vec<usize> = (0..flow_gt.len())
+        .filter(|&j| is_moving(&flow_gt[j]))
+        .collect();
+    let moving_gt: Vec<[f32; 3]> = moving.iter().map(|&j| flow_gt[j]).collect();
+    report.motion_zero_moving =
+        scores_with_scale(&vec![[0.0; 3]; moving_gt.len()], &moving_gt, 1.0);
     // The sequence's scale: the frame-0 point map against the tracks' frame-0 positions.
     let frame0: Vec<usize> = (0..n)
         .filter(|&i| idx[i].is_some() && tracks.valid[i])
@@ -264,6 +284,8 @@ pub fn evaluate_sequence_with(
         if let Some(scale) = flow_scale {
             let pred: Vec<[f32; 3]> = flow_sel.iter().map(|&k| flow[k]).collect();
             report.motion_model = scores_with_scale(&pred, &flow_gt, scale);
+            let pred: Vec<[f32; 3]> = moving.iter().map(|&j| pred[j]).collect();
+            report.motion_model_moving = scores_with_scale(&pred, &moving_gt, scale);
         }
     }
     Ok(report)
@@ -307,6 +329,8 @@ pub struct EvalReport {
     pub reconstruction_confident: Option<Row>,
     pub motion_model: Option<Row>,
     pub motion_zero: Option<Row>,
+    pub motion_model_moving: Option<Row>,
+    pub motion_zero_moving: Option<Row>,
     /// The filter of the confident row, as spelled on the command line.
     pub confidence: String,
     pub per_sequence: Vec<SequenceReport>,
@@ -330,6 +354,8 @@ impl EvalReport {
             ),
             motion_model: mean_row(r.iter().map(|s| s.motion_model.as_ref())),
             motion_zero: mean_row(r.iter().map(|s| s.motion_zero.as_ref())),
+            motion_model_moving: mean_row(r.iter().map(|s| s.motion_model_moving.as_ref())),
+            motion_zero_moving: mean_row(r.iter().map(|s| s.motion_zero_moving.as_ref())),
             confidence: ConfidenceFilter::DEFAULT.to_string(),
             per_sequence,
         }
@@ -381,6 +407,8 @@ impl EvalReport {
         for (k, v) in [
             ("model", flow_row(&self.motion_model)),
             ("zero", flow_row(&self.motion_zero)),
+            ("model_moving", flow_row(&self.motion_model_moving)),
+            ("zero_moving", flow_row(&self.motion_zero_moving)),
         ] {
             if let Some(v) = v {
                 motion.insert(k.into(), v);
@@ -467,6 +495,15 @@ impl EvalReport {
             };
             flow(&mut s, "model (motion head)", &self.motion_model);
             flow(&mut s, "zero motion", &self.motion_zero);
+            if self.motion_zero_moving.is_some() {
+                s.push_str(&format!(
+                    "  at the points whose flow is at least {} mm:
+",
+                    MOVING_FLOW_M * 1e3
+                ));
+                flow(&mut s, "model (motion head)", &self.motion_model_moving);
+                flow(&mut s, "zero motion", &self.motion_zero_moving);
+            }
             if self.motion_model.is_none() {
                 s.push_str("  (checkpoint without a motion head: no model motion row)\n");
             }
