@@ -226,6 +226,8 @@ fn options(
 /// `given`: whether a flag (by its field name) was on the command line.
 pub fn run(args: Args, given: &dyn Fn(&str) -> bool) -> anyhow::Result<()> {
     anyhow::ensure!(args.steps >= 1, "--steps must be at least 1");
+    // Installed first: a signal while the run is being set up stops it before its first step.
+    let signals = Signals::install()?;
     // Malformed flags are named before anything is read, resumed or not.
     parse_data(&args.data)?;
     parse_frames(&args.frames)?;
@@ -263,7 +265,6 @@ pub fn run(args: Args, given: &dyn Fn(&str) -> bool) -> anyhow::Result<()> {
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     bar.set_position(trainer.history.step as u64);
-    let signals = Signals::install()?;
     tracing::info!(
         "training {} steps ({} in phase 1) from step {}; checkpoint {}",
         trainer.opts.steps,
