@@ -205,3 +205,39 @@ fn a_training_checkpoint_loads_for_inference_without_its_optimiser_state() {
     };
     assert!(e.contains("adam."), "{e}");
 }
+
+/// `motion_balanced`: the motion loss and its zero-motion baseline become the mean of their
+/// means over the moving and the static pixels.
+#[test]
+fn the_balanced_motion_loss_halves_moving_and_static_pixels() {
+    use dept3r::train::losses::{moving_and_static_masks, zero_prediction_loss};
+    use dept3r::train::{batch_loss, sample, Batch, LossWeights};
+    let dev = Device::Cpu;
+    let t = Trainer::new(opts(1), &tiny_dept3r(), Start::Init(fixture()), &dev).unwrap();
+    let cfg = SampleConfig {
+        busy_fraction: 1.0,
+        ..opts(1).sample
+    };
+    let s = sample(7, 0, &cfg, Phase::Motion, 14).unwrap();
+    let batch = Batch::new(&s, &dev).unwrap();
+    let plain = LossWeights::default();
+    let balanced = LossWeights {
+        motion_balanced: true,
+        ..plain
+    };
+    let (_, a) = batch_loss(&t.net.model, &batch, Phase::Motion, &plain).unwrap();
+    let (_, b) = batch_loss(&t.net.model, &batch, Phase::Motion, &balanced).unwrap();
+    let (moving, still) = moving_and_static_masks(&batch.motion, &batch.motion_valid)
+        .unwrap()
+        .expect("a busy clip has moving and static pixels");
+    let zm = zero_prediction_loss(&batch.motion, &moving).unwrap();
+    let zs = zero_prediction_loss(&batch.motion, &still).unwrap();
+    assert!((b.motion_zero - 0.5 * (zm + zs)).abs() < 1e-9 * zm, "{b:?}");
+    let plain_zero = zero_prediction_loss(&batch.motion, &batch.motion_valid).unwrap();
+    assert!((a.motion_zero - plain_zero).abs() < 1e-12);
+    // The moving pixels are a minority, so their half weighs more than their share.
+    assert!(b.motion_zero > a.motion_zero, "{a:?} {b:?}");
+    assert!((a.motion - b.motion).abs() > 1e-6, "{a:?} {b:?}");
+    // The other losses do not change.
+    assert_eq!((a.depth, a.point, a.camera), (b.depth, b.point, b.camera));
+}

@@ -8,7 +8,9 @@
 //!   residual (`grad pred - grad gt`), weighted by the confidence when the confidence term is on,
 //!   averaged over 4 scales (subsampling 1, 2, 4, 8).
 //! - Motion: `L_reg` (+ `L_conf` when asked), no gradient term, supervised only where the
-//!   point is visible in the query frame (the caller's mask).
+//!   point is visible in the query frame (the caller's mask). With `--motion-balanced` (not the
+//!   paper's) the trainer averages it over the moving and the static pixels apart and takes the
+//!   mean of the two ([`moving_and_static_masks`]).
 //!
 //! Every mean is over the supervised pixels (the mask's sum). The functions take any float
 //! dtype, so the unit tests check the gradients in f64 against finite differences.
@@ -125,6 +127,31 @@ pub fn zero_prediction_loss(gt: &Tensor, mask: &Tensor) -> Result<f64> {
     let norm = gt.to_dtype(DType::F64)?.sqr()?.sum(D::Minus1)?.sqrt()?;
     let count = mask.sum_all()?.to_scalar::<f64>()?.max(1.0);
     Ok((norm * mask)?.sum_all()?.to_scalar::<f64>()? / count)
+}
+
+/// Flow (scene units) from which a supervised motion pixel counts as moving in
+/// [`moving_and_static_masks`]: the synthetic scenes' static points move by float rounding only.
+pub const MOVING_FLOW: f64 = 1e-4;
+
+/// The supervised pixels of `mask` split by their ground-truth flow into moving ones and static
+/// ones (two 0/1 masks of `mask`'s shape), or `None` when either set is empty. A loss averaged
+/// over each set and halved gives the moving and the static pixels half each: with one mean
+/// over mostly static pixels, zero motion is the minimiser wherever the head is unsure a pixel
+/// moves. `gt` `[B, S, H, W, 3]`, `mask` `[B, S, H, W]`.
+pub fn moving_and_static_masks(gt: &Tensor, mask: &Tensor) -> Result<Option<(Tensor, Tensor)>> {
+    let flow = gt.to_dtype(mask.dtype())?.sqr()?.sum(D::Minus1)?.sqrt()?;
+    let supervised = mask.gt(0.0)?;
+    let moving = flow.ge(MOVING_FLOW)?.mul(&supervised)?;
+    let still = supervised.sub(&moving)?;
+    let count =
+        |m: &Tensor| -> Result<f64> { m.to_dtype(DType::F64)?.sum_all()?.to_scalar::<f64>() };
+    if count(&moving)? == 0.0 || count(&still)? == 0.0 {
+        return Ok(None);
+    }
+    Ok(Some((
+        moving.to_dtype(mask.dtype())?,
+        still.to_dtype(mask.dtype())?,
+    )))
 }
 
 /// The total of [`dense_loss`] for training: on the CPU the fused op
@@ -277,6 +304,28 @@ mod tests {
         // Nothing supervised: zero, not NaN.
         let none = zero_prediction_loss(&gt, &mask.zeros_like().unwrap()).unwrap();
         assert_eq!(none, 0.0);
+    }
+
+    #[test]
+    fn moving_and_static_masks_split_the_supervised_pixels_by_their_flow() {
+        // Four supervised pixels, one moving, and one unsupervised moving pixel.
+        let gt = t(
+            &[
+                0.0, 0.0, 0.0, 0.3, 0.4, 0.0, 0.0, 0.0, 1e-6, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0,
+            ],
+            &[1, 1, 1, 5, 3],
+        );
+        let mask = t(&[1.0, 1.0, 1.0, 1.0, 0.0], &[1, 1, 1, 5]);
+        let (moving, still) = moving_and_static_masks(&gt, &mask).unwrap().unwrap();
+        let v = |m: &Tensor| -> Vec<f64> { m.flatten_all().unwrap().to_vec1().unwrap() };
+        assert_eq!(v(&moving), vec![0.0, 1.0, 0.0, 0.0, 0.0]);
+        assert_eq!(v(&still), vec![1.0, 0.0, 1.0, 1.0, 0.0]);
+        // Zero motion's halves: the moving pixel's flow, and nothing on the static ones.
+        assert!((zero_prediction_loss(&gt, &moving).unwrap() - 0.5).abs() < 1e-12);
+        assert!(zero_prediction_loss(&gt, &still).unwrap() < 1e-5);
+        // A clip without moving pixels has no split.
+        let none = moving_and_static_masks(&gt.zeros_like().unwrap(), &mask).unwrap();
+        assert!(none.is_none());
     }
 
     #[test]

@@ -20,7 +20,10 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::data::{sample, Sample, SampleConfig};
-use super::losses::{camera_loss, dense_loss_total, zero_prediction_loss, DenseTerms, CONF_ALPHA};
+use super::losses::{
+    camera_loss, dense_loss_total, moving_and_static_masks, zero_prediction_loss, DenseTerms,
+    CONF_ALPHA,
+};
 use super::optim::{Adam, ParamGroup, Schedule, STATE_PREFIX};
 use super::phase::{Phase, Phases};
 use super::prefetch::{NextClip, StepTimes};
@@ -39,6 +42,10 @@ pub struct LossWeights {
     pub depth: f64,
     pub point: f64,
     pub motion: f64,
+    /// The motion loss is the mean of its means over the moving and over the static pixels
+    /// ([`super::losses::moving_and_static_masks`]) instead of one mean over every pixel.
+    #[serde(default)]
+    pub motion_balanced: bool,
 }
 
 impl Default for LossWeights {
@@ -49,6 +56,7 @@ impl Default for LossWeights {
             depth: 1.0,
             point: 1.0,
             motion: 1.0,
+            motion_balanced: false,
         }
     }
 }
@@ -571,9 +579,27 @@ pub fn predictions_loss(
             grad: false,
             alpha: CONF_ALPHA,
         };
-        let ml = dense_loss_total(m, mc, &batch.motion, &batch.motion_valid, mterms)?;
+        let split = if w.motion_balanced {
+            moving_and_static_masks(&batch.motion, &batch.motion_valid)?
+        } else {
+            None
+        };
+        // Zero motion under the same weighting is the baseline of this loss.
+        let ml = match &split {
+            Some((moving, still)) => {
+                let a = dense_loss_total(m, mc, &batch.motion, moving, mterms)?;
+                let b = dense_loss_total(m, mc, &batch.motion, still, mterms)?;
+                motion_zero = 0.5
+                    * (zero_prediction_loss(&batch.motion, moving)?
+                        + zero_prediction_loss(&batch.motion, still)?);
+                ((a + b)? * 0.5)?
+            }
+            None => {
+                motion_zero = zero_prediction_loss(&batch.motion, &batch.motion_valid)?;
+                dense_loss_total(m, mc, &batch.motion, &batch.motion_valid, mterms)?
+            }
+        };
         motion_v = ml.to_scalar::<f32>()? as f64;
-        motion_zero = zero_prediction_loss(&batch.motion, &batch.motion_valid)?;
         total = (total + (ml * w.motion)?)?;
     }
     let rec = LossRecord {

@@ -62,6 +62,11 @@ pub struct Args {
     /// Motion loss weight (camera 5, depth 1, point 1 as in VGGT).
     #[arg(long, default_value_t = 1.0)]
     pub motion_weight: f64,
+    /// Weigh the motion loss's moving and static pixels half each instead of every pixel
+    /// alike (an experiment: on mostly static clips the plain mean makes zero motion the
+    /// minimiser wherever the head is unsure a pixel moves; docs/training.md).
+    #[arg(long)]
+    pub motion_balanced: bool,
     /// Frames per training clip: MIN-MAX (the paper: 2-10).
     #[arg(long, default_value = "2-10")]
     pub frames: String,
@@ -202,6 +207,9 @@ fn options(
         args.busy_fraction,
     );
     set(&mut o.weights.motion, "motion_weight", args.motion_weight);
+    if given("motion_balanced") {
+        o.weights.motion_balanced = args.motion_balanced;
+    }
     let set = |o: &mut usize, id: &str, v: usize| {
         if given(id) {
             *o = v;
