@@ -3,6 +3,24 @@
 
 use std::process::Command;
 
+#[path = "support/tensors.rs"]
+mod tensors;
+use tensors::max_abs_diff;
+
+/// The tests' clips: tiny, two frames, no periodic evaluation.
+const TINY_CLIPS: [&str; 10] = [
+    "--data",
+    "synth:3",
+    "--frames",
+    "2-2",
+    "--size",
+    "56x42",
+    "--eval-sequences",
+    "0",
+    "--warmup",
+    "1",
+];
+
 fn dept3r(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_dept3r"))
         .args(args)
@@ -30,21 +48,12 @@ fn train_writes_weights_checkpoint_and_plot_then_resumes() {
         cfg.to_str().unwrap(),
         "--phase",
         "both",
-        "--data",
-        "synth:3",
         "--out",
         out.to_str().unwrap(),
-        "--frames",
-        "2-2",
-        "--size",
-        "56x42",
-        "--eval-sequences",
-        "0",
-        "--warmup",
-        "1",
     ];
     let mut args = vec!["train", "--steps", "2", "--init", fixture];
     args.extend(common);
+    args.extend(TINY_CLIPS);
     let o = dept3r(&args);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(out.exists());
@@ -57,6 +66,7 @@ fn train_writes_weights_checkpoint_and_plot_then_resumes() {
     // Resume to 3 steps.
     let mut args = vec!["train", "--steps", "3", "--resume", ckpt.to_str().unwrap()];
     args.extend(common);
+    args.extend(TINY_CLIPS);
     let o = dept3r(&args);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let text = String::from_utf8_lossy(&o.stderr).to_string();
@@ -217,33 +227,22 @@ fn sigint_stops_after_a_step_with_the_outputs_written() {
         ckpt.to_str().unwrap(),
     );
     // No periodic checkpoints: the one on disk afterwards is the stop's.
-    let (code, log) = train_then_sigint(
-        &[
-            "--steps",
-            "100000",
-            "--init",
-            fixture,
-            "--config",
-            cfg,
-            "--phase",
-            "2",
-            "--data",
-            "synth:3",
-            "--frames",
-            "2-2",
-            "--size",
-            "56x42",
-            "--eval-sequences",
-            "0",
-            "--warmup",
-            "1",
-            "--checkpoint-every",
-            "0",
-            "--out",
-            out_s,
-        ],
-        "training 100000 steps",
-    );
+    let mut args = vec![
+        "--steps",
+        "100000",
+        "--init",
+        fixture,
+        "--config",
+        cfg,
+        "--phase",
+        "2",
+        "--checkpoint-every",
+        "0",
+        "--out",
+        out_s,
+    ];
+    args.extend(TINY_CLIPS);
+    let (code, log) = train_then_sigint(&args, "training 100000 steps");
     assert_eq!(code, Some(130), "{log}");
     assert!(log.contains("stopped by SIGINT at step"), "{log}");
     assert!(
@@ -257,14 +256,10 @@ fn sigint_stops_after_a_step_with_the_outputs_written() {
     let b = dept3r::model::Checkpoint::open(&ckpt).unwrap();
     let name = "motion_head.scratch.output_conv2.2.weight";
     let dev = candle_core::Device::Cpu;
-    let d = (a.tensor(name, &dev).unwrap() - b.tensor(name, &dev).unwrap())
-        .unwrap()
-        .abs()
-        .unwrap()
-        .sum_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
+    let d = max_abs_diff(
+        &a.tensor(name, &dev).unwrap(),
+        &b.tensor(name, &dev).unwrap(),
+    );
     assert_eq!(d, 0.0);
 
     let o = dept3r(&["train", "--steps", "10", "--resume", ckpt_s, "--out", out_s]);
