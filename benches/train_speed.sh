@@ -10,7 +10,7 @@
 #   benches/train_speed.sh /path/to/dept3r-e13dc48 target/release/dept3r
 #   ROUNDS=3 STEPS=12 THREADS=2 benches/train_speed.sh OLD NEW
 #
-# The command is the bundled model's training command (docs/training.md) at phase 2 with
+# The command is run 1 of the bundled model's training (docs/training.md) at phase 2 with
 # 3-frame clips (`--phase 2 --frames 3-3`), from scratch, evaluated only at the end on two short
 # sequences. The figure is the trainer's own "sequences/s": steps over the seconds spent in
 # steps (model build, evaluation and writing files excluded). Each run also reports its CPU
