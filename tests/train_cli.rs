@@ -202,7 +202,7 @@ fn train_then_sigint(args: &[&str], started: &str) -> (Option<i32>, String) {
 fn checkpoint_step(ckpt: &std::path::Path) -> u64 {
     let opened = dept3r::model::Checkpoint::open(ckpt).unwrap();
     let history: serde_json::Value =
-        serde_json::from_str(&opened.metadata()["dept3r_train_history"]).unwrap();
+        serde_json::from_str(&opened.metadata()[dept3r::train::trainer::META_HISTORY]).unwrap();
     history["step"].as_u64().unwrap()
 }
 

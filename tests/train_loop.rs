@@ -171,7 +171,8 @@ fn a_training_checkpoint_loads_for_inference_without_its_optimiser_state() {
     trainer.save_weights(&weights).unwrap();
     let opened = Checkpoint::open(&ckpt).unwrap();
     assert!(opened.is_training_checkpoint());
-    assert!(opened.shapes().keys().any(|n| n.starts_with("adam.")));
+    let state = dept3r::model::loading::TRAINING_STATE_PREFIX;
+    assert!(opened.shapes().keys().any(|n| n.starts_with(state)));
     assert!(!Checkpoint::open(&weights).unwrap().is_training_checkpoint());
 
     let load = |p: &std::path::Path| Dept3r::load(p, None, &LoadOptions::default(), &dev);

@@ -497,8 +497,7 @@ impl EvalReport {
             flow(&mut s, "zero motion", &self.motion_zero);
             if self.motion_zero_moving.is_some() {
                 s.push_str(&format!(
-                    "  at the points whose flow is at least {} mm:
-",
+                    "  at the points whose flow is at least {} mm:\n",
                     MOVING_FLOW_M * 1e3
                 ));
                 flow(&mut s, "model (motion head)", &self.motion_model_moving);

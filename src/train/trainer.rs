@@ -728,7 +728,6 @@ pub trait Progress {
 pub struct NoProgress;
 impl Progress for NoProgress {}
 
-/// A run in progress.
 /// How [`Trainer::run_until`] ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum RunEnd {
@@ -738,6 +737,7 @@ pub enum RunEnd {
     Stopped,
 }
 
+/// A run in progress.
 pub struct Trainer {
     pub opts: TrainOptions,
     pub net: Trainable,
